@@ -1,0 +1,39 @@
+# bimloc: the two commands of the quick start are `make run` and `make test`.
+SHELL := /bin/bash
+
+export ORT_DYLIB_PATH ?= $(CURDIR)/.ort/lib/libonnxruntime.so
+BIMLOC_BIND ?= 127.0.0.1:8080
+BIMLOC_DB ?= ./bimloc.db
+export BIMLOC_BIND BIMLOC_DB
+CARGO ?= cargo
+PYTEST := python/.venv/bin/python -m pytest
+
+.PHONY: setup build run test test-rust test-python lint fmt
+
+## Install whatever is missing (idempotent).
+setup:
+	bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --locked --bin bimloc
+
+## Build and run the service.
+run: build
+	$(CARGO) run --release --locked --bin bimloc -- serve
+
+## Run every test: the Rust crate (real HTTP, SQLite, OpenCV, ONNX Runtime) and the Python pipeline.
+test: setup test-rust test-python
+
+test-rust:
+	$(CARGO) test --locked
+
+test-python:
+	@if [ -x python/.venv/bin/python ]; then $(PYTEST) -q python/tests; else echo "python/.venv missing: run make setup" >&2; exit 1; fi
+
+## Formatting and lints, as CI runs them.
+lint: setup
+	$(CARGO) fmt --check
+	$(CARGO) clippy --locked --all-targets -- -D warnings
+
+fmt:
+	$(CARGO) fmt

@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# Idempotent installer for everything bimloc builds, runs and tests with.
+#
+# Installs only what is missing, from the package registries alone:
+#   - Debian packages: OpenCV 4.6 (-dev), clang/libclang (opencv crate bindings), pkg-config,
+#     SQLite (-dev, linked by sqlx), Python venv support;
+#   - the ONNX Runtime shared library, taken from the `onnxruntime` wheel on PyPI into .ort/lib
+#     (ignored by git); the service finds it through ORT_DYLIB_PATH (the Makefile sets it);
+#   - the offline pipeline's Python environment (scripts/setup-python.sh), into python/.venv.
+# Uses sudo when not run as root. Safe to run any number of times.
+set -euo pipefail
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+ORT_VERSION="${BIMLOC_ORT_VERSION:-1.31.1}"
+APT_PACKAGES=(
+  build-essential pkg-config clang libclang-dev libopencv-dev libsqlite3-dev
+  python3 python3-venv python3-pip unzip curl ca-certificates
+)
+
+say() { printf '[setup] %s\n' "$*"; }
+
+sudo_cmd=()
+if [ "$(id -u)" -ne 0 ]; then sudo_cmd=(sudo); fi
+
+# --- Debian packages --------------------------------------------------------------------------
+missing=()
+for pkg in "${APT_PACKAGES[@]}"; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  say "installing Debian packages: ${missing[*]}"
+  "${sudo_cmd[@]}" apt-get update -qq
+  "${sudo_cmd[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
+
+# --- Rust -------------------------------------------------------------------------------------
+if ! command -v cargo >/dev/null 2>&1; then
+  say "cargo not found: bimloc needs a Rust toolchain >= 1.94 (rustup) on PATH" >&2
+  exit 1
+fi
+
+# --- ONNX Runtime shared library from the PyPI wheel -------------------------------------------
+ort_dir="$root/.ort/lib"
+ort_lib="$ort_dir/libonnxruntime.so.$ORT_VERSION"
+if [ ! -f "$ort_lib" ]; then
+  say "fetching onnxruntime $ORT_VERSION wheel from PyPI for its shared library"
+  wheels="$root/.cache/wheels"
+  mkdir -p "$wheels" "$ort_dir"
+  python3 -m pip download -q --no-deps --only-binary=:all: -d "$wheels" "onnxruntime==$ORT_VERSION"
+  wheel="$(ls "$wheels"/onnxruntime-"$ORT_VERSION"-*.whl | head -n 1)"
+  tmp="$(mktemp -d)"
+  unzip -q -o "$wheel" "onnxruntime/capi/libonnxruntime.so*" -d "$tmp"
+  cp "$tmp"/onnxruntime/capi/libonnxruntime.so.* "$ort_dir/"
+  rm -rf "$tmp"
+fi
+ln -sfn "libonnxruntime.so.$ORT_VERSION" "$ort_dir/libonnxruntime.so"
+
+# --- The HTTP API's test tools (openapi-python-client, openapi-spec-validator) ----------------
+# A venv of its own, .venv-tools (ignored by git); a stamp holds the requirements' hash.
+tools_venv="$root/.venv-tools"
+tools_req="$root/scripts/requirements-tools.txt"
+tools_want="$(sha256sum "$tools_req" | cut -d' ' -f1)"
+if [ ! -x "$tools_venv/bin/python" ] || [ "$(cat "$tools_venv/.bimloc-stamp" 2>/dev/null)" != "$tools_want" ]; then
+  say "creating $tools_venv (pinned in scripts/requirements-tools.txt)"
+  python3 -m venv "$tools_venv"
+  "$tools_venv/bin/python" -m pip install -q --upgrade pip
+  "$tools_venv/bin/python" -m pip install -q -r "$tools_req"
+  echo "$tools_want" > "$tools_venv/.bimloc-stamp"
+fi
+
+# --- The offline pipeline's Python environment ----------------------------------------------------
+if [ -f "$root/scripts/setup-python.sh" ]; then
+  bash "$root/scripts/setup-python.sh"
+fi
+
+say "ready (ORT_DYLIB_PATH=$ort_dir/libonnxruntime.so)"
