@@ -1,0 +1,139 @@
+"""``bimloc-pipeline``: the offline pipeline's command line, one subcommand per stage.
+
+    bimloc-pipeline rooms      MODEL.ifc [--out DIR]   -> DIR/spaces.json
+    bimloc-pipeline viewpoints MODEL.ifc [--out DIR]   -> DIR/poses.csv
+    bimloc-pipeline render     MODEL.ifc [--out DIR]   -> DIR/{rgb,depth,semantic}/
+    bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/
+    bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
+    bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
+
+``DIR`` (default ``out/<model-stem>-<preset>``) is itself a keyframe dataset (format v1), and
+``DIR/queries`` the matching query dataset. Later issues add ``train``, ``evaluate`` and
+``export`` here; if they need another environment (torch), they run it behind this one CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from .presets import PRESETS, CameraConfig, Preset, get_preset
+
+log = logging.getLogger("bimloc_pipeline")
+
+STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
+
+
+def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, dict]:
+    """Command-line overrides of a preset; returns the new preset and what changed."""
+    changed: dict[str, object] = {}
+    cam = preset.camera
+    if args.width or args.height:
+        w = args.width or cam.width
+        h = args.height or round(w * cam.height / cam.width)
+        cam = CameraConfig(w, h, cam.hfov_deg)
+        changed.update(width=w, height=h)
+    vp = preset.viewpoints
+    for key in ("spacing", "orientations", "offset", "max_positions"):
+        value = getattr(args, key)
+        if value is not None:
+            vp = dataclasses.replace(vp, **{key: value})
+            changed[key] = value
+    q = preset.queries
+    if args.queries is not None:
+        q = dataclasses.replace(q, count=args.queries)
+        changed["queries"] = args.queries
+    seed = preset.seed if args.seed is None else args.seed
+    if args.seed is not None:
+        changed["seed"] = args.seed
+    query_camera = preset.query_camera
+    if changed.get("width") and query_camera is None:
+        query_camera = None  # queries follow the keyframe camera
+    return dataclasses.replace(preset, camera=cam, viewpoints=vp, queries=q, seed=seed, query_camera=query_camera), changed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bimloc-pipeline", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="stage", required=True)
+    for stage in STAGES:
+        p = sub.add_parser(stage, help=f"run the {stage} stage" if stage != "all" else "run every stage")
+        p.add_argument("model", type=Path, help="the IFC file (IFC2X3 or IFC4)")
+        p.add_argument("--preset", default="demo", choices=sorted(PRESETS), help="named configuration")
+        p.add_argument("--out", type=Path, help="output directory (default out/<model-stem>-<preset>)")
+        p.add_argument("--overwrite", action="store_true", help="re-render frames that already exist")
+        p.add_argument("--tar", action="store_true", help="also pack the keyframes as <out>.tar")
+        p.add_argument("--seed", type=int, help="override the preset's seed")
+        p.add_argument("--width", type=int, help="override the image width (height keeps the aspect)")
+        p.add_argument("--height", type=int, help="override the image height")
+        p.add_argument("--spacing", type=float, help="override the viewpoint spacing (m)")
+        p.add_argument("--offset", type=float, help="override the inward offset (m)")
+        p.add_argument("--orientations", type=int, help="override the orientations per position")
+        p.add_argument("--max-positions", type=int, dest="max_positions", help="keep the first N positions")
+        p.add_argument("--queries", type=int, help="override the number of query views")
+        p.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+def run_stage(stage: str, model_path: Path, preset: Preset, out: Path, overwrite: bool, tar: bool, changed: dict) -> dict:
+    """Run one stage (or all) and return a summary of what it did."""
+    from . import dataset, queries, render, rooms, viewpoints
+    from .ifcmodel import load_model
+
+    out.mkdir(parents=True, exist_ok=True)
+    model = load_model(model_path)
+    summary: dict[str, object] = {"preset": preset.name, "out": str(out), **({"overrides": changed} if changed else {})}
+    t0 = time.perf_counter()
+    if stage in ("rooms", "all") or not (out / "spaces.json").exists():
+        res = rooms.find_rooms(model, preset.rooms)
+        rooms.write_spaces_json(res.rooms, out / "spaces.json")
+        summary["storeys"] = len(res.storeys)
+        summary["rooms"] = len(res.rooms)
+        summary["not_rooms"] = [f"{label}: {why}" for label, why in res.rejected]
+        log.info("rooms: %d storeys, %d rooms (%d spaces filtered)", len(res.storeys), len(res.rooms), len(res.rejected))
+    if stage in ("viewpoints", "all") or (stage in ("render", "queries") and not (out / "poses.csv").exists()):
+        views = viewpoints.run(model, preset, out)
+        summary["viewpoints"] = len(views)
+        summary["positions"] = len({(v.path, v.position) for v in views})
+        summary["paths"] = len({v.path for v in views})
+        log.info("viewpoints: %d frames at %d positions", summary["viewpoints"], summary["positions"])
+    if stage in ("render", "all"):
+        stats = render.run(model, preset, out, overwrite)
+        summary["render"] = stats.summary()
+    if stage in ("queries", "all"):
+        views, stats = queries.run(model, preset, out, overwrite)
+        summary["queries"] = len(views)
+        summary["queries_render"] = stats.summary()
+    if stage in ("dataset", "all"):
+        summary["validation"] = dataset.run(model, preset, out, tar, changed)
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr
+    )
+    if not args.model.is_file():
+        print(f"error: {args.model} is not a file", file=sys.stderr)
+        return 2
+    preset, changed = apply_overrides(get_preset(args.preset), args)
+    out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
+    from .dataset import DatasetError
+
+    try:
+        summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed)
+    except DatasetError as e:
+        print(f"error: dataset invalid: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary, indent=1, ensure_ascii=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,337 @@
+"""Stage 5, ``dataset``: ``manifest.json``, validation, and ``.tar`` packing (format v1).
+
+The format is docs/dataset-format.md. :func:`validate` checks what an importer checks (every
+file present, sizes, encodings, names, unit quaternions, intrinsics) and one thing more: that
+depth agrees with the poses. For pairs of overlapping frames (a position's neighbouring
+orientations, and one orientation at neighbouring positions) pixels of the first are
+back-projected with their depth and pose, projected into the second, and compared with the
+second's depth there. Occlusions make some disagree, so the check is on the fraction.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from .frames import Intrinsics, WorldFromCamera
+
+FORMAT = "bimloc-keyframes"
+VERSION = 1
+NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
+
+
+class DatasetError(Exception):
+    """A dataset that an importer would refuse; ``problems`` lists every reason."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__(f"{len(problems)} problem(s): " + "; ".join(problems[:10]))
+        self.problems = problems
+
+
+@dataclass
+class ValidationReport:
+    role: str
+    frames: int
+    width: int
+    height: int
+    pairs_checked: int = 0
+    points_compared: int = 0
+    depth_agreement: float | None = None
+    """Fraction of co-visible reprojected points whose depths agree (within 2 cm or 1 %)."""
+    median_depth_error_m: float | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+def write_manifest(
+    out_dir: str | Path,
+    role: str,
+    intrinsics: Intrinsics,
+    source: dict,
+    with_depth: bool = True,
+) -> dict:
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "role": role,
+        "units": "m",
+        "camera": intrinsics.as_dict(),
+    }
+    if with_depth:
+        manifest["depth"] = {"encoding": "png16", "scale": 0.001, "kind": "z"}
+    manifest["source"] = source
+    Path(out_dir, "manifest.json").write_text(json.dumps(manifest, indent=1, ensure_ascii=False))
+    return manifest
+
+
+def _read_rows(path: Path, problems: list[str]) -> list[dict]:
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or header[:8] != ["name", "x", "y", "z", "qw", "qx", "qy", "qz"]:
+            problems.append("poses.csv: header must start with name,x,y,z,qw,qx,qy,qz")
+            return []
+        rows = [dict(zip(header, r, strict=False)) for r in reader if r]
+    return rows
+
+
+def _pose_of(row: dict, problems: list[str]) -> WorldFromCamera | None:
+    try:
+        vals = [float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+    except (KeyError, ValueError):
+        problems.append(f"{row.get('name')}: non-numeric pose")
+        return None
+    if not all(math.isfinite(v) for v in vals):
+        problems.append(f"{row['name']}: non-finite pose")
+        return None
+    q = np.array(vals[3:])
+    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        problems.append(f"{row['name']}: quaternion norm {np.linalg.norm(q):.4f} is not 1")
+        return None
+    return WorldFromCamera.from_quat(np.array(vals[:3]), q)
+
+
+def load_depth(path: Path, scale: float = 0.001) -> np.ndarray:
+    """A png16 depth image in metres (0 = none)."""
+    img = Image.open(path)
+    if img.mode not in ("I;16", "I;16B", "I"):
+        raise ValueError(f"{path.name}: depth must be 16-bit grey, is {img.mode}")
+    return np.asarray(img, dtype=np.float64) * scale
+
+
+def overlapping_pairs(rows: list[dict]) -> list[tuple[int, int]]:
+    """Frame pairs likely to overlap: neighbouring orientations of a position, and one
+    orientation at consecutive positions of a path."""
+    if not rows or "position" not in rows[0]:
+        return [(i, i + 1) for i in range(len(rows) - 1)]
+    key = {
+        (r.get("path"), r.get("position"), r.get("orientation")): i for i, r in enumerate(rows)
+    }
+    pairs = []
+    for i, r in enumerate(rows):
+        p, pos, o = r.get("path"), r.get("position"), r.get("orientation")
+        nxt_o = key.get((p, pos, str(int(o) + 1)))
+        if nxt_o is not None:
+            pairs.append((i, nxt_o))
+        nxt_p = key.get((p, str(int(pos) + 1), o))
+        if nxt_p is not None:
+            pairs.append((i, nxt_p))
+    return pairs
+
+
+def reprojection_check(
+    depth_a: np.ndarray,
+    pose_a: WorldFromCamera,
+    depth_b: np.ndarray,
+    pose_b: WorldFromCamera,
+    intr: Intrinsics,
+    samples: int = 400,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """Points of A seen in B: ``(N, 2)`` columns ``z_predicted_in_b, z_predicted - depth_b``."""
+    rng = rng or np.random.default_rng(0)
+    v, u = np.nonzero(depth_a > 0)
+    if len(u) == 0:
+        return np.zeros((0, 2))
+    pick = rng.choice(len(u), size=min(samples, len(u)), replace=False)
+    u, v = u[pick], v[pick]
+    pts_world = pose_a.apply(intr.backproject(u, v, depth_a[v, u]))
+    pts_b = pose_b.inverse().apply(pts_world)
+    front = pts_b[:, 2] > 0.05
+    pts_b = pts_b[front]
+    if len(pts_b) == 0:
+        return np.zeros((0, 2))
+    uv = intr.project(pts_b)
+    ub, vb = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+    inside = (ub >= 0) & (ub < intr.width) & (vb >= 0) & (vb < intr.height)
+    ub, vb, z = ub[inside], vb[inside], pts_b[inside, 2]
+    db = depth_b[vb, ub]
+    seen = db > 0
+    return np.column_stack([z[seen], z[seen] - db[seen]])
+
+
+def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int = 200) -> ValidationReport:
+    """Check a dataset directory; raise :class:`DatasetError` listing every problem."""
+    root = Path(dataset_dir)
+    problems: list[str] = []
+    try:
+        manifest = json.loads((root / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError([f"manifest.json: {e}"]) from None
+    for k, want in (("format", FORMAT), ("version", VERSION), ("units", "m")):
+        if manifest.get(k) != want:
+            problems.append(f"manifest.{k} must be {want!r}")
+    role = manifest.get("role")
+    if role not in ("keyframes", "queries"):
+        problems.append("manifest.role must be keyframes or queries")
+    cam = manifest.get("camera", {})
+    try:
+        intr = Intrinsics(int(cam["width"]), int(cam["height"]), *(float(cam[k]) for k in ("fx", "fy", "cx", "cy")))
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError([*problems, "manifest.camera incomplete"]) from None
+    if cam.get("model") != "pinhole":
+        problems.append("camera.model must be pinhole")
+    if not (intr.fx > 0 and intr.fy > 0 and 0 <= intr.cx < intr.width and 0 <= intr.cy < intr.height):
+        problems.append("camera intrinsics out of range")
+    depth_info = manifest.get("depth")
+    if role == "keyframes" and not depth_info:
+        problems.append("keyframes need manifest.depth")
+    if depth_info and (depth_info.get("encoding") != "png16" or depth_info.get("kind") != "z"):
+        problems.append("this writer only produces depth png16, kind z")
+    scale = float(depth_info.get("scale", 0.001)) if depth_info else 0.001
+
+    rows = _read_rows(root / "poses.csv", problems)
+    names: set[str] = set()
+    poses: list[WorldFromCamera | None] = []
+    has_semantic = (root / "semantic").is_dir()
+    if has_semantic and not (root / "semantic" / "labels.json").is_file():
+        problems.append("semantic/labels.json missing")
+    for row in rows:
+        name = row["name"]
+        if not NAME_RE.match(name):
+            problems.append(f"bad frame name {name!r}")
+        if name in names:
+            problems.append(f"duplicate frame name {name!r}")
+        names.add(name)
+        poses.append(_pose_of(row, problems))
+        rgb = root / "rgb" / f"{name}.png"
+        if not rgb.is_file():
+            rgb = root / "rgb" / f"{name}.jpg"
+        if not rgb.is_file():
+            problems.append(f"{name}: rgb image missing")
+        else:
+            with Image.open(rgb) as im:
+                if im.size != (intr.width, intr.height):
+                    problems.append(f"{name}: rgb is {im.size}, manifest says {(intr.width, intr.height)}")
+        if depth_info:
+            d = root / "depth" / f"{name}.png"
+            if not d.is_file():
+                problems.append(f"{name}: depth missing")
+            else:
+                with Image.open(d) as im:
+                    if im.mode not in ("I;16", "I;16B", "I"):
+                        problems.append(f"{name}: depth is {im.mode}, not 16-bit grey")
+                    if im.size != (intr.width, intr.height):
+                        problems.append(f"{name}: depth is {im.size}")
+        if has_semantic:
+            s = root / "semantic" / f"{name}.png"
+            if s.is_file():
+                with Image.open(s) as im:
+                    if im.mode != "RGB" or im.size != (intr.width, intr.height):
+                        problems.append(f"{name}: semantic must be RGB {intr.width}x{intr.height}")
+    if not rows:
+        problems.append("poses.csv has no frames")
+    report = ValidationReport(role=str(role), frames=len(rows), width=intr.width, height=intr.height)
+    if problems:
+        raise DatasetError(problems)
+
+    if check_depth and depth_info and len(rows) > 1:
+        rng = np.random.default_rng(0)
+        pairs = overlapping_pairs(rows)
+        if len(pairs) > max_pairs:
+            pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), max_pairs, replace=False))]
+        diffs = []
+        cache: dict[int, np.ndarray] = {}
+
+        def depth_of(i: int) -> np.ndarray:
+            if i not in cache:
+                if len(cache) > 64:
+                    cache.clear()
+                cache[i] = load_depth(root / "depth" / f"{rows[i]['name']}.png", scale)
+            return cache[i]
+
+        for a, b in pairs:
+            d = reprojection_check(depth_of(a), poses[a], depth_of(b), poses[b], intr, rng=rng)
+            if len(d):
+                report.pairs_checked += 1
+                diffs.append(d)
+        if diffs:
+            both = np.concatenate(diffs)
+            all_d = both[:, 1]
+            agree = np.abs(all_d) <= np.maximum(0.02, 0.01 * both[:, 0])
+            report.points_compared = len(all_d)
+            report.depth_agreement = float(agree.mean())
+            report.median_depth_error_m = float(np.median(np.abs(all_d)))
+            if report.depth_agreement < 0.6:
+                raise DatasetError(
+                    [f"depth disagrees with poses: only {report.depth_agreement:.0%} of reprojected points agree"]
+                )
+        else:
+            report.warnings.append("no overlapping frame pairs: depth/pose consistency not checked")
+    return report
+
+
+def pack_tar(dataset_dir: str | Path, tar_path: str | Path | None = None) -> Path:
+    """``<dir>.tar`` holding one directory (as ``tar -cf set.tar set/``); subfolders other than
+    the format's (e.g. ``queries/``) are left out."""
+    root = Path(dataset_dir)
+    tar_path = Path(tar_path) if tar_path else root.with_suffix(".tar")
+    keep_dirs = {"rgb", "depth", "semantic"}
+    keep_files = {"manifest.json", "poses.csv", "spaces.json"}
+    with tarfile.open(tar_path, "w") as tar:
+        tar.add(root, arcname=root.name, recursive=False)
+        for p in sorted(root.iterdir()):
+            if p.is_file() and p.name in keep_files:
+                tar.add(p, arcname=f"{root.name}/{p.name}")
+            elif p.is_dir() and p.name in keep_dirs:
+                tar.add(p, arcname=f"{root.name}/{p.name}", recursive=False)
+                for f in sorted(p.iterdir()):
+                    if f.is_file() and not f.name.startswith("."):
+                        tar.add(f, arcname=f"{root.name}/{p.name}/{f.name}")
+    return tar_path
+
+
+def run(model, preset, out_dir: str | Path, tar: bool = False, overrides: dict | None = None) -> dict:
+    """CLI entry: manifests for ``<out>`` (keyframes) and ``<out>/queries``, validation of both,
+    and ``<out>.tar`` (keyframes) if asked. Returns the validation reports."""
+    from . import __version__
+    from .blender import import_bpy
+
+    out = Path(out_dir)
+    bpy = import_bpy()
+    base = {
+        "bim": model.path.name,
+        "bim_sha256": model.sha256,
+        "bim_schema": model.schema,
+        "pipeline": f"bimloc-pipeline {__version__}",
+        "preset": preset.name,
+        "overrides": overrides or {},
+        "seed": preset.seed,
+    }
+    reports = {}
+    for role, root, intr in (
+        ("keyframes", out, preset.camera.intrinsics()),
+        ("queries", out / "queries", preset.query_intrinsics),
+    ):
+        if not (root / "poses.csv").exists():
+            continue
+        stats_path = root / "render-stats.json"
+        stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+        settings = stats.get("settings", {})
+        source = {
+            **base,
+            "renderer": settings.get("renderer", f"blender-{bpy.app.version_string} cycles"),
+            "render": {k: v for k, v in settings.items() if k != "renderer"},
+            "timing": stats.get("timing", {}),
+        }
+        if role == "keyframes":
+            source["viewpoints"] = preset.as_dict()["viewpoints"]
+        else:
+            source["queries"] = preset.as_dict()["queries"]
+        write_manifest(root, role, intr, source, with_depth=(root / "depth").is_dir())
+        report = validate(root)
+        reports[role] = report.as_dict()
+    (out / "validation.json").write_text(json.dumps(reports, indent=1))
+    if tar:
+        pack_tar(out)
+    return reports
