@@ -1,0 +1,489 @@
+//! Reading and validating a keyframe dataset in format v1 (docs/dataset-format.md).
+//!
+//! [`open`] takes a directory, finds the format (v1, or Isaac Sim Replicator output, which
+//! `isaac` converts to the same form) and returns a [`Dataset`] whose every frame has been
+//! checked: files present, image sizes equal to the intrinsics' image, depth in the declared
+//! encoding, unit quaternions, valid intrinsics. Errors name the file and, for CSV, the line.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::{Intrinsics, Quaternion, WorldFromCamera};
+
+/// A dataset problem, with a stable code and the file (and line) it concerns.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}", self.render())]
+pub struct DatasetError {
+    /// Stable snake_case code, e.g. `csv_invalid`.
+    pub code: &'static str,
+    /// The file, relative to the dataset root.
+    pub file: Option<String>,
+    /// 1-based line in `file`.
+    pub line: Option<usize>,
+    pub message: String,
+}
+
+impl DatasetError {
+    pub fn new(code: &'static str, file: impl Into<Option<String>>, message: impl Into<String>) -> Self {
+        Self { code, file: file.into(), line: None, message: message.into() }
+    }
+
+    pub fn at_line(mut self, line: usize) -> Self {
+        self.line = Some(line);
+        self
+    }
+
+    fn render(&self) -> String {
+        match (&self.file, self.line) {
+            (Some(file), Some(line)) => format!("{file}, line {line}: {}", self.message),
+            (Some(file), None) => format!("{file}: {}", self.message),
+            _ => self.message.clone(),
+        }
+    }
+}
+
+/// `keyframes` are matched against; `queries` are evaluation photos with ground-truth poses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    Keyframes,
+    Queries,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraSpec {
+    pub model: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl CameraSpec {
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthEncoding {
+    Png16,
+    Npy,
+}
+
+impl DepthEncoding {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Png16 => "png16",
+            Self::Npy => "npy",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthSpec {
+    pub encoding: DepthEncoding,
+    /// Metres per stored unit (png16); npy stores metres, times this.
+    #[serde(default = "default_depth_scale")]
+    pub scale: f64,
+    #[serde(default = "default_depth_kind")]
+    pub kind: String,
+}
+
+fn default_depth_scale() -> f64 {
+    0.001
+}
+
+fn default_depth_kind() -> String {
+    "z".into()
+}
+
+/// `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub role: Role,
+    pub units: String,
+    pub camera: CameraSpec,
+    #[serde(default)]
+    pub depth: Option<DepthSpec>,
+    #[serde(default)]
+    pub source: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Manifest {
+    /// The `source.bim_sha256` the frames were rendered from, lower-cased.
+    pub fn bim_sha256(&self) -> Option<String> {
+        self.source.get("bim_sha256").and_then(|v| v.as_str()).map(|s| s.to_ascii_lowercase())
+    }
+}
+
+/// Where a frame's depth is and how to read it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFile {
+    pub path: PathBuf,
+    pub encoding: DepthEncoding,
+    /// Metres per stored unit.
+    pub scale: f64,
+}
+
+/// One frame with everything checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub name: String,
+    pub world_from_camera: WorldFromCamera,
+    pub intrinsics: Intrinsics,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: PathBuf,
+    pub depth: Option<DepthFile>,
+    pub space: Option<String>,
+    pub storey: Option<String>,
+    pub path: Option<String>,
+    pub index: Option<i64>,
+}
+
+/// A room, as in `spaces.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpaceRecord {
+    pub number: String,
+    #[serde(default)]
+    pub name: String,
+    #[serde(default)]
+    pub storey: String,
+    #[serde(default)]
+    pub elevation: f64,
+    pub z_min: f64,
+    pub z_max: f64,
+    pub footprint: Vec<[f64; 2]>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SpacesFile {
+    spaces: Vec<SpaceRecord>,
+}
+
+/// A dataset read from a directory and validated.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub manifest: Manifest,
+    pub frames: Vec<Frame>,
+    pub spaces: Vec<SpaceRecord>,
+}
+
+/// Opens the dataset in `dir` (format v1 or Isaac Sim Replicator output), or in its single
+/// sub-directory when `dir` holds just one, and validates every frame.
+pub fn open(dir: &Path) -> Result<Dataset, DatasetError> {
+    let root = dataset_root(dir)?;
+    if root.join("manifest.json").is_file() {
+        open_v1(&root)
+    } else if super::isaac::looks_like_replicator(&root) {
+        super::isaac::open_replicator(&root)
+    } else {
+        Err(DatasetError::new(
+            "manifest_missing",
+            Some("manifest.json".to_string()),
+            "no manifest.json (format v1) and no Isaac Sim Replicator files (rgb_NNNN.png, camera_params_NNNN.json) found",
+        ))
+    }
+}
+
+fn dataset_root(dir: &Path) -> Result<PathBuf, DatasetError> {
+    if dir.join("manifest.json").is_file() || super::isaac::looks_like_replicator(dir) {
+        return Ok(dir.to_path_buf());
+    }
+    let entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| DatasetError::new("dataset_unreadable", None, format!("cannot read {}: {e}", dir.display())))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
+        .collect();
+    match entries.as_slice() {
+        [only] if only.is_dir() => Ok(only.clone()),
+        _ => Ok(dir.to_path_buf()),
+    }
+}
+
+fn rel(root: &Path, path: &Path) -> String {
+    path.strip_prefix(root).unwrap_or(path).to_string_lossy().into_owned()
+}
+
+fn open_v1(root: &Path) -> Result<Dataset, DatasetError> {
+    let manifest = read_manifest(root)?;
+    let frames = read_poses(root, &manifest)?;
+    let spaces = read_spaces(root)?;
+    let dataset = Dataset { root: root.to_path_buf(), manifest, frames, spaces };
+    validate_files(&dataset)?;
+    Ok(dataset)
+}
+
+fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
+    let file = "manifest.json".to_string();
+    let bytes = std::fs::read(root.join(&file))
+        .map_err(|e| DatasetError::new("manifest_missing", Some(file.clone()), e.to_string()))?;
+    let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| {
+        DatasetError::new("manifest_invalid", Some(file.clone()), e.to_string()).at_line(e.line())
+    })?;
+    let bad = |message: String| Err(DatasetError::new("manifest_invalid", Some(file.clone()), message));
+    if manifest.format != "bimloc-keyframes" {
+        return bad(format!("format is {:?}, expected \"bimloc-keyframes\"", manifest.format));
+    }
+    if manifest.version != 1 {
+        return Err(DatasetError::new(
+            "unsupported_version",
+            Some(file),
+            format!("version {} is not supported (this service reads version 1)", manifest.version),
+        ));
+    }
+    if manifest.units != "m" {
+        return bad(format!("units {:?} are not supported, only \"m\"", manifest.units));
+    }
+    if manifest.camera.model != "pinhole" {
+        return bad(format!("camera model {:?} is not supported, only \"pinhole\"", manifest.camera.model));
+    }
+    let camera = &manifest.camera;
+    if camera.width == 0 || camera.height == 0 || camera.width > 16384 || camera.height > 16384 {
+        return bad(format!("camera size {}x{} is out of range", camera.width, camera.height));
+    }
+    if let Err(e) = camera.intrinsics().validate(camera.width, camera.height) {
+        return Err(DatasetError::new("intrinsics_invalid", Some(file), format!("camera: {e}")));
+    }
+    match &manifest.depth {
+        Some(depth) => {
+            if depth.kind != "z" {
+                return bad(format!("depth kind {:?} is not supported, only \"z\" (planar depth)", depth.kind));
+            }
+            if !(depth.scale.is_finite() && depth.scale > 0.0) {
+                return bad(format!("depth scale {} must be positive", depth.scale));
+            }
+        }
+        None if manifest.role == Role::Keyframes => {
+            return bad("keyframes need depth: the manifest has no \"depth\" section".into());
+        }
+        None => {}
+    }
+    Ok(manifest)
+}
+
+/// Is `name` a valid frame name (`[A-Za-z0-9._-]{1,128}`)?
+pub fn valid_frame_name(name: &str) -> bool {
+    (1..=128).contains(&name.len())
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'))
+        && name != "."
+        && name != ".."
+}
+
+fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetError> {
+    let file = "poses.csv".to_string();
+    let path = root.join(&file);
+    if !path.is_file() {
+        return Err(DatasetError::new("poses_missing", Some(file), "poses.csv is missing"));
+    }
+    let csv_err = |line: usize, message: String| DatasetError::new("csv_invalid", Some(file.clone()), message).at_line(line);
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(&path)
+        .map_err(|e| csv_err(1, e.to_string()))?;
+    let headers = reader.headers().map_err(|e| csv_err(1, e.to_string()))?.clone();
+    let required = ["name", "x", "y", "z", "qw", "qx", "qy", "qz"];
+    let leading: Vec<&str> = headers.iter().take(required.len()).collect();
+    if leading != required {
+        return Err(csv_err(1, format!("header must start with {}, found {}", required.join(","), leading.join(","))));
+    }
+    let column = |name: &str| headers.iter().position(|h| h == name);
+    let intrinsic_columns: Vec<Option<usize>> = ["fx", "fy", "cx", "cy"].iter().map(|c| column(c)).collect();
+    let per_frame_intrinsics = match intrinsic_columns.iter().filter(|c| c.is_some()).count() {
+        0 => None,
+        4 => Some(intrinsic_columns.iter().map(|c| c.unwrap()).collect::<Vec<_>>()),
+        _ => return Err(csv_err(1, "per-frame intrinsics need all four columns fx,fy,cx,cy".into())),
+    };
+    let (space_col, storey_col, path_col, index_col) = (column("space"), column("storey"), column("path"), column("index"));
+    let camera = &manifest.camera;
+    let depth = manifest.depth.as_ref();
+    let mut names = HashSet::new();
+    let mut frames = Vec::new();
+    for (row, record) in reader.records().enumerate() {
+        let line = row + 2;
+        let record = record.map_err(|e| csv_err(line, e.to_string()))?;
+        let number = |index: usize| -> Result<f64, DatasetError> {
+            let text = record.get(index).unwrap_or("");
+            let value: f64 = text
+                .parse()
+                .map_err(|_| csv_err(line, format!("column {}: {text:?} is not a number", &headers[index])))?;
+            if !value.is_finite() {
+                return Err(DatasetError::new(
+                    "pose_invalid",
+                    Some(file.clone()),
+                    format!("column {}: {text} is not finite", &headers[index]),
+                )
+                .at_line(line));
+            }
+            Ok(value)
+        };
+        let name = record.get(0).unwrap_or("").to_string();
+        if !valid_frame_name(&name) {
+            return Err(csv_err(line, format!("frame name {name:?} is not [A-Za-z0-9._-]{{1,128}}")));
+        }
+        if !names.insert(name.clone()) {
+            return Err(DatasetError::new("duplicate_name", Some(file.clone()), format!("frame {name} appears twice"))
+                .at_line(line));
+        }
+        let position = Point3::new(number(1)?, number(2)?, number(3)?);
+        let quaternion = Quaternion { qw: number(4)?, qx: number(5)?, qy: number(6)?, qz: number(7)? };
+        let orientation = quaternion.to_unit(Quaternion::UNIT_TOLERANCE).map_err(|e| {
+            DatasetError::new("pose_invalid", Some(file.clone()), format!("frame {name}: {e}")).at_line(line)
+        })?;
+        let intrinsics = match &per_frame_intrinsics {
+            Some(cols) => {
+                let k = Intrinsics { fx: number(cols[0])?, fy: number(cols[1])?, cx: number(cols[2])?, cy: number(cols[3])? };
+                k.validate(camera.width, camera.height).map_err(|e| {
+                    DatasetError::new("intrinsics_invalid", Some(file.clone()), format!("frame {name}: {e}")).at_line(line)
+                })?;
+                k
+            }
+            None => camera.intrinsics(),
+        };
+        let text = |col: Option<usize>| col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string);
+        let index = match text(index_col) {
+            Some(t) => Some(t.parse::<i64>().map_err(|_| csv_err(line, format!("column index: {t:?} is not an integer")))?),
+            None => None,
+        };
+        let rgb = ["png", "jpg", "jpeg"]
+            .iter()
+            .map(|ext| root.join("rgb").join(format!("{name}.{ext}")))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                DatasetError::new("file_missing", Some(format!("rgb/{name}.png")), format!("frame {name} has no image in rgb/ (.png or .jpg)"))
+                    .at_line(line)
+            })?;
+        let depth = match depth {
+            Some(spec) => {
+                let ext = match spec.encoding {
+                    DepthEncoding::Png16 => "png",
+                    DepthEncoding::Npy => "npy",
+                };
+                let path = root.join("depth").join(format!("{name}.{ext}"));
+                if path.is_file() {
+                    Some(DepthFile { path, encoding: spec.encoding, scale: spec.scale })
+                } else if manifest.role == Role::Keyframes {
+                    return Err(DatasetError::new(
+                        "file_missing",
+                        Some(format!("depth/{name}.{ext}")),
+                        format!("keyframe {name} has no depth file"),
+                    ));
+                } else {
+                    None
+                }
+            }
+            None => None,
+        };
+        frames.push(Frame {
+            name,
+            world_from_camera: WorldFromCamera::new(position, orientation),
+            intrinsics,
+            width: camera.width,
+            height: camera.height,
+            rgb,
+            depth,
+            space: text(space_col),
+            storey: text(storey_col),
+            path: text(path_col),
+            index,
+        });
+    }
+    if frames.is_empty() {
+        return Err(DatasetError::new("dataset_empty", Some(file), "poses.csv lists no frames"));
+    }
+    Ok(frames)
+}
+
+fn read_spaces(root: &Path) -> Result<Vec<SpaceRecord>, DatasetError> {
+    let file = "spaces.json".to_string();
+    let path = root.join(&file);
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let bytes = std::fs::read(&path).map_err(|e| DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()))?;
+    let spaces: SpacesFile = serde_json::from_slice(&bytes)
+        .map_err(|e| DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()).at_line(e.line()))?;
+    for space in &spaces.spaces {
+        let finite = space.footprint.iter().flatten().all(|v| v.is_finite()) && space.z_min.is_finite() && space.z_max.is_finite();
+        if space.footprint.len() < 3 || !finite || space.z_max < space.z_min {
+            return Err(DatasetError::new(
+                "spaces_invalid",
+                Some(file),
+                format!("space {}: footprint needs at least 3 finite vertices and z_min <= z_max", space.number),
+            ));
+        }
+    }
+    Ok(spaces.spaces)
+}
+
+/// Checks image sizes and depth encodings by reading file headers (cheap: no pixel decoding).
+pub fn validate_files(dataset: &Dataset) -> Result<(), DatasetError> {
+    for frame in &dataset.frames {
+        let rgb_name = rel(&dataset.root, &frame.rgb);
+        let (w, h, _) = image_header(&frame.rgb).map_err(|e| DatasetError::new("image_invalid", Some(rgb_name.clone()), e))?;
+        if (w, h) != (frame.width, frame.height) {
+            return Err(DatasetError::new(
+                "image_size_mismatch",
+                Some(rgb_name),
+                format!("image is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+            ));
+        }
+        if let Some(depth) = &frame.depth {
+            let depth_name = rel(&dataset.root, &depth.path);
+            match depth.encoding {
+                DepthEncoding::Png16 => {
+                    let (w, h, color) =
+                        image_header(&depth.path).map_err(|e| DatasetError::new("depth_invalid", Some(depth_name.clone()), e))?;
+                    if color != image::ColorType::L16 {
+                        return Err(DatasetError::new(
+                            "depth_encoding_mismatch",
+                            Some(depth_name),
+                            format!("depth must be a 16-bit one-channel PNG (png16), found {color:?}"),
+                        ));
+                    }
+                    if (w, h) != (frame.width, frame.height) {
+                        return Err(DatasetError::new(
+                            "image_size_mismatch",
+                            Some(depth_name),
+                            format!("depth is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+                        ));
+                    }
+                }
+                DepthEncoding::Npy => {
+                    let (h, w) = super::depth::npy_shape(&depth.path)
+                        .map_err(|e| DatasetError::new("depth_encoding_mismatch", Some(depth_name.clone()), e))?;
+                    if (w, h) != (frame.width as usize, frame.height as usize) {
+                        return Err(DatasetError::new(
+                            "image_size_mismatch",
+                            Some(depth_name),
+                            format!("depth is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn image_header(path: &Path) -> Result<(u32, u32, image::ColorType), String> {
+    use image::ImageDecoder;
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| e.to_string())?
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?;
+    let decoder = reader.into_decoder().map_err(|e| format!("not a readable PNG or JPEG: {e}"))?;
+    let (w, h) = decoder.dimensions();
+    Ok((w, h, decoder.color_type()))
+}

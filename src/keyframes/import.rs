@@ -1,0 +1,258 @@
+//! Importing a keyframe dataset into a project: all or nothing.
+//!
+//! [`prepare`] unpacks (when given an archive) and validates the dataset, cheaply, so that bad
+//! input is refused before any work starts. [`run`] then extracts and lifts the features of every
+//! frame in parallel, writes them into a staging set chunk by chunk, and activates it in one
+//! transaction. Any failure deletes the staging set; a crash leaves one that start-up recovery
+//! deletes. The previous active set stays untouched until the final transaction.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use rayon::prelude::*;
+
+use super::archive::{self, ArchiveLimits};
+use super::dataset::{self, Dataset, DatasetError, DepthEncoding, Role};
+use super::{FeatureConfig, depth, extract_keyframe_features};
+use crate::store::{self, Pool, keyframes::NewKeyframe};
+
+/// Why an import did not happen: a stable code, the file it concerns, a message.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{message}")]
+pub struct ImportError {
+    pub code: &'static str,
+    pub message: String,
+    /// Client error (bad input) or server-side failure.
+    pub client: bool,
+}
+
+impl ImportError {
+    fn client(code: &'static str, message: impl Into<String>) -> Self {
+        Self { code, message: message.into(), client: true }
+    }
+
+    fn server(message: impl std::fmt::Display) -> Self {
+        Self { code: "import_failed", message: message.to_string(), client: false }
+    }
+}
+
+impl From<DatasetError> for ImportError {
+    fn from(e: DatasetError) -> Self {
+        Self::client(e.code, e.to_string())
+    }
+}
+
+impl From<archive::ArchiveError> for ImportError {
+    fn from(e: archive::ArchiveError) -> Self {
+        match e {
+            archive::ArchiveError::Io(io) => Self::server(io),
+            other => Self::client(other.code(), other.to_string()),
+        }
+    }
+}
+
+impl From<sqlx::Error> for ImportError {
+    fn from(e: sqlx::Error) -> Self {
+        Self::server(e)
+    }
+}
+
+/// Settings of an import.
+#[derive(Debug, Clone)]
+pub struct ImportOptions {
+    /// Import even when the dataset was rendered from another BIM file than the project's.
+    pub force: bool,
+    pub archive_limits: ArchiveLimits,
+    pub features: FeatureConfig,
+    /// Threads for feature extraction.
+    pub threads: usize,
+    /// Frames written per transaction (and per progress update).
+    pub chunk: usize,
+}
+
+impl Default for ImportOptions {
+    fn default() -> Self {
+        Self {
+            force: false,
+            archive_limits: ArchiveLimits::default(),
+            features: FeatureConfig::default(),
+            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
+            chunk: 16,
+        }
+    }
+}
+
+/// A validated dataset, ready to import; owns the unpacked files (deleted on drop).
+pub struct Prepared {
+    pub dataset: Dataset,
+    _unpacked: Option<tempfile::TempDir>,
+}
+
+/// Unpacks `source` when it is a file (zip, tar, tar.gz) into a temporary directory under
+/// `work_dir`, and opens and validates the dataset. Blocking: call off the async threads.
+pub fn prepare(source: &Path, work_dir: &Path, options: &ImportOptions) -> Result<Prepared, ImportError> {
+    if source.is_dir() {
+        return Ok(Prepared { dataset: dataset::open(source)?, _unpacked: None });
+    }
+    std::fs::create_dir_all(work_dir).map_err(ImportError::server)?;
+    let unpacked = tempfile::Builder::new().prefix("bimloc-import-").tempdir_in(work_dir).map_err(ImportError::server)?;
+    archive::unpack(source, unpacked.path(), options.archive_limits)?;
+    let dataset = dataset::open(unpacked.path())?;
+    Ok(Prepared { dataset, _unpacked: Some(unpacked) })
+}
+
+/// Progress of a running import: phase, done, total.
+pub type ProgressFn = Arc<dyn Fn(&'static str, u64, u64) + Send + Sync>;
+
+/// What an import did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ImportSummary {
+    pub keyframe_set: String,
+    pub keyframes: u64,
+    pub spaces: Option<usize>,
+    pub features_total: u64,
+    pub features_median: u64,
+    pub seconds: f64,
+    pub feature_config: String,
+}
+
+/// Imports the prepared dataset into `project_id` (see the module docs).
+pub async fn run(
+    pool: &Pool,
+    project_id: &str,
+    prepared: Prepared,
+    options: &ImportOptions,
+    progress: ProgressFn,
+) -> Result<ImportSummary, ImportError> {
+    let started = std::time::Instant::now();
+    let dataset = Arc::new(prepared.dataset);
+    if dataset.manifest.role != Role::Keyframes {
+        return Err(ImportError::client("wrong_role", "manifest.json: role is \"queries\"; only a keyframes set can be imported"));
+    }
+    if let (Some(project_sha), Some(dataset_sha)) = (store::bim::sha256(pool, project_id).await?, dataset.manifest.bim_sha256()) {
+        if project_sha != dataset_sha && !options.force {
+            return Err(ImportError::client(
+                "bim_mismatch",
+                format!(
+                    "manifest.json: source.bim_sha256 is {dataset_sha}, but the project's BIM model is {project_sha}; \
+                     the keyframes were rendered from another file (use force to import anyway)"
+                ),
+            ));
+        }
+    }
+    let manifest_json = serde_json::to_value(&dataset.manifest).map_err(ImportError::server)?;
+    let config_json = serde_json::to_value(options.features).map_err(ImportError::server)?;
+    let set_id = store::keyframes::create_staging(
+        pool,
+        project_id,
+        "keyframes",
+        &manifest_json,
+        dataset.manifest.bim_sha256().as_deref(),
+        &config_json,
+    )
+    .await?;
+    let result = fill_and_activate(pool, project_id, &set_id, dataset, options, progress).await;
+    match result {
+        Ok((keyframes, spaces, mut counts)) => {
+            counts.sort_unstable();
+            Ok(ImportSummary {
+                keyframe_set: set_id,
+                keyframes,
+                spaces,
+                features_total: counts.iter().sum(),
+                features_median: counts.get(counts.len() / 2).copied().unwrap_or(0),
+                seconds: started.elapsed().as_secs_f64(),
+                feature_config: options.features.orb.name(),
+            })
+        }
+        Err(e) => {
+            if let Err(cleanup) = store::keyframes::delete_set(pool, &set_id).await {
+                tracing::error!(%set_id, error = %cleanup, "could not delete the staging set of a failed import");
+            }
+            Err(e)
+        }
+    }
+}
+
+async fn fill_and_activate(
+    pool: &Pool,
+    project_id: &str,
+    set_id: &str,
+    dataset: Arc<Dataset>,
+    options: &ImportOptions,
+    progress: ProgressFn,
+) -> Result<(u64, Option<usize>, Vec<u64>), ImportError> {
+    let total = dataset.frames.len() as u64;
+    progress("extracting_features", 0, total);
+    let threads = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(options.threads.max(1))
+            .thread_name(|i| format!("import-{i}"))
+            .build()
+            .map_err(ImportError::server)?,
+    );
+    let mut counts = Vec::with_capacity(dataset.frames.len());
+    let chunk = options.chunk.max(1);
+    for start in (0..dataset.frames.len()).step_by(chunk) {
+        let end = (start + chunk).min(dataset.frames.len());
+        let (dataset_c, threads_c, features) = (dataset.clone(), threads.clone(), options.features);
+        let keyframes = tokio::task::spawn_blocking(move || {
+            threads_c.install(|| {
+                dataset_c.frames[start..end]
+                    .par_iter()
+                    .map(|frame| process_frame(&dataset_c.root, frame, &features))
+                    .collect::<Result<Vec<_>, _>>()
+            })
+        })
+        .await
+        .map_err(|e| ImportError::server(format!("feature extraction panicked: {e}")))??;
+        counts.extend(keyframes.iter().map(|k| k.features.len() as u64));
+        store::keyframes::insert(pool, set_id, &keyframes).await?;
+        progress("extracting_features", end as u64, total);
+    }
+    progress("activating", total, total);
+    let spaces = (!dataset.spaces.is_empty()).then_some(dataset.spaces.as_slice());
+    let count = store::keyframes::activate(pool, project_id, set_id, spaces).await?;
+    Ok((count, spaces.map(|s| s.len()), counts))
+}
+
+fn process_frame(root: &Path, frame: &dataset::Frame, features: &FeatureConfig) -> Result<NewKeyframe, ImportError> {
+    let rel = |p: &PathBuf| p.strip_prefix(root).unwrap_or(p).display().to_string();
+    let image = std::fs::read(&frame.rgb).map_err(ImportError::server)?;
+    let image_format = match image::guess_format(&image) {
+        Ok(image::ImageFormat::Png) => "png",
+        Ok(image::ImageFormat::Jpeg) => "jpeg",
+        _ => return Err(ImportError::client("image_invalid", format!("{}: not a PNG or JPEG", rel(&frame.rgb)))),
+    };
+    let rgb = image::load_from_memory(&image)
+        .map_err(|e| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb))))?
+        .into_rgb8();
+    let depth_file = frame
+        .depth
+        .as_ref()
+        .ok_or_else(|| ImportError::client("file_missing", format!("keyframe {} has no depth", frame.name)))?;
+    let depth_bytes = std::fs::read(&depth_file.path).map_err(ImportError::server)?;
+    let depth_map = depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale)
+        .map_err(|e| ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path))))?;
+    let extracted = extract_keyframe_features(&rgb, &depth_map, frame, features)
+        .map_err(|e| ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb))))?;
+    let depth_format = match depth_file.encoding {
+        DepthEncoding::Png16 => "png16",
+        DepthEncoding::Npy => "npy",
+    };
+    Ok(NewKeyframe {
+        name: frame.name.clone(),
+        world_from_camera: frame.world_from_camera,
+        intrinsics: frame.intrinsics,
+        width: frame.width,
+        height: frame.height,
+        space: frame.space.clone(),
+        storey: frame.storey.clone(),
+        path: frame.path.clone(),
+        path_index: frame.index,
+        image_format,
+        image,
+        depth: Some((depth_format, depth_file.scale, depth_bytes)),
+        features: extracted,
+    })
+}

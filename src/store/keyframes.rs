@@ -1,0 +1,347 @@
+//! Keyframe sets, keyframes, their features, and the project's spaces.
+//!
+//! An import writes a `staging` set frame by frame and then [`activate`]s it in one
+//! transaction that also removes the previous active set and replaces the spaces: readers see
+//! the old set or the new one, never a mix, and a failed import leaves nothing behind once its
+//! staging set is deleted (by the import itself, or by start-up recovery after a crash).
+
+use serde::Serialize;
+use sqlx::Row;
+
+use super::{Pool, now};
+use crate::geometry::{Intrinsics, Point3, Quaternion, UnitQuaternion, WorldFromCamera};
+use crate::keyframes::KeyframeFeatures;
+use crate::keyframes::dataset::SpaceRecord;
+
+/// A keyframe ready to be stored.
+pub struct NewKeyframe {
+    pub name: String,
+    pub world_from_camera: WorldFromCamera,
+    pub intrinsics: Intrinsics,
+    pub width: u32,
+    pub height: u32,
+    pub space: Option<String>,
+    pub storey: Option<String>,
+    pub path: Option<String>,
+    pub path_index: Option<i64>,
+    /// `png` or `jpeg`.
+    pub image_format: &'static str,
+    pub image: Vec<u8>,
+    /// `png16` or `npy`, with metres per unit.
+    pub depth: Option<(&'static str, f64, Vec<u8>)>,
+    pub features: KeyframeFeatures,
+}
+
+/// Creates an empty staging set for `project_id`; returns its id.
+pub async fn create_staging(
+    pool: &Pool,
+    project_id: &str,
+    role: &str,
+    manifest: &serde_json::Value,
+    bim_sha256: Option<&str>,
+    feature_config: &serde_json::Value,
+) -> Result<String, sqlx::Error> {
+    let id = uuid::Uuid::new_v4().to_string();
+    sqlx::query(
+        "insert into keyframe_set (id, project_id, state, role, manifest, bim_sha256, feature_config, created_at)
+         values (?, ?, 'staging', ?, ?, ?, ?, ?)",
+    )
+    .bind(&id)
+    .bind(project_id)
+    .bind(role)
+    .bind(manifest.to_string())
+    .bind(bim_sha256)
+    .bind(feature_config.to_string())
+    .bind(now())
+    .execute(pool)
+    .await?;
+    Ok(id)
+}
+
+/// Inserts keyframes with their features into a (staging) set, in one transaction.
+pub async fn insert(pool: &Pool, set_id: &str, keyframes: &[NewKeyframe]) -> Result<(), sqlx::Error> {
+    let mut tx = pool.begin().await?;
+    for kf in keyframes {
+        let p = kf.world_from_camera.position();
+        let q = Quaternion::from_unit(&kf.world_from_camera.orientation());
+        let (depth_format, depth_scale, depth) = match &kf.depth {
+            Some((format, scale, bytes)) => (Some(*format), Some(*scale), Some(bytes.as_slice())),
+            None => (None, None, None),
+        };
+        let id: i64 = sqlx::query(
+            "insert into keyframe (set_id, name, x, y, z, qw, qx, qy, qz, width, height, fx, fy, cx, cy,
+                                   space_number, storey, path, path_index, image_format, image,
+                                   depth_format, depth_scale, depth)
+             values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+             returning id",
+        )
+        .bind(set_id)
+        .bind(&kf.name)
+        .bind(p.x)
+        .bind(p.y)
+        .bind(p.z)
+        .bind(q.qw)
+        .bind(q.qx)
+        .bind(q.qy)
+        .bind(q.qz)
+        .bind(kf.width as i64)
+        .bind(kf.height as i64)
+        .bind(kf.intrinsics.fx)
+        .bind(kf.intrinsics.fy)
+        .bind(kf.intrinsics.cx)
+        .bind(kf.intrinsics.cy)
+        .bind(&kf.space)
+        .bind(&kf.storey)
+        .bind(&kf.path)
+        .bind(kf.path_index)
+        .bind(kf.image_format)
+        .bind(kf.image.as_slice())
+        .bind(depth_format)
+        .bind(depth_scale)
+        .bind(depth)
+        .fetch_one(&mut *tx)
+        .await?
+        .get(0);
+        sqlx::query(
+            "insert into keyframe_feature (keyframe_id, feature_count, uv_in_image, keypoint_meta, descriptors, points_in_world)
+             values (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(id)
+        .bind(kf.features.len() as i64)
+        .bind(kf.features.uv_blob())
+        .bind(kf.features.meta_blob())
+        .bind(kf.features.descriptor_blob())
+        .bind(kf.features.points_blob())
+        .execute(&mut *tx)
+        .await?;
+    }
+    tx.commit().await
+}
+
+/// Makes the staging set `set_id` the project's active set, removing the previous one, and
+/// replaces the project's spaces when `spaces` is given. One transaction.
+pub async fn activate(pool: &Pool, project_id: &str, set_id: &str, spaces: Option<&[SpaceRecord]>) -> Result<u64, sqlx::Error> {
+    let mut tx = pool.begin().await?;
+    let count: i64 = sqlx::query("select count(*) from keyframe where set_id = ?").bind(set_id).fetch_one(&mut *tx).await?.get(0);
+    sqlx::query("delete from keyframe_set where project_id = ? and state = 'active'").bind(project_id).execute(&mut *tx).await?;
+    sqlx::query("update keyframe_set set state = 'active', keyframe_count = ?, activated_at = ? where id = ? and state = 'staging'")
+        .bind(count)
+        .bind(now())
+        .bind(set_id)
+        .execute(&mut *tx)
+        .await?;
+    if let Some(spaces) = spaces {
+        sqlx::query("delete from space where project_id = ?").bind(project_id).execute(&mut *tx).await?;
+        for space in spaces {
+            sqlx::query(
+                "insert into space (project_id, number, name, storey, elevation, z_min, z_max, footprint)
+                 values (?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(project_id)
+            .bind(&space.number)
+            .bind(&space.name)
+            .bind(&space.storey)
+            .bind(space.elevation)
+            .bind(space.z_min)
+            .bind(space.z_max)
+            .bind(serde_json::to_string(&space.footprint).unwrap_or_else(|_| "[]".into()))
+            .execute(&mut *tx)
+            .await?;
+        }
+    }
+    super::projects::touch(&mut *tx, project_id).await?;
+    tx.commit().await?;
+    Ok(count as u64)
+}
+
+/// Deletes a set and everything in it.
+pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
+    sqlx::query("delete from keyframe_set where id = ?").bind(set_id).execute(pool).await.map(|_| ())
+}
+
+/// The project's active set id, if any.
+pub async fn active_set_id(pool: &Pool, project_id: &str) -> Result<Option<String>, sqlx::Error> {
+    sqlx::query_scalar("select id from keyframe_set where project_id = ? and state = 'active'")
+        .bind(project_id)
+        .fetch_optional(pool)
+        .await
+}
+
+/// A stored keyframe as the API lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct KeyframeSummary {
+    pub id: i64,
+    pub name: String,
+    pub pose: PoseJson,
+    pub intrinsics: Intrinsics,
+    pub width: u32,
+    pub height: u32,
+    pub space: Option<String>,
+    pub storey: Option<String>,
+    pub path: Option<String>,
+    pub path_index: Option<i64>,
+    pub feature_count: i64,
+}
+
+/// `{"position": {x, y, z}, "orientation": {qw, qx, qy, qz}}`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct PoseJson {
+    pub position: PositionJson,
+    pub orientation: Quaternion,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct PositionJson {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+impl PoseJson {
+    pub fn from_pose(pose: &WorldFromCamera) -> Self {
+        let p = pose.position();
+        Self { position: PositionJson { x: p.x, y: p.y, z: p.z }, orientation: Quaternion::from_unit(&pose.orientation()) }
+    }
+}
+
+const SUMMARY_COLUMNS: &str = "k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.width, k.height, k.fx, k.fy, k.cx, k.cy,
+     k.space_number, k.storey, k.path, k.path_index, coalesce(f.feature_count, 0) as feature_count";
+
+fn summary_from_row(row: &sqlx::sqlite::SqliteRow) -> KeyframeSummary {
+    let pose = PoseJson {
+        position: PositionJson { x: row.get("x"), y: row.get("y"), z: row.get("z") },
+        orientation: Quaternion { qw: row.get("qw"), qx: row.get("qx"), qy: row.get("qy"), qz: row.get("qz") },
+    };
+    KeyframeSummary {
+        id: row.get("id"),
+        name: row.get("name"),
+        pose,
+        intrinsics: Intrinsics { fx: row.get("fx"), fy: row.get("fy"), cx: row.get("cx"), cy: row.get("cy") },
+        width: row.get::<i64, _>("width") as u32,
+        height: row.get::<i64, _>("height") as u32,
+        space: row.get("space_number"),
+        storey: row.get("storey"),
+        path: row.get("path"),
+        path_index: row.get("path_index"),
+        feature_count: row.get("feature_count"),
+    }
+}
+
+/// A page of the project's active keyframes with ids greater than `after`, by id.
+pub async fn list(pool: &Pool, project_id: &str, after: i64, limit: i64) -> Result<Vec<KeyframeSummary>, sqlx::Error> {
+    let sql = format!(
+        "select {SUMMARY_COLUMNS} from keyframe k
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
+         left join keyframe_feature f on f.keyframe_id = k.id
+         where k.id > ? order by k.id limit ?"
+    );
+    let rows = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(project_id).bind(after).bind(limit).fetch_all(pool).await?;
+    Ok(rows.iter().map(summary_from_row).collect())
+}
+
+/// One active keyframe of the project.
+pub async fn get(pool: &Pool, project_id: &str, keyframe_id: i64) -> Result<Option<KeyframeSummary>, sqlx::Error> {
+    let sql = format!(
+        "select {SUMMARY_COLUMNS} from keyframe k
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
+         left join keyframe_feature f on f.keyframe_id = k.id
+         where k.id = ?"
+    );
+    let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(project_id).bind(keyframe_id).fetch_optional(pool).await?;
+    Ok(row.as_ref().map(summary_from_row))
+}
+
+/// The image file of an active keyframe: (`png` | `jpeg`, bytes).
+pub async fn image(pool: &Pool, project_id: &str, keyframe_id: i64) -> Result<Option<(String, Vec<u8>)>, sqlx::Error> {
+    let row = sqlx::query(
+        "select k.image_format, k.image from keyframe k
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
+         where k.id = ?",
+    )
+    .bind(project_id)
+    .bind(keyframe_id)
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.map(|r| (r.get(0), r.get(1))))
+}
+
+/// A keyframe with its features, as the localizer keeps it in memory.
+#[derive(Debug, Clone)]
+pub struct IndexedKeyframe {
+    pub id: i64,
+    pub name: String,
+    pub world_from_camera: WorldFromCamera,
+    pub intrinsics: Intrinsics,
+    pub features: KeyframeFeatures,
+}
+
+/// Loads every keyframe of a set with its features (no images).
+pub async fn load_features(pool: &Pool, set_id: &str) -> Result<Vec<IndexedKeyframe>, sqlx::Error> {
+    let rows = sqlx::query(
+        "select k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.fx, k.fy, k.cx, k.cy,
+                f.feature_count, f.uv_in_image, f.keypoint_meta, f.descriptors, f.points_in_world
+         from keyframe k join keyframe_feature f on f.keyframe_id = k.id
+         where k.set_id = ? order by k.id",
+    )
+    .bind(set_id)
+    .fetch_all(pool)
+    .await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for row in rows {
+        let count = row.get::<i64, _>("feature_count") as usize;
+        let features = KeyframeFeatures::from_blobs(
+            count,
+            row.get::<&[u8], _>("uv_in_image"),
+            row.get::<&[u8], _>("keypoint_meta"),
+            row.get::<&[u8], _>("descriptors"),
+            row.get::<&[u8], _>("points_in_world"),
+        )
+        .ok_or_else(|| sqlx::Error::Decode(format!("keyframe {}: feature blobs disagree with the count", row.get::<i64, _>("id")).into()))?;
+        let q = nalgebra::Quaternion::new(row.get("qw"), row.get("qx"), row.get("qy"), row.get("qz"));
+        out.push(IndexedKeyframe {
+            id: row.get("id"),
+            name: row.get("name"),
+            world_from_camera: WorldFromCamera::new(Point3::new(row.get("x"), row.get("y"), row.get("z")), UnitQuaternion::from_quaternion(q)),
+            intrinsics: Intrinsics { fx: row.get("fx"), fy: row.get("fy"), cx: row.get("cx"), cy: row.get("cy") },
+            features,
+        });
+    }
+    Ok(out)
+}
+
+/// A room as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Space {
+    pub id: i64,
+    pub number: String,
+    pub name: String,
+    pub storey: String,
+    pub elevation: f64,
+    pub z_min: f64,
+    pub z_max: f64,
+    pub footprint: Vec<[f64; 2]>,
+}
+
+/// The project's spaces, by storey elevation then number.
+pub async fn spaces(pool: &Pool, project_id: &str) -> Result<Vec<Space>, sqlx::Error> {
+    let rows = sqlx::query(
+        "select id, number, name, storey, elevation, z_min, z_max, footprint from space
+         where project_id = ? order by elevation, storey, number",
+    )
+    .bind(project_id)
+    .fetch_all(pool)
+    .await?;
+    Ok(rows
+        .iter()
+        .map(|r| Space {
+            id: r.get("id"),
+            number: r.get("number"),
+            name: r.get("name"),
+            storey: r.get("storey"),
+            elevation: r.get("elevation"),
+            z_min: r.get("z_min"),
+            z_max: r.get("z_max"),
+            footprint: serde_json::from_str(r.get::<&str, _>("footprint")).unwrap_or_default(),
+        })
+        .collect())
+}

@@ -1,0 +1,159 @@
+//! ORB keypoints and descriptors, distributed over the image.
+//!
+//! Building interiors are low-contrast (plaster, paint): with OpenCV's default FAST threshold
+//! (20) ORB finds a few dozen keypoints on a rendered wall. [`OrbConfig`] lowers the threshold and
+//! spreads the keypoints over a grid of cells, keeping the strongest per cell (the idea of
+//! ORB-SLAM's per-cell extraction), so that matches cover the image and PnP is well conditioned.
+
+use opencv::core::{KeyPoint, Mat, Vector};
+use opencv::features2d::{ORB, ORB_ScoreType};
+use opencv::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::VisionError;
+
+/// A 256-bit ORB descriptor.
+pub type Descriptor = [u8; 32];
+
+/// A keypoint in image pixels (OpenCV convention), with its scale and orientation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Keypoint {
+    pub uv_in_image: [f32; 2],
+    /// Diameter of the described patch, pixels.
+    pub size: f32,
+    /// Orientation, degrees.
+    pub angle: f32,
+    pub response: f32,
+    /// Pyramid level.
+    pub octave: i32,
+}
+
+/// Keypoints with their descriptors, index for index.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Features {
+    pub keypoints: Vec<Keypoint>,
+    pub descriptors: Vec<Descriptor>,
+}
+
+impl Features {
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+}
+
+/// ORB extraction settings (OpenCV `ORB::create` parameters plus the grid).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OrbConfig {
+    /// At most this many keypoints per image.
+    pub max_features: usize,
+    /// Pyramid decimation ratio (> 1).
+    pub scale_factor: f32,
+    /// Pyramid levels.
+    pub levels: i32,
+    /// FAST threshold: low, for low-contrast interiors.
+    pub fast_threshold: i32,
+    /// Border without keypoints, and the descriptor patch size, pixels.
+    pub patch_size: i32,
+    /// Grid over which keypoints are spread: columns x rows.
+    pub grid_cols: u32,
+    pub grid_rows: u32,
+}
+
+impl Default for OrbConfig {
+    fn default() -> Self {
+        Self { max_features: 2000, scale_factor: 1.2, levels: 8, fast_threshold: 7, patch_size: 19, grid_cols: 8, grid_rows: 6 }
+    }
+}
+
+impl OrbConfig {
+    /// A name that encodes the settings, e.g. `orb-n2000-s1.2-l8-f7-p19-g8x6`.
+    pub fn name(&self) -> String {
+        format!(
+            "orb-n{}-s{}-l{}-f{}-p{}-g{}x{}",
+            self.max_features, self.scale_factor, self.levels, self.fast_threshold, self.patch_size, self.grid_cols, self.grid_rows
+        )
+    }
+}
+
+/// Extracts ORB features from a grey image.
+pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Features, VisionError> {
+    let (width, height) = gray.dimensions();
+    if width < 2 * config.patch_size as u32 || height < 2 * config.patch_size as u32 {
+        return Ok(Features::default());
+    }
+    let image = Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
+    // Over-detect, then keep the strongest keypoints of each grid cell.
+    let mut orb = ORB::create(
+        (config.max_features * 3) as i32,
+        config.scale_factor,
+        config.levels,
+        config.patch_size,
+        0,
+        2,
+        ORB_ScoreType::HARRIS_SCORE,
+        config.patch_size,
+        config.fast_threshold,
+    )?;
+    let mut detected: Vector<KeyPoint> = Vector::new();
+    orb.detect_def(&image, &mut detected)?;
+    let kept = spread_over_grid(&detected, width, height, config)?;
+    let mut keypoints: Vector<KeyPoint> = kept.into_iter().collect();
+    let mut descriptors = Mat::default();
+    orb.compute(&image, &mut keypoints, &mut descriptors)?;
+    let mut features = Features::default();
+    for (i, kp) in keypoints.iter().enumerate() {
+        let row = descriptors.at_row::<u8>(i as i32)?;
+        let mut descriptor = [0u8; 32];
+        descriptor.copy_from_slice(&row[..32]);
+        let pt = kp.pt();
+        features.keypoints.push(Keypoint {
+            uv_in_image: [pt.x, pt.y],
+            size: kp.size(),
+            angle: kp.angle(),
+            response: kp.response(),
+            octave: kp.octave(),
+        });
+        features.descriptors.push(descriptor);
+    }
+    Ok(features)
+}
+
+/// Keeps at most `max_features` keypoints, an equal share per grid cell by response, handing the
+/// share of sparse cells to the others.
+fn spread_over_grid(detected: &Vector<KeyPoint>, width: u32, height: u32, config: &OrbConfig) -> Result<Vec<KeyPoint>, VisionError> {
+    let cells = (config.grid_cols * config.grid_rows).max(1) as usize;
+    let mut buckets: Vec<Vec<KeyPoint>> = vec![Vec::new(); cells];
+    for kp in detected.iter() {
+        let pt = kp.pt();
+        let col = ((pt.x / width as f32 * config.grid_cols as f32) as u32).min(config.grid_cols - 1);
+        let row = ((pt.y / height as f32 * config.grid_rows as f32) as u32).min(config.grid_rows - 1);
+        buckets[(row * config.grid_cols + col) as usize].push(kp);
+    }
+    for bucket in &mut buckets {
+        bucket.sort_by(|a, b| b.response().total_cmp(&a.response()));
+    }
+    // Round-robin by rank: every cell's best first, then every cell's second, ...
+    let mut kept = Vec::with_capacity(config.max_features);
+    let mut rank = 0;
+    while kept.len() < config.max_features {
+        let mut any = false;
+        for bucket in &buckets {
+            if let Some(kp) = bucket.get(rank) {
+                any = true;
+                kept.push(kp.clone());
+                if kept.len() == config.max_features {
+                    break;
+                }
+            }
+        }
+        if !any {
+            break;
+        }
+        rank += 1;
+    }
+    Ok(kept)
+}
