@@ -1,0 +1,145 @@
+//! The service's configuration: one clap struct, every option a flag with a `BIMLOC_*`
+//! environment variable. `bimloc serve --help` documents all of it; `bimloc.env.example` is a
+//! sample environment file.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// bimloc: visual localization of photos in a building's BIM model.
+#[derive(Debug, Parser)]
+#[command(name = "bimloc", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// What to run.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP service.
+    Serve(Box<Config>),
+}
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Human,
+    /// One JSON object per line.
+    Json,
+}
+
+/// Configuration of `bimloc serve`.
+#[derive(Debug, Clone, Parser)]
+pub struct Config {
+    /// Address to listen on. Anything but loopback needs a token (or --insecure-open).
+    #[arg(long, env = "BIMLOC_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+
+    /// SQLite database file; created (with its schema) on first start.
+    #[arg(long, env = "BIMLOC_DB", default_value = "./bimloc.db")]
+    pub db: PathBuf,
+
+    /// Bearer token that may read and write everything (create/delete projects, uploads, imports).
+    #[arg(long, env = "BIMLOC_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+
+    /// Bearer token that may read and localize, but not write.
+    #[arg(long, env = "BIMLOC_CLIENT_TOKEN", hide_env_values = true)]
+    pub client_token: Option<String>,
+
+    /// File of further tokens, one `admin:TOKEN` or `client:TOKEN` per line (`#` starts a comment).
+    #[arg(long, env = "BIMLOC_TOKENS_FILE")]
+    pub tokens_file: Option<PathBuf>,
+
+    /// Run without tokens on a non-loopback address (everyone may read and write).
+    #[arg(long, env = "BIMLOC_INSECURE_OPEN")]
+    pub insecure_open: bool,
+
+    /// Log format.
+    #[arg(long, env = "BIMLOC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+
+    /// Concurrent CPU-heavy requests (imports, localize); more are answered 503 + Retry-After.
+    /// Default: the number of CPU cores.
+    #[arg(long, env = "BIMLOC_CPU_WORKERS")]
+    pub cpu_workers: Option<usize>,
+
+    /// Largest JSON request body, bytes.
+    #[arg(long, env = "BIMLOC_MAX_JSON_BYTES", default_value_t = 1 << 20)]
+    pub max_json_bytes: usize,
+
+    /// Largest upload (keyframe archive, IFC file, ONNX model), bytes. Applies to those routes only.
+    #[arg(long, env = "BIMLOC_MAX_UPLOAD_BYTES", default_value_t = 2 << 30)]
+    pub max_upload_bytes: usize,
+
+    /// Largest photo sent to localize, bytes.
+    #[arg(long, env = "BIMLOC_MAX_IMAGE_BYTES", default_value_t = 32 << 20)]
+    pub max_image_bytes: usize,
+
+    /// Time limit for one request (upload routes excepted), seconds.
+    #[arg(long, env = "BIMLOC_REQUEST_TIMEOUT_SECS", default_value_t = 120)]
+    pub request_timeout_secs: u64,
+
+    /// Time limit for one upload request (sending the body included), seconds. Work an upload
+    /// starts in the background (imports) is not bound by it.
+    #[arg(long, env = "BIMLOC_UPLOAD_TIMEOUT_SECS", default_value_t = 3600)]
+    pub upload_timeout_secs: u64,
+
+    /// On SIGTERM / Ctrl-C, how long in-flight requests may take to finish, seconds.
+    #[arg(long, env = "BIMLOC_SHUTDOWN_GRACE_SECS", default_value_t = 30)]
+    pub shutdown_grace_secs: u64,
+
+    /// Origins allowed by CORS (repeat or comma-separate; `*` for any). Default: none.
+    #[arg(long, env = "BIMLOC_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
+}
+
+impl Config {
+    /// The defaults, with `db` as given; no environment variables are read. Tests start here.
+    pub fn with_db(db: impl Into<PathBuf>) -> Self {
+        Config {
+            bind: "127.0.0.1:8080".parse().expect("valid address"),
+            db: db.into(),
+            admin_token: None,
+            client_token: None,
+            tokens_file: None,
+            insecure_open: false,
+            log_format: LogFormat::Human,
+            cpu_workers: None,
+            max_json_bytes: 1 << 20,
+            max_upload_bytes: 2 << 30,
+            max_image_bytes: 32 << 20,
+            request_timeout_secs: 120,
+            upload_timeout_secs: 3600,
+            shutdown_grace_secs: 30,
+            cors_origins: Vec::new(),
+        }
+    }
+
+    /// Concurrent CPU-heavy requests: `cpu_workers`, or the number of cores.
+    pub fn cpu_workers(&self) -> usize {
+        self.cpu_workers
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .max(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `with_db` and clap's defaults must agree.
+    #[test]
+    fn with_db_matches_clap_defaults() {
+        let parsed = Config::try_parse_from(["serve", "--db", "x.db"]).unwrap();
+        let built = Config::with_db("x.db");
+        // Environment variables may be set where tests run; compare what they cannot touch here.
+        assert_eq!(format!("{:?}", built.log_format), "Human");
+        if std::env::vars().all(|(k, _)| !k.starts_with("BIMLOC_")) {
+            assert_eq!(format!("{parsed:?}"), format!("{built:?}"));
+        }
+    }
+}

@@ -1,0 +1,25 @@
+//! What every handler can reach.
+
+use std::sync::Arc;
+
+use crate::config::Config;
+use crate::store::Pool;
+
+use super::auth::Tokens;
+use super::cpu::CpuLimiter;
+use super::metrics::Metrics;
+
+/// The handlers' shared state (cheap to clone).
+#[derive(Clone)]
+pub struct AppState {
+    /// The SQLite pool.
+    pub pool: Pool,
+    /// The configuration the service started with.
+    pub config: Arc<Config>,
+    /// The bound on CPU-heavy work (imports, localize).
+    pub cpu: CpuLimiter,
+    /// Request counters and latency histograms for `/metrics`.
+    pub metrics: Arc<Metrics>,
+    /// The configured bearer tokens.
+    pub tokens: Arc<Tokens>,
+}

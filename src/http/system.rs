@@ -1,0 +1,112 @@
+//! Process-level routes: health, readiness, metrics, the spec and its Swagger UI.
+
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{HeaderValue, Method, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use serde_json::json;
+
+use super::auth::Access;
+use super::error::{ApiError, ApiResult};
+use super::routes::{BodyKind, Route};
+use super::state::AppState;
+use crate::store;
+
+/// The committed API contract, served at `/openapi.yaml`.
+pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
+
+pub fn routes() -> Vec<Route> {
+    use Access::Public;
+    use BodyKind::Json;
+    vec![
+        Route::new(Method::GET, "/healthz", Public, Json, healthz),
+        Route::new(Method::GET, "/readyz", Public, Json, readyz),
+        Route::new(Method::GET, "/metrics", Public, Json, metrics),
+        Route::new(Method::GET, "/openapi.yaml", Public, Json, openapi),
+        Route::new(Method::GET, "/docs", Public, Json, docs_redirect).undocumented(),
+        Route::new(Method::GET, "/docs/", Public, Json, docs_index).undocumented(),
+        Route::new(Method::GET, "/docs/{*file}", Public, Json, docs_file).undocumented(),
+    ]
+}
+
+/// The process is alive.
+async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({ "status": "ok", "version": env!("CARGO_PKG_VERSION") }))
+}
+
+/// The database answers.
+async fn readyz(State(state): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
+    match tokio::time::timeout(Duration::from_secs(2), store::ping(&state.pool)).await {
+        Ok(Ok(())) => Ok(Json(json!({ "status": "ready" }))),
+        Ok(Err(err)) => {
+            tracing::warn!(error = %err, "database ping failed");
+            Err(ApiError::NotReady)
+        }
+        Err(_) => {
+            tracing::warn!("database ping timed out");
+            Err(ApiError::NotReady)
+        }
+    }
+}
+
+async fn metrics(State(state): State<AppState>) -> Response {
+    let text = state.metrics.render(state.cpu.workers(), state.cpu.busy());
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response()
+}
+
+async fn openapi() -> Response {
+    (
+        [(header::CONTENT_TYPE, "application/yaml; charset=utf-8")],
+        OPENAPI_YAML,
+    )
+        .into_response()
+}
+
+async fn docs_redirect() -> Redirect {
+    Redirect::permanent("/docs/")
+}
+
+async fn docs_index() -> Response {
+    swagger_file("")
+}
+
+async fn docs_file(Path(file): Path<String>) -> Response {
+    swagger_file(&file)
+}
+
+/// Serves a file of the vendored Swagger UI (no CDN), configured to show `/openapi.yaml`.
+fn swagger_file(file: &str) -> Response {
+    static CONFIG: OnceLock<Arc<utoipa_swagger_ui::Config<'static>>> = OnceLock::new();
+    let config = CONFIG
+        .get_or_init(|| {
+            Arc::new(utoipa_swagger_ui::Config::from("/openapi.yaml").persist_authorization(true))
+        })
+        .clone();
+    match utoipa_swagger_ui::serve(file, config) {
+        Ok(Some(found)) => {
+            let mut response = found.bytes.into_owned().into_response();
+            let headers = response.headers_mut();
+            if let Ok(v) = HeaderValue::from_str(&found.content_type) {
+                headers.insert(header::CONTENT_TYPE, v);
+            }
+            if found.gzpipped {
+                headers.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
+            }
+            response
+        }
+        Ok(None) => {
+            ApiError::not_found("route_not_found", format!("no file /docs/{file}")).into_response()
+        }
+        Err(err) => ApiError::Internal(anyhow::anyhow!("swagger ui: {err}")).into_response(),
+    }
+}

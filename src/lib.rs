@@ -1,0 +1,101 @@
+//! bimloc: visual localization of photos in a building's BIM model.
+//!
+//! Frames used everywhere (see `geometry`): world = the IFC project's coordinates, metres, Z up;
+//! camera = OpenCV axes, +x right, +y down, +z forward; a pose is `world_from_camera`.
+//!
+//! The service: [`serve`] takes a [`config::Config`], a bound listener and a shutdown future;
+//! `main` passes a real socket and SIGTERM / Ctrl-C, tests pass `127.0.0.1:0` and a oneshot.
+
+pub mod config;
+pub mod geometry;
+pub mod http;
+pub mod ifc;
+pub mod keyframes;
+pub mod store;
+pub mod synthetic;
+pub mod vision;
+
+use std::future::Future;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use tokio::net::TcpListener;
+
+use crate::config::{Config, LogFormat};
+
+/// Runs the service on `listener` until `shutdown` completes, then lets in-flight requests
+/// finish for at most `--shutdown-grace-secs`.
+///
+/// Before serving: reads the tokens, refuses an open (token-less) service on a non-loopback
+/// address unless `--insecure-open`, opens and migrates the database, and recovers from a crash
+/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted).
+pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    let tokens = http::auth::Tokens::from_config(&config)?;
+    let addr = listener
+        .local_addr()
+        .context("reading the listener's address")?;
+    if tokens.is_empty() {
+        if !addr.ip().is_loopback() && !config.insecure_open {
+            bail!(
+                "refusing to serve without tokens on {addr}, which is not loopback: set \
+                 --admin-token / --client-token / --tokens-file, or pass --insecure-open"
+            );
+        }
+        tracing::warn!(%addr, "no tokens configured: everyone may read and write");
+    }
+    let pool = store::open(&config.db).await?;
+    let recovered = store::recover(&pool).await.context("start-up recovery")?;
+    if recovered != store::Recovered::default() {
+        tracing::warn!(
+            interrupted_jobs = recovered.interrupted_jobs,
+            staging_sets = recovered.staging_sets,
+            "recovered from an unclean stop"
+        );
+    }
+    let grace = Duration::from_secs(config.shutdown_grace_secs);
+    tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");
+    let state = http::state(config, pool.clone(), tokens);
+    let app = http::router(state);
+
+    let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
+    let signal = async move {
+        shutdown.await;
+        tracing::info!("shutting down: finishing in-flight requests");
+        let _ = stopping_tx.send(());
+    };
+    let server = axum::serve(listener, app).with_graceful_shutdown(signal);
+    let bound = async move {
+        match stopping_rx.await {
+            Ok(()) => tokio::time::sleep(grace).await,
+            Err(_) => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        served = server.into_future() => served.context("serving HTTP")?,
+        () = bound => tracing::warn!(grace_secs = grace.as_secs(), "grace period over: dropping the remaining connections"),
+    }
+    pool.close().await;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Sets up logging to stderr: `RUST_LOG` filters (default `info`), in the chosen format.
+pub fn init_tracing(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,sqlx=warn"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Human => builder.init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .init(),
+    }
+}

@@ -1,0 +1,252 @@
+//! A real bimloc server for tests: `bimloc::serve` on 127.0.0.1:0 with a temporary database
+//! file, in its own runtime on its own thread, reached over real HTTP.
+//!
+//! ```ignore
+//! let server = TestServer::start().await;                  // admin + client tokens
+//! let server = TestServer::start_with(|c| c.cpu_workers = Some(1)).await;
+//! let res = server.admin(server.client.get(server.url("/v1/projects"))).send().await?;
+//! let server = server.restart().await;                     // same DB file, same config
+//! ```
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bimloc::config::Config;
+
+/// The admin token of servers started with [`TestServer::start`].
+pub const ADMIN_TOKEN: &str = "test-admin-token";
+/// The client token of servers started with [`TestServer::start`].
+pub const CLIENT_TOKEN: &str = "test-client-token";
+
+/// A running server; stops (gracefully) when dropped.
+pub struct TestServer {
+    /// `http://127.0.0.1:PORT`, no trailing slash.
+    pub base: String,
+    /// The admin token (when the server has tokens).
+    pub admin_token: String,
+    /// The client token (when the server has tokens).
+    pub client_token: String,
+    /// A plain HTTP client (no default auth).
+    pub client: reqwest::Client,
+    /// The configuration it runs with.
+    pub config: Config,
+    dir: Arc<tempfile::TempDir>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<anyhow::Result<()>>>,
+}
+
+fn init_logging() {
+    let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_test_writer()
+        .try_init();
+}
+
+impl TestServer {
+    /// A server with an admin and a client token and a fresh database.
+    pub async fn start() -> TestServer {
+        Self::start_with(|_| {}).await
+    }
+
+    /// Like [`start`](Self::start), with the configuration changed by `adjust` (it sees the
+    /// tokens and the temporary `db` already set; set the tokens to `None` for an open server).
+    pub async fn start_with(adjust: impl FnOnce(&mut Config)) -> TestServer {
+        let dir = Arc::new(tempfile::tempdir().expect("temp dir"));
+        let mut config = Config::with_db(dir.path().join("bimloc.db"));
+        config.admin_token = Some(ADMIN_TOKEN.into());
+        config.client_token = Some(CLIENT_TOKEN.into());
+        config.cpu_workers = Some(2);
+        config.shutdown_grace_secs = 5;
+        adjust(&mut config);
+        Self::launch(config, dir).await
+    }
+
+    /// An open server (no tokens; loopback).
+    pub async fn open() -> TestServer {
+        Self::start_with(|c| {
+            c.admin_token = None;
+            c.client_token = None;
+        })
+        .await
+    }
+
+    /// Starts `config` (its `bind` is ignored: 127.0.0.1:0); errors from start-up panic.
+    async fn launch(config: Config, dir: Arc<tempfile::TempDir>) -> TestServer {
+        match Self::try_launch(config, dir).await {
+            Ok(server) => server,
+            Err(err) => panic!("test server did not start: {err:#}"),
+        }
+    }
+
+    /// Starts `config` and waits for `/healthz`; the start-up error if `serve` fails.
+    pub async fn try_launch(
+        config: Config,
+        dir: Arc<tempfile::TempDir>,
+    ) -> anyhow::Result<TestServer> {
+        init_logging();
+        let std_listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+        std_listener.set_nonblocking(true)?;
+        let addr = std_listener.local_addr()?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let serve_config = config.clone();
+        let thread = std::thread::spawn(move || -> anyhow::Result<()> {
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()?;
+            runtime.block_on(async move {
+                let listener = tokio::net::TcpListener::from_std(std_listener)?;
+                bimloc::serve(serve_config, listener, async move {
+                    let _ = stopped.await;
+                })
+                .await
+            })
+        });
+        let client = reqwest::Client::builder()
+            .timeout(Duration::from_secs(60))
+            .build()?;
+        let mut server = TestServer {
+            base: format!("http://{addr}"),
+            admin_token: config.admin_token.clone().unwrap_or_default(),
+            client_token: config.client_token.clone().unwrap_or_default(),
+            client,
+            config,
+            dir,
+            stop: Some(stop),
+            thread: Some(thread),
+        };
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if server.thread.as_ref().is_some_and(|t| t.is_finished()) {
+                let result = server.thread.take().expect("thread").join();
+                return Err(match result {
+                    Ok(Ok(())) => anyhow::anyhow!("serve returned before answering /healthz"),
+                    Ok(Err(err)) => err,
+                    Err(_) => anyhow::anyhow!("serve panicked"),
+                });
+            }
+            if let Ok(res) = server.client.get(server.url("/healthz")).send().await
+                && res.status().is_success()
+            {
+                return Ok(server);
+            }
+            if Instant::now() > deadline {
+                anyhow::bail!("/healthz did not answer within 30 s");
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Stops this server and starts a new one on the same database file and configuration.
+    pub async fn restart(mut self) -> TestServer {
+        self.stop_now();
+        let config = self.config.clone();
+        let dir = self.dir.clone();
+        Self::launch(config, dir).await
+    }
+
+    /// Stops the server and waits for `serve` to return (its result).
+    pub fn stop_now(&mut self) -> Option<anyhow::Result<()>> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.thread.take().map(|t| {
+            t.join()
+                .unwrap_or_else(|_| Err(anyhow::anyhow!("serve panicked")))
+        })
+    }
+
+    /// The database file.
+    pub fn db_path(&self) -> PathBuf {
+        self.config.db.clone()
+    }
+
+    /// The temporary directory the database lives in (for test files).
+    pub fn dir(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// `base` + `path`.
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// Adds the admin token.
+    pub fn admin(&self, req: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
+        req.bearer_auth(&self.admin_token)
+    }
+
+    /// Adds the client token.
+    pub fn as_client(&self, req: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
+        req.bearer_auth(&self.client_token)
+    }
+
+    /// GET `path` as admin, expecting `status`; the JSON body.
+    pub async fn get_json(&self, path: &str, status: u16) -> serde_json::Value {
+        let res = self
+            .admin(self.client.get(self.url(path)))
+            .send()
+            .await
+            .expect("GET");
+        expect_json(res, status).await
+    }
+
+    /// POST JSON to `path` as admin, expecting `status`; the JSON body.
+    pub async fn post_json(
+        &self,
+        path: &str,
+        body: &serde_json::Value,
+        status: u16,
+    ) -> serde_json::Value {
+        let res = self
+            .admin(self.client.post(self.url(path)))
+            .json(body)
+            .send()
+            .await
+            .expect("POST");
+        expect_json(res, status).await
+    }
+
+    /// Creates a project `id` as admin; its JSON.
+    pub async fn create_project(&self, id: &str) -> serde_json::Value {
+        self.post_json(
+            "/v1/projects",
+            &serde_json::json!({ "id": id, "name": format!("Project {id}") }),
+            201,
+        )
+        .await
+    }
+}
+
+/// Asserts the status and returns the JSON body.
+pub async fn expect_json(res: reqwest::Response, status: u16) -> serde_json::Value {
+    let got = res.status().as_u16();
+    let text = res.text().await.expect("body");
+    assert_eq!(got, status, "unexpected status; body: {text}");
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("body is not JSON ({e}): {text}"))
+}
+
+/// Asserts an error answer: status, the JSON error shape, and its code.
+pub async fn expect_error(res: reqwest::Response, status: u16, code: &str) -> serde_json::Value {
+    let body = expect_json(res, status).await;
+    assert_eq!(body["error"]["code"], code, "unexpected error code: {body}");
+    assert!(
+        body["error"]["message"].is_string(),
+        "error without message: {body}"
+    );
+    assert_eq!(
+        body.as_object().map(|o| o.len()),
+        Some(1),
+        "extra keys: {body}"
+    );
+    body
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        let _ = self.stop_now();
+    }
+}
