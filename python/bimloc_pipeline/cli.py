@@ -54,7 +54,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
     query_camera = preset.query_camera
     if changed.get("width") and query_camera is None:
         query_camera = None  # queries follow the keyframe camera
-    return dataclasses.replace(preset, camera=cam, viewpoints=vp, queries=q, seed=seed, query_camera=query_camera), changed
+    return dataclasses.replace(
+        preset, camera=cam, viewpoints=vp, queries=q, seed=seed, query_camera=query_camera
+    ), changed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,14 +81,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def run_stage(stage: str, model_path: Path, preset: Preset, out: Path, overwrite: bool, tar: bool, changed: dict) -> dict:
+def run_stage(
+    stage: str, model_path: Path, preset: Preset, out: Path, overwrite: bool, tar: bool, changed: dict
+) -> dict:
     """Run one stage (or all) and return a summary of what it did."""
     from . import dataset, queries, render, rooms, viewpoints
     from .ifcmodel import load_model
 
     out.mkdir(parents=True, exist_ok=True)
     model = load_model(model_path)
-    summary: dict[str, object] = {"preset": preset.name, "out": str(out), **({"overrides": changed} if changed else {})}
+    summary: dict[str, object] = {
+        "preset": preset.name,
+        "out": str(out),
+        **({"overrides": changed} if changed else {}),
+    }
     t0 = time.perf_counter()
     if stage in ("rooms", "all") or not (out / "spaces.json").exists():
         res = rooms.find_rooms(model, preset.rooms)
@@ -94,8 +102,15 @@ def run_stage(stage: str, model_path: Path, preset: Preset, out: Path, overwrite
         summary["storeys"] = len(res.storeys)
         summary["rooms"] = len(res.rooms)
         summary["not_rooms"] = [f"{label}: {why}" for label, why in res.rejected]
-        log.info("rooms: %d storeys, %d rooms (%d spaces filtered)", len(res.storeys), len(res.rooms), len(res.rejected))
-    if stage in ("viewpoints", "all") or (stage in ("render", "queries") and not (out / "poses.csv").exists()):
+        log.info(
+            "rooms: %d storeys, %d rooms (%d spaces filtered)",
+            len(res.storeys),
+            len(res.rooms),
+            len(res.rejected),
+        )
+    if stage in ("viewpoints", "all") or (
+        stage in ("render", "queries") and not (out / "poses.csv").exists()
+    ):
         views = viewpoints.run(model, preset, out)
         summary["viewpoints"] = len(views)
         summary["positions"] = len({(v.path, v.position) for v in views})
@@ -117,7 +132,9 @@ def run_stage(stage: str, model_path: Path, preset: Preset, out: Path, overwrite
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s: %(message)s",
+        stream=sys.stderr,
     )
     if not args.model.is_file():
         print(f"error: {args.model} is not a file", file=sys.stderr)

@@ -114,9 +114,7 @@ def overlapping_pairs(rows: list[dict]) -> list[tuple[int, int]]:
     orientation at consecutive positions of a path."""
     if not rows or "position" not in rows[0]:
         return [(i, i + 1) for i in range(len(rows) - 1)]
-    key = {
-        (r.get("path"), r.get("position"), r.get("orientation")): i for i, r in enumerate(rows)
-    }
+    key = {(r.get("path"), r.get("position"), r.get("orientation")): i for i, r in enumerate(rows)}
     pairs = []
     for i, r in enumerate(rows):
         p, pos, o = r.get("path"), r.get("position"), r.get("orientation")
@@ -127,6 +125,20 @@ def overlapping_pairs(rows: list[dict]) -> list[tuple[int, int]]:
         if nxt_p is not None:
             pairs.append((i, nxt_p))
     return pairs
+
+
+def interpolate_depth(quad: np.ndarray, fu: np.ndarray, fv: np.ndarray) -> np.ndarray:
+    """Depth between 4 pixel centres ``(N, 4)`` (top-left, top-right, bottom-left, bottom-right).
+
+    Interpolates inverse depth, which is affine in the pixel coordinates on a plane: exact on
+    planar surfaces, where plain bilinear depth is not. Zeros give 0.
+    """
+    with np.errstate(divide="ignore"):
+        inv = np.where(quad > 0, 1.0 / np.where(quad > 0, quad, 1.0), 0.0)
+    w = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], axis=1)
+    inv_i = (inv * w).sum(axis=1)
+    ok = (quad > 0).all(axis=1) & (inv_i > 0)
+    return np.where(ok, 1.0 / np.where(ok, inv_i, 1.0), 0.0)
 
 
 def reprojection_check(
@@ -152,11 +164,15 @@ def reprojection_check(
     if len(pts_b) == 0:
         return np.zeros((0, 2))
     uv = intr.project(pts_b)
-    ub, vb = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    inside = (ub >= 0) & (ub < intr.width) & (vb >= 0) & (vb < intr.height)
-    ub, vb, z = ub[inside], vb[inside], pts_b[inside, 2]
-    db = depth_b[vb, ub]
-    seen = db > 0
+    # Bilinear depth of B at the projection, only where the 4 neighbours lie on one surface.
+    u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (u0 >= 0) & (u0 + 1 < intr.width) & (v0 >= 0) & (v0 + 1 < intr.height)
+    u0, v0, uv, z = u0[inside], v0[inside], uv[inside], pts_b[inside, 2]
+    quad = np.stack(
+        [depth_b[v0, u0], depth_b[v0, u0 + 1], depth_b[v0 + 1, u0], depth_b[v0 + 1, u0 + 1]], axis=1
+    )
+    seen = (quad.min(axis=1) > 0) & (quad.max(axis=1) - quad.min(axis=1) < 0.05 * quad.max(axis=1))
+    db = interpolate_depth(quad, uv[:, 0] - u0, uv[:, 1] - v0)
     return np.column_stack([z[seen], z[seen] - db[seen]])
 
 
@@ -176,7 +192,9 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
         problems.append("manifest.role must be keyframes or queries")
     cam = manifest.get("camera", {})
     try:
-        intr = Intrinsics(int(cam["width"]), int(cam["height"]), *(float(cam[k]) for k in ("fx", "fy", "cx", "cy")))
+        intr = Intrinsics(
+            int(cam["width"]), int(cam["height"]), *(float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+        )
     except (KeyError, TypeError, ValueError):
         raise DatasetError([*problems, "manifest.camera incomplete"]) from None
     if cam.get("model") != "pinhole":
@@ -250,21 +268,28 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
                 cache[i] = load_depth(root / "depth" / f"{rows[i]['name']}.png", scale)
             return cache[i]
 
+        moved = []  # pairs with a baseline: only they reveal a wrong depth scale
         for a, b in pairs:
             d = reprojection_check(depth_of(a), poses[a], depth_of(b), poses[b], intr, rng=rng)
             if len(d):
                 report.pairs_checked += 1
                 diffs.append(d)
+                if np.linalg.norm(poses[a].t - poses[b].t) > 0.25:
+                    moved.append(d)
+
+        def agreement(parts: list[np.ndarray]) -> float:
+            both = np.concatenate(parts)
+            return float((np.abs(both[:, 1]) <= np.maximum(0.02, 0.01 * both[:, 0])).mean())
+
         if diffs:
             both = np.concatenate(diffs)
-            all_d = both[:, 1]
-            agree = np.abs(all_d) <= np.maximum(0.02, 0.01 * both[:, 0])
-            report.points_compared = len(all_d)
-            report.depth_agreement = float(agree.mean())
-            report.median_depth_error_m = float(np.median(np.abs(all_d)))
-            if report.depth_agreement < 0.6:
+            report.points_compared = len(both)
+            report.depth_agreement = agreement(diffs)
+            report.median_depth_error_m = float(np.median(np.abs(both[:, 1])))
+            worst = min(report.depth_agreement, agreement(moved) if moved else 1.0)
+            if worst < 0.6:
                 raise DatasetError(
-                    [f"depth disagrees with poses: only {report.depth_agreement:.0%} of reprojected points agree"]
+                    [f"depth disagrees with poses: only {worst:.0%} of reprojected points agree"]
                 )
         else:
             report.warnings.append("no overlapping frame pairs: depth/pose consistency not checked")

@@ -193,9 +193,7 @@ class Intrinsics:
     def project(self, points_in_camera: np.ndarray) -> np.ndarray:
         """``(N, 3)`` camera points -> ``(N, 2)`` pixels ``(u, v)``."""
         p = np.asarray(points_in_camera, dtype=float)
-        return np.column_stack(
-            [self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy]
-        )
+        return np.column_stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy])
 
     def backproject(self, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Pixels with planar depth -> ``(N, 3)`` camera points."""

@@ -153,7 +153,9 @@ class IfcModel:
                 )
             )
         raw.sort(key=lambda r: (r[0], r[1]))
-        return [Element(i + 1, gid, cls, name, pdt, parts) for i, (cls, gid, name, pdt, parts) in enumerate(raw)]
+        return [
+            Element(i + 1, gid, cls, name, pdt, parts) for i, (cls, gid, name, pdt, parts) in enumerate(raw)
+        ]
 
     def space_meshes(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """IfcSpace step id -> (vertices, triangles) in world coordinates."""

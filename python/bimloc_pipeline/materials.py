@@ -75,7 +75,9 @@ class _Builder:
                 self.link(v, n.inputs[i])
         return n.outputs[0]
 
-    def noise(self, vector, scale: float, detail: float = 4.0, roughness: float = 0.55, distortion: float = 0.0):
+    def noise(
+        self, vector, scale: float, detail: float = 4.0, roughness: float = 0.55, distortion: float = 0.0
+    ):
         n = self.node("ShaderNodeTexNoise")
         self.link(vector, n.inputs["Vector"])
         self.set(n, "Scale", scale)
@@ -151,7 +153,9 @@ def build_material(
 
     coord = b.node("ShaderNodeTexCoord").outputs["Object"]
     seed = b.node("ShaderNodeAttribute", attribute_type="OBJECT", attribute_name="bimloc_seed").outputs["Fac"]
-    tint = b.node("ShaderNodeAttribute", attribute_type="OBJECT", attribute_name="bimloc_tint").outputs["Color"]
+    tint = b.node("ShaderNodeAttribute", attribute_type="OBJECT", attribute_name="bimloc_tint").outputs[
+        "Color"
+    ]
     # Shift the pattern per element: coordinates + seed * (17.3, 31.7, 11.9).
     shift = b.node("ShaderNodeVectorMath", operation="MULTIPLY")
     b.link(seed, shift.inputs[0])

@@ -144,7 +144,12 @@ def write_queries_csv(views: Sequence[QueryView], path: str | Path) -> None:
             q = v.pose.quat()
             w.writerow(
                 [v.name, *(f"{c:.6f}" for c in v.pose.t), *(f"{c:.9f}" for c in q), v.space, v.storey]
-                + [f"{v.light_scale:.4f}", f"{v.light_kelvin:.0f}", f"{v.noise_sigma:.3f}", f"{v.blur_sigma:.3f}"]
+                + [
+                    f"{v.light_scale:.4f}",
+                    f"{v.light_kelvin:.0f}",
+                    f"{v.noise_sigma:.3f}",
+                    f"{v.blur_sigma:.3f}",
+                ]
                 + [f"{v.yaw_deg:.3f}", f"{v.pitch_deg:.3f}", f"{v.roll_deg:.3f}"]
             )
 
@@ -161,7 +166,7 @@ def degrade_photo(path: Path, view: QueryView, intrinsics: Intrinsics, seed: int
     a += rng.normal(0.0, view.noise_sigma, size=a.shape)
     out = np.clip(np.rint(a), 0, 255).astype(np.uint8)
     tmp = path.with_name(f".{path.stem}.noise.png")
-    Image.fromarray(out, mode="RGB").save(tmp, format="PNG")
+    Image.fromarray(out).save(tmp, format="PNG")
     tmp.replace(path)
 
 
@@ -179,7 +184,11 @@ def run(model, preset, out_dir: str | Path, overwrite: bool = False):
     qdir = out / "queries"
     qdir.mkdir(parents=True, exist_ok=True)
     rooms = read_spaces_json(out / "spaces.json")
-    kf = np.array([r.pose.t for r in read_poses_csv(out / "poses.csv")]) if (out / "poses.csv").exists() else np.zeros((0, 3))
+    kf = (
+        np.array([r.pose.t for r in read_poses_csv(out / "poses.csv")])
+        if (out / "poses.csv").exists()
+        else np.zeros((0, 3))
+    )
     cfg = preset.queries
     raycaster = model.raycaster()
     clearance = ModelClearance(raycaster, preset.viewpoints)

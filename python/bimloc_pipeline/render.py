@@ -101,7 +101,8 @@ def semantic_labels(elements: Sequence[Element]) -> dict:
     return {
         "classes": {str(i + 1): c for i, c in enumerate(classes)},
         "elements": {
-            str(e.index): {"ifc_class": e.ifc_class, "global_id": e.global_id, "name": e.name} for e in elements
+            str(e.index): {"ifc_class": e.ifc_class, "global_id": e.global_id, "name": e.name}
+            for e in elements
         },
     }
 
@@ -121,7 +122,10 @@ def configure_camera(bpy, scene, intrinsics: Intrinsics):
     """
     if abs(intrinsics.fx - intrinsics.fy) > 1e-6 * intrinsics.fx:
         raise ValueError("Blender cameras have square pixels: fx must equal fy")
-    if abs(intrinsics.cx - (intrinsics.width / 2 - 0.5)) > 1e-9 or abs(intrinsics.cy - (intrinsics.height / 2 - 0.5)) > 1e-9:
+    if (
+        abs(intrinsics.cx - (intrinsics.width / 2 - 0.5)) > 1e-9
+        or abs(intrinsics.cy - (intrinsics.height / 2 - 0.5)) > 1e-9
+    ):
         raise ValueError("principal point must be the image centre (cx = W/2 - 0.5, cy = H/2 - 0.5)")
     cam_obj = scene.camera
     if cam_obj is None:
@@ -307,7 +311,13 @@ class BlenderScene:
         sh.light = "FLAT"
         sh.color_type = "OBJECT"
         sh.background_type = "WORLD"
-        for attr in ("show_object_outline", "show_cavity", "show_shadows", "show_specular_highlight", "show_xray"):
+        for attr in (
+            "show_object_outline",
+            "show_cavity",
+            "show_shadows",
+            "show_specular_highlight",
+            "show_xray",
+        ):
             setattr(sh, attr, False)
         sh.use_dof = False
         sc.display.render_aa = "OFF"
@@ -383,7 +393,7 @@ def write_png16(path: Path, values: np.ndarray) -> None:
 
 def write_png_rgb(path: Path, rgb: np.ndarray) -> None:
     tmp = path.with_name(f".{path.stem}.tmp.png")
-    Image.fromarray(np.ascontiguousarray(rgb.astype(np.uint8)), mode="RGB").save(tmp, format="PNG")
+    Image.fromarray(np.ascontiguousarray(rgb.astype(np.uint8))).save(tmp, format="PNG")
     os.replace(tmp, path)
 
 
@@ -413,7 +423,9 @@ def render_frames(
     stats = RenderStats(build_seconds=scene.build_seconds)
     configure_camera(scene.bpy, scene.scene, intrinsics)
 
-    todo_rgb = [(i, f) for i, f in enumerate(frames) if overwrite or not (out / "rgb" / f"{f.name}.png").exists()]
+    todo_rgb = [
+        (i, f) for i, f in enumerate(frames) if overwrite or not (out / "rgb" / f"{f.name}.png").exists()
+    ]
     stats.skipped = len(frames) - len(todo_rgb)
     if todo_rgb:
         scene.use_cycles(cfg)
@@ -479,7 +491,9 @@ def run(model, preset, out_dir: str | Path, overwrite: bool = False) -> RenderSt
     stats = RenderStats(skipped=len(frames))
     if need:
         scene = BlenderScene(model, read_spaces_json(out / "spaces.json"), look)
-        stats = render_frames(scene, frames, preset.camera.intrinsics(), preset.keyframes, out, overwrite, desc="keyframes")
+        stats = render_frames(
+            scene, frames, preset.camera.intrinsics(), preset.keyframes, out, overwrite, desc="keyframes"
+        )
     _write_stats(out, stats, preset.keyframes, look)
     return stats
 

@@ -17,8 +17,8 @@ The seed paper's Revit algorithm, made explicit:
    The camera stands ``height`` above the room's floor (the space's lowest point).
 5. **Order.** One inspection path per storey, lowest storey first, path ids from 0. Rooms
    (corridors included) are visited nearest-first: from the storey's south-west corner, the next
-   room is the one whose offset outline is nearest to the current position; the walk around it
-   starts at its nearest vertex and the path goes on from its last position. Frames are numbered
+   room is the one whose offset outline has the vertex nearest to the current position; the walk
+   around it starts at that vertex and the path goes on from its last position. Frames are numbered
    along their path (``index``), orientations of a position consecutively.
 
 Poses are ``world_from_camera`` in OpenCV axes (see :mod:`bimloc_pipeline.frames`).
@@ -133,7 +133,9 @@ def walk_loop(loop: np.ndarray, spacing: float, start: np.ndarray | None = None)
     return out
 
 
-def orientation_angles(cfg: ViewpointConfig, position_index: int, full_circle: bool = False) -> list[tuple[float, float]]:
+def orientation_angles(
+    cfg: ViewpointConfig, position_index: int, full_circle: bool = False
+) -> list[tuple[float, float]]:
     """``(yaw offset from the inward normal, pitch)`` in degrees for each view of a position."""
     k = cfg.orientations
     if full_circle:
@@ -169,7 +171,9 @@ def room_positions(
             current = walk[-1].xy
     floor = room.z_min
     if clearance is not None:
-        positions = [p for p in positions if clearance(np.array([p.xy[0], p.xy[1], floor + cfg.height]), floor)]
+        positions = [
+            p for p in positions if clearance(np.array([p.xy[0], p.xy[1], floor + cfg.height]), floor)
+        ]
     return positions
 
 
@@ -273,7 +277,9 @@ class ModelClearance:
         return abs(down - (z - floor_z)) <= self.floor_tolerance
 
 
-def write_poses_csv(views: Sequence[Viewpoint], path: str | Path, intrinsics: Intrinsics | None = None) -> None:
+def write_poses_csv(
+    views: Sequence[Viewpoint], path: str | Path, intrinsics: Intrinsics | None = None
+) -> None:
     """``poses.csv`` of dataset format v1 (plus ``position, orientation, yaw_deg, pitch_deg``)."""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f, lineterminator="\n")
