@@ -1,0 +1,1054 @@
+openapi: 3.1.0
+info:
+  title: bimloc
+  version: 1.0.0
+  summary: Visual localization of inspection photos in a building's BIM model.
+  description: |
+    An inspector's photo plus the building's BIM model (IFC) give the camera's 6-DoF pose in BIM
+    coordinates, with its storey and room.
+
+    **Conventions.** Everything under `/v1` speaks JSON unless an operation says otherwise.
+    Poses are `world_from_camera`: the position is the camera centre in the IFC world (metres,
+    Z up); the unit quaternion (`qw, qx, qy, qz`, Hamilton) rotates camera-frame vectors into the
+    world; camera axes are OpenCV's (+x right, +y down, +z forward). Pixel coordinates use
+    OpenCV's convention: the centre of the top-left pixel is (0, 0). Times are RFC 3339 UTC.
+
+    **Errors.** Every error answers `{"error": {"code": "...", "message": "..."}}`. The `code` is
+    stable snake_case; match on it, not on the message. Codes used everywhere:
+    `unauthorized` (401), `forbidden` (403), `route_not_found` (404), `method_not_allowed` (405),
+    `request_timeout` (408), `payload_too_large` (413), `unsupported_media_type` (415),
+    `invalid_json`, `missing_field`, `invalid_body`, `invalid_query`, `invalid_path`,
+    `invalid_multipart` (400), `busy` (503, with `Retry-After`), `internal` (500).
+    Routes of this contract that the running build does not serve yet answer 501
+    `not_implemented`.
+
+    **Auth.** Bearer tokens (`Authorization: Bearer TOKEN`). When any token is configured:
+    every `GET` under `/v1` needs a client or an admin token, `localize` needs a client or an
+    admin token, and every other write needs an admin token; `/healthz`, `/readyz`, `/metrics`,
+    `/openapi.yaml` and `/docs` are public. With no token configured the service is open (and
+    serves on loopback only, unless started with `--insecure-open`).
+
+    **Limits.** JSON bodies: `--max-json-bytes` (1 MiB). Uploads (keyframe archive, IFC, ONNX):
+    `--max-upload-bytes` (2 GiB; IFC and ONNX files are further bounded by SQLite's 1 GB BLOB).
+    Photos: `--max-image-bytes` (32 MiB). CPU-heavy requests (import, localize) run at most
+    `--cpu-workers` at a time; beyond that they answer 503 `busy` with `Retry-After`.
+  license:
+    name: Apache-2.0
+    identifier: Apache-2.0
+servers:
+  - url: /
+tags:
+  - name: projects
+    description: Buildings that photos are localized in.
+  - name: bim
+    description: The project's BIM model (IFC).
+  - name: keyframes
+    description: The keyframe database photos are matched against (rendered views with known poses).
+  - name: model
+    description: The project's PoseNet model (ONNX, contract posenet-v1).
+  - name: localize
+    description: Localizing photos, and their history.
+  - name: jobs
+    description: Background work such as keyframe imports.
+  - name: system
+    description: Health, readiness, metrics and this contract.
+
+paths:
+  /healthz:
+    get:
+      tags: [system]
+      operationId: healthz
+      summary: The process is alive.
+      security: []
+      responses:
+        '200':
+          description: Alive.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Health'}
+  /readyz:
+    get:
+      tags: [system]
+      operationId: readyz
+      summary: The database is reachable.
+      security: []
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Ready'}
+        '503': {$ref: '#/components/responses/NotReady'}
+  /metrics:
+    get:
+      tags: [system]
+      operationId: metrics
+      summary: Prometheus metrics.
+      description: |
+        Text exposition format 0.0.4: `bimloc_http_requests_total` and the histogram
+        `bimloc_http_request_duration_seconds`, both labelled by `method`, `route` (the matched
+        path template, or `unmatched`) and `status`; gauges `bimloc_cpu_workers` and
+        `bimloc_cpu_workers_busy`.
+      security: []
+      responses:
+        '200':
+          description: The metrics.
+          content:
+            text/plain:
+              schema: {type: string}
+  /openapi.yaml:
+    get:
+      tags: [system]
+      operationId: openapi
+      summary: This contract.
+      security: []
+      responses:
+        '200':
+          description: The OpenAPI document. A Swagger UI for it is at `/docs`.
+          content:
+            application/yaml:
+              schema: {type: string}
+
+  /v1/projects:
+    post:
+      tags: [projects]
+      operationId: create_project
+      summary: Create a project.
+      security: [{bearerAuth: []}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/ProjectCreate'}
+      responses:
+        '201':
+          description: Created.
+          headers:
+            Location:
+              description: The project's URL.
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Project'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '409':
+          description: '`project_exists`: the id is taken.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+        '413': {$ref: '#/components/responses/PayloadTooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+    get:
+      tags: [projects]
+      operationId: list_projects
+      summary: List the projects, oldest first.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The projects.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/ProjectList'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+  /v1/projects/{project}:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    get:
+      tags: [projects]
+      operationId: get_project
+      summary: One project.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The project.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Project'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+    delete:
+      tags: [projects]
+      operationId: delete_project
+      summary: Delete a project and everything it owns.
+      description: |
+        Removes the project with its BIM model, keyframe sets, keyframes and features, spaces,
+        PoseNet model, localizations and jobs, in one transaction.
+      security: [{bearerAuth: []}]
+      responses:
+        '204':
+          description: Deleted.
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+
+  /v1/projects/{project}/bim:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    put:
+      tags: [bim]
+      operationId: put_bim
+      summary: Upload (or replace) the project's IFC file.
+      description: |
+        The file is stored with its SHA-256 and size, and with the schema (`FILE_SCHEMA`) and the
+        originating application (`FILE_NAME`'s originating_system) read from its STEP header.
+        A file that is not IFC in STEP form (ISO 10303-21) is refused with 415 `not_ifc`.
+      security: [{bearerAuth: []}]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [ifc]
+              properties:
+                ifc:
+                  type: string
+                  format: binary
+                  description: The IFC file (STEP physical file, e.g. `.ifc`).
+            encoding:
+              ifc:
+                contentType: application/x-step, application/octet-stream
+      responses:
+        '200':
+          description: Stored.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/BimSummary'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+        '413': {$ref: '#/components/responses/PayloadTooLarge'}
+        '415':
+          description: '`not_ifc`: the file is not IFC; `unsupported_media_type`: the body is not multipart.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+    get:
+      tags: [bim]
+      operationId: get_bim
+      summary: Download the project's IFC file.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The IFC file as uploaded (with `Content-Disposition` naming it).
+          headers:
+            Content-Disposition:
+              schema: {type: string}
+            ETag:
+              description: The quoted SHA-256 of the file.
+              schema: {type: string}
+          content:
+            application/x-step:
+              schema: {type: string, format: binary}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404':
+          description: '`project_not_found`, or `bim_not_found` when the project has no IFC file.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+
+  /v1/projects/{project}/keyframes:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    post:
+      tags: [keyframes]
+      operationId: import_keyframes
+      summary: Import a keyframe dataset (replaces the active keyframe set when it succeeds).
+      description: |
+        The dataset (format v1, `docs/dataset-format.md`, or Isaac Sim Replicator BasicWriter
+        output) as a `.zip`, `.tar` or `.tar.gz` archive. The import runs in the background:
+        the answer is the job; follow it at `/v1/jobs/{job}`. All or nothing: a failed or
+        interrupted import leaves the previous keyframe set intact. When the project has a BIM
+        model and the manifest's `source.bim_sha256` names another file, the import fails with
+        `bim_mismatch` unless `force` is true. The archive is checked before the job starts
+        as far as it can be cheaply (400 `invalid_archive`).
+      security: [{bearerAuth: []}]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [archive]
+              properties:
+                archive:
+                  type: string
+                  format: binary
+                  description: The dataset archive (`.zip`, `.tar`, `.tar.gz`).
+                force:
+                  type: boolean
+                  default: false
+                  description: Import even when the manifest's `source.bim_sha256` names another BIM file.
+      responses:
+        '202':
+          description: Accepted; the import job.
+          headers:
+            Location:
+              description: The job's URL.
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+        '409':
+          description: '`import_running`: an import of this project is running.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+        '413': {$ref: '#/components/responses/PayloadTooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '503': {$ref: '#/components/responses/Busy'}
+    get:
+      tags: [keyframes]
+      operationId: list_keyframes
+      summary: Page through the active keyframe set.
+      security: [{bearerAuth: []}]
+      parameters:
+        - $ref: '#/components/parameters/limit'
+        - $ref: '#/components/parameters/cursor'
+      responses:
+        '200':
+          description: One page of keyframes, in id order.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/KeyframePage'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+  /v1/projects/{project}/keyframes/{keyframe}:
+    parameters:
+      - $ref: '#/components/parameters/project'
+      - $ref: '#/components/parameters/keyframe'
+    get:
+      tags: [keyframes]
+      operationId: get_keyframe
+      summary: One keyframe of the active set.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The keyframe.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Keyframe'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/KeyframeNotFound'}
+  /v1/projects/{project}/keyframes/{keyframe}/image:
+    parameters:
+      - $ref: '#/components/parameters/project'
+      - $ref: '#/components/parameters/keyframe'
+    get:
+      tags: [keyframes]
+      operationId: get_keyframe_image
+      summary: The keyframe's RGB image, as imported.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The image.
+          content:
+            image/png:
+              schema: {type: string, format: binary}
+            image/jpeg:
+              schema: {type: string, format: binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/KeyframeNotFound'}
+  /v1/projects/{project}/spaces:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    get:
+      tags: [keyframes]
+      operationId: list_spaces
+      summary: The project's rooms (IfcSpace), as the last keyframe import's spaces.json gave them.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The rooms, by storey elevation and number.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/SpaceList'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+
+  /v1/projects/{project}/model:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    put:
+      tags: [model]
+      operationId: put_model
+      summary: Upload (or replace) the project's PoseNet model.
+      description: |
+        An ONNX file that keeps contract `posenet-v1` (`docs/model-contract.md`): input `image`
+        float32 `[N,3,H,W]`; outputs `position` `[N,3]` and `orientation` `[N,4]`
+        (`qw,qx,qy,qz`). A file that is not ONNX, or breaks the contract, is refused with 422
+        `invalid_model` saying what is wrong; nothing is stored then.
+      security: [{bearerAuth: []}]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [model]
+              properties:
+                model:
+                  type: string
+                  format: binary
+                  description: The ONNX file.
+      responses:
+        '200':
+          description: Stored.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Model'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+        '413': {$ref: '#/components/responses/PayloadTooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Unprocessable'}
+        '503': {$ref: '#/components/responses/Busy'}
+    get:
+      tags: [model]
+      operationId: get_model
+      summary: Describe the project's PoseNet model.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The model.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Model'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404':
+          description: '`project_not_found`, or `model_not_found` when the project has no model.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+
+  /v1/projects/{project}/localize:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    post:
+      tags: [localize]
+      operationId: localize
+      summary: Localize a photo.
+      description: |
+        Coarse pose from the project's PoseNet model (or from `prior`), then ORB matching against
+        the keyframes nearest it and PnP-RANSAC. A photo that cannot be refined still gets the
+        coarse pose with `refined: false` and a `reason`. Without a model and without `prior`:
+        422 `no_model`. Corrupt, empty or enormous images: 400 `invalid_image` / 413.
+        With `options.store` the answer is kept in the project's history.
+      security: [{bearerAuth: []}]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [image]
+              properties:
+                image:
+                  type: string
+                  format: binary
+                  description: The photo, JPEG or PNG (EXIF orientation is honoured).
+                intrinsics:
+                  type: string
+                  description: 'JSON text, a `LocalizeIntrinsics`: `{"fx": .., "fy": .., "cx": .., "cy": ..}` for the uploaded pixel grid. Default: from EXIF (35 mm equivalent), else fx = fy = 1.2 x the longer side at the image centre.'
+                prior:
+                  type: string
+                  description: 'JSON text, a `Pose`: used instead of the PoseNet model (e.g. an app''s last fix).'
+                options:
+                  type: string
+                  description: 'JSON text, a `LocalizeOptions`.'
+            encoding:
+              image:
+                contentType: image/jpeg, image/png
+      responses:
+        '200':
+          description: The pose.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Localization'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+        '413': {$ref: '#/components/responses/PayloadTooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Unprocessable'}
+        '503': {$ref: '#/components/responses/Busy'}
+  /v1/projects/{project}/localizations:
+    parameters:
+      - $ref: '#/components/parameters/project'
+    get:
+      tags: [localize]
+      operationId: list_localizations
+      summary: The project's stored localizations, newest first.
+      security: [{bearerAuth: []}]
+      parameters:
+        - $ref: '#/components/parameters/limit'
+        - $ref: '#/components/parameters/cursor'
+      responses:
+        '200':
+          description: One page of localizations.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/LocalizationPage'}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/ProjectNotFound'}
+  /v1/projects/{project}/localizations/{localization}:
+    parameters:
+      - $ref: '#/components/parameters/project'
+      - $ref: '#/components/parameters/localization'
+    get:
+      tags: [localize]
+      operationId: get_localization
+      summary: One stored localization, with its inlier matches (for the viewer).
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The localization.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/LocalizationDetail'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/LocalizationNotFound'}
+  /v1/projects/{project}/localizations/{localization}/thumbnail:
+    parameters:
+      - $ref: '#/components/parameters/project'
+      - $ref: '#/components/parameters/localization'
+    get:
+      tags: [localize]
+      operationId: get_localization_thumbnail
+      summary: The stored photo, as a JPEG whose longest side is at most 640 px.
+      description: Inlier pixel coordinates in `LocalizationDetail` are in the uploaded photo's pixel grid; scale them by `thumbnail_scale` to draw them on this image.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The thumbnail.
+          content:
+            image/jpeg:
+              schema: {type: string, format: binary}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404': {$ref: '#/components/responses/LocalizationNotFound'}
+
+  /v1/jobs/{job}:
+    parameters:
+      - name: job
+        in: path
+        required: true
+        description: The job's id (a UUID).
+        schema: {type: string}
+    get:
+      tags: [jobs]
+      operationId: get_job
+      summary: A job's status, progress and error.
+      security: [{bearerAuth: []}]
+      responses:
+        '200':
+          description: The job.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '404':
+          description: '`job_not_found`.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+
+components:
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: An admin token (everything) or a client token (reads and localize).
+
+  parameters:
+    project:
+      name: project
+      in: path
+      required: true
+      description: The project's id, a slug `[a-z0-9][a-z0-9_-]{0,62}`.
+      schema: {type: string}
+    keyframe:
+      name: keyframe
+      in: path
+      required: true
+      description: The keyframe's id (an integer).
+      schema: {type: integer, format: int64}
+    localization:
+      name: localization
+      in: path
+      required: true
+      description: The localization's id (a UUID).
+      schema: {type: string}
+    limit:
+      name: limit
+      in: query
+      required: false
+      description: Items per page (1 to 1000).
+      schema: {type: integer, minimum: 1, maximum: 1000, default: 100}
+    cursor:
+      name: cursor
+      in: query
+      required: false
+      description: '`next_cursor` of the previous page; omit for the first page.'
+      schema: {type: string}
+
+  responses:
+    BadRequest:
+      description: 'Malformed request: `invalid_json`, `missing_field`, `invalid_body`, `invalid_query`, `invalid_path`, `invalid_multipart`, `invalid_project_id`, `invalid_name`, ... (see the message).'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    Unauthorized:
+      description: '`unauthorized`: no token, or an unknown one.'
+      headers:
+        WWW-Authenticate:
+          schema: {type: string}
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    Forbidden:
+      description: '`forbidden`: this needs an admin token.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    ProjectNotFound:
+      description: '`project_not_found`.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    KeyframeNotFound:
+      description: '`project_not_found` or `keyframe_not_found`.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    LocalizationNotFound:
+      description: '`project_not_found` or `localization_not_found`.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    PayloadTooLarge:
+      description: "`payload_too_large`: the body is over the route's limit."
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    UnsupportedMediaType:
+      description: '`unsupported_media_type`: the body is not of the type the route takes.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    Unprocessable:
+      description: 'Well-formed but unusable content: `invalid_model`, `no_model`, ... (see the message).'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    Busy:
+      description: '`busy`: every CPU worker is taken; retry after `Retry-After` seconds.'
+      headers:
+        Retry-After:
+          schema: {type: integer}
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+    NotReady:
+      description: '`not_ready`: the database cannot be reached.'
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+
+  schemas:
+    Error:
+      type: object
+      required: [error]
+      properties:
+        error:
+          $ref: '#/components/schemas/ErrorDetail'
+    ErrorDetail:
+      type: object
+      required: [code, message]
+      properties:
+        code:
+          type: string
+          description: Stable snake_case code, e.g. `project_not_found`.
+        message:
+          type: string
+          description: Human-readable explanation.
+    Health:
+      type: object
+      required: [status, version]
+      properties:
+        status: {type: string, enum: [ok]}
+        version: {type: string}
+    Ready:
+      type: object
+      required: [status]
+      properties:
+        status: {type: string, enum: [ready]}
+
+    ProjectCreate:
+      type: object
+      additionalProperties: false
+      required: [name]
+      properties:
+        name:
+          type: string
+          minLength: 1
+          maxLength: 200
+          description: Human name.
+        description:
+          type: string
+          maxLength: 10000
+          description: Free text (default empty).
+        id:
+          type: string
+          pattern: '^[a-z0-9][a-z0-9_-]{0,62}$'
+          description: The id to use in paths; default a slug of the name (`FZK Haus` -> `fzk-haus`).
+    Project:
+      type: object
+      required: [id, name, description, created_at, updated_at, counts, bim, model]
+      properties:
+        id: {type: string, description: 'What `{project}` takes in every path.'}
+        name: {type: string}
+        description: {type: string}
+        created_at: {type: string, format: date-time}
+        updated_at: {type: string, format: date-time, description: Last change to the project or anything it owns.}
+        counts: {$ref: '#/components/schemas/ProjectCounts'}
+        bim:
+          oneOf:
+            - $ref: '#/components/schemas/BimSummary'
+            - type: 'null'
+          description: The IFC file, or null.
+        model:
+          oneOf:
+            - $ref: '#/components/schemas/ModelSummary'
+            - type: 'null'
+          description: The PoseNet model, or null.
+    ProjectCounts:
+      type: object
+      required: [keyframes, spaces, localizations]
+      properties:
+        keyframes: {type: integer, minimum: 0, description: Keyframes in the active set.}
+        spaces: {type: integer, minimum: 0}
+        localizations: {type: integer, minimum: 0, description: Stored localizations.}
+    ProjectList:
+      type: object
+      required: [projects]
+      properties:
+        projects:
+          type: array
+          items: {$ref: '#/components/schemas/Project'}
+    BimSummary:
+      type: object
+      required: [file_name, sha256, size_bytes, schema, originating_system, uploaded_at]
+      properties:
+        file_name: {type: string}
+        sha256: {type: string, description: Lower-case hex SHA-256 of the file.}
+        size_bytes: {type: integer, minimum: 0}
+        schema: {type: string, description: 'FILE_SCHEMA of the STEP header, e.g. `IFC4`, `IFC2X3`.'}
+        originating_system:
+          type: [string, 'null']
+          description: The application that wrote the file (FILE_NAME's originating_system).
+        uploaded_at: {type: string, format: date-time}
+    ModelSummary:
+      type: object
+      required: [sha256, size_bytes, contract, input_width, input_height, uploaded_at]
+      properties:
+        sha256: {type: string}
+        size_bytes: {type: integer, minimum: 0}
+        contract: {type: string, description: 'e.g. `posenet-v1`.'}
+        input_width: {type: integer, minimum: 1}
+        input_height: {type: integer, minimum: 1}
+        uploaded_at: {type: string, format: date-time}
+    Model:
+      type: object
+      required: [file_name, sha256, size_bytes, contract, input_width, input_height, mean, std, metadata, uploaded_at]
+      properties:
+        file_name: {type: string}
+        sha256: {type: string}
+        size_bytes: {type: integer, minimum: 0}
+        contract: {type: string}
+        input_width: {type: integer, minimum: 1}
+        input_height: {type: integer, minimum: 1}
+        mean:
+          type: array
+          items: {type: number}
+          minItems: 3
+          maxItems: 3
+          description: Per-channel RGB mean the input is normalised with.
+        std:
+          type: array
+          items: {type: number}
+          minItems: 3
+          maxItems: 3
+        metadata:
+          type: object
+          additionalProperties: {type: string}
+          description: Every metadata property of the ONNX model.
+        uploaded_at: {type: string, format: date-time}
+
+    Position:
+      type: object
+      required: [x, y, z]
+      description: A point in the IFC world, metres, Z up.
+      properties:
+        x: {type: number}
+        y: {type: number}
+        z: {type: number}
+    Orientation:
+      type: object
+      required: [qw, qx, qy, qz]
+      description: Unit quaternion (Hamilton) rotating camera-frame vectors into the world.
+      properties:
+        qw: {type: number}
+        qx: {type: number}
+        qy: {type: number}
+        qz: {type: number}
+    Pose:
+      type: object
+      required: [position, orientation]
+      description: '`world_from_camera`: camera centre and orientation in the IFC world; OpenCV camera axes.'
+      properties:
+        position: {$ref: '#/components/schemas/Position'}
+        orientation: {$ref: '#/components/schemas/Orientation'}
+    Intrinsics:
+      type: object
+      required: [fx, fy, cx, cy]
+      description: Pinhole intrinsics in pixels, OpenCV convention (centre of the top-left pixel is (0, 0)).
+      properties:
+        fx: {type: number, exclusiveMinimum: 0}
+        fy: {type: number, exclusiveMinimum: 0}
+        cx: {type: number}
+        cy: {type: number}
+
+    Keyframe:
+      type: object
+      required: [id, name, pose, width, height, intrinsics, space, storey, path, path_index, feature_count]
+      properties:
+        id: {type: integer, format: int64}
+        name: {type: string, description: The dataset frame name.}
+        pose: {$ref: '#/components/schemas/Pose'}
+        width: {type: integer}
+        height: {type: integer}
+        intrinsics: {$ref: '#/components/schemas/Intrinsics'}
+        space: {type: [string, 'null'], description: Room number from poses.csv.}
+        storey: {type: [string, 'null']}
+        path: {type: [string, 'null'], description: Inspection path id.}
+        path_index: {type: [integer, 'null']}
+        feature_count: {type: integer, minimum: 0, description: ORB features lifted to 3D.}
+    KeyframePage:
+      type: object
+      required: [keyframes, next_cursor]
+      properties:
+        keyframes:
+          type: array
+          items: {$ref: '#/components/schemas/Keyframe'}
+        next_cursor:
+          type: [string, 'null']
+          description: Pass as `cursor` for the next page; null on the last page.
+    Space:
+      type: object
+      required: [id, number, name, storey, elevation, z_min, z_max, footprint]
+      properties:
+        id: {type: integer, format: int64}
+        number: {type: string, description: Room number (IfcSpace Name).}
+        name: {type: string, description: Room name (IfcSpace LongName).}
+        storey: {type: string}
+        elevation: {type: number, description: Storey elevation, metres.}
+        z_min: {type: number}
+        z_max: {type: number}
+        footprint:
+          type: array
+          description: Outline on the plan, `[x, y]` world metres.
+          items:
+            type: array
+            items: {type: number}
+            minItems: 2
+            maxItems: 2
+    SpaceList:
+      type: object
+      required: [spaces]
+      properties:
+        spaces:
+          type: array
+          items: {$ref: '#/components/schemas/Space'}
+
+    Job:
+      type: object
+      required: [id, kind, project, status, progress, error, result, created_at, started_at, finished_at]
+      properties:
+        id: {type: string}
+        kind: {type: string, description: 'e.g. `keyframe_import`.'}
+        project: {type: [string, 'null']}
+        status:
+          type: string
+          enum: [queued, running, succeeded, failed]
+        progress: {$ref: '#/components/schemas/JobProgress'}
+        error:
+          oneOf:
+            - $ref: '#/components/schemas/ErrorDetail'
+            - type: 'null'
+          description: 'Why it failed (e.g. `interrupted` when the service stopped meanwhile).'
+        result:
+          oneOf:
+            - type: object
+              additionalProperties: true
+            - type: 'null'
+          description: Kind-specific summary when it succeeded.
+        created_at: {type: string, format: date-time}
+        started_at: {type: [string, 'null'], format: date-time}
+        finished_at: {type: [string, 'null'], format: date-time}
+    JobProgress:
+      type: object
+      required: [phase, done, total]
+      properties:
+        phase: {type: [string, 'null'], description: 'What it does now, e.g. `extracting_features`.'}
+        done: {type: integer, minimum: 0}
+        total: {type: integer, minimum: 0, description: 0 while not known.}
+
+    LocalizeIntrinsics:
+      type: object
+      required: [fx, fy, cx, cy]
+      description: The `intrinsics` form field of localize.
+      properties:
+        fx: {type: number, exclusiveMinimum: 0}
+        fy: {type: number, exclusiveMinimum: 0}
+        cx: {type: number}
+        cy: {type: number}
+    LocalizeOptions:
+      type: object
+      description: The `options` form field of localize.
+      properties:
+        refine: {type: boolean, default: true, description: Refine the coarse pose with ORB + PnP.}
+        top_k: {type: integer, minimum: 1, description: Keyframes shortlisted around the coarse pose.}
+        max_features: {type: integer, minimum: 100, description: ORB features extracted from the photo.}
+        store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
+    UsedIntrinsics:
+      type: object
+      required: [fx, fy, cx, cy, source]
+      properties:
+        fx: {type: number}
+        fy: {type: number}
+        cx: {type: number}
+        cy: {type: number}
+        source:
+          type: string
+          enum: [request, exif, default]
+    MatchedKeyframe:
+      type: object
+      required: [id, name, matches, inliers]
+      properties:
+        id: {type: integer, format: int64}
+        name: {type: string}
+        matches: {type: integer, minimum: 0}
+        inliers: {type: integer, minimum: 0}
+    SpaceRef:
+      type: object
+      required: [number, name, storey]
+      properties:
+        number: {type: string}
+        name: {type: string}
+        storey: {type: string}
+    Timings:
+      type: object
+      required: [decode, coarse, features, matching, pnp, total]
+      description: Milliseconds per stage.
+      properties:
+        decode: {type: number}
+        coarse: {type: number}
+        features: {type: number}
+        matching: {type: number}
+        pnp: {type: number}
+        total: {type: number}
+    Localization:
+      type: object
+      required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source,
+                 inliers, inlier_ratio, reprojection_error_px, keyframes, intrinsics, space,
+                 timings_ms, model_sha256]
+      properties:
+        id: {type: string, description: 'The localization''s id (a UUID); in the history when `stored`.'}
+        created_at: {type: string, format: date-time}
+        stored: {type: boolean, description: Whether it is kept in the project's history.}
+        pose: {$ref: '#/components/schemas/Pose'}
+        frame: {type: string, enum: [world_from_camera]}
+        refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
+        reason:
+          type: [string, 'null']
+          description: 'Why it was not refined: `too_few_matches`, `too_few_inliers`, `no_keyframes`, `refine_disabled`, ...'
+        coarse_pose: {$ref: '#/components/schemas/Pose'}
+        coarse_source: {type: string, enum: [posenet, prior]}
+        inliers: {type: integer, minimum: 0}
+        inlier_ratio: {type: number, minimum: 0, maximum: 1}
+        reprojection_error_px:
+          type: [number, 'null']
+          description: Median reprojection error of the inliers, pixels.
+        keyframes:
+          type: array
+          items: {$ref: '#/components/schemas/MatchedKeyframe'}
+        intrinsics: {$ref: '#/components/schemas/UsedIntrinsics'}
+        space:
+          oneOf:
+            - $ref: '#/components/schemas/SpaceRef'
+            - type: 'null'
+          description: The room whose footprint and z range contain the position.
+        timings_ms: {$ref: '#/components/schemas/Timings'}
+        model_sha256: {type: [string, 'null'], description: The PoseNet model used (null with a prior).}
+    LocalizationPage:
+      type: object
+      required: [localizations, next_cursor]
+      properties:
+        localizations:
+          type: array
+          items: {$ref: '#/components/schemas/Localization'}
+        next_cursor: {type: [string, 'null']}
+    InlierMatch:
+      type: object
+      required: [uv_in_photo, uv_in_keyframe, point_in_world]
+      properties:
+        uv_in_photo:
+          type: array
+          items: {type: number}
+          minItems: 2
+          maxItems: 2
+        uv_in_keyframe:
+          type: array
+          items: {type: number}
+          minItems: 2
+          maxItems: 2
+        point_in_world:
+          type: array
+          items: {type: number}
+          minItems: 3
+          maxItems: 3
+    KeyframeMatches:
+      type: object
+      required: [keyframe_id, keyframe_name, inliers]
+      properties:
+        keyframe_id: {type: integer, format: int64}
+        keyframe_name: {type: string}
+        inliers:
+          type: array
+          items: {$ref: '#/components/schemas/InlierMatch'}
+    LocalizationDetail:
+      allOf:
+        - $ref: '#/components/schemas/Localization'
+        - type: object
+          required: [image_width, image_height, thumbnail_scale, matches]
+          properties:
+            image_width: {type: integer, description: The uploaded photo's width, pixels.}
+            image_height: {type: integer}
+            thumbnail_scale: {type: number, description: Thumbnail pixels per photo pixel.}
+            matches:
+              type: array
+              description: The PnP inliers per matched keyframe, best keyframe first.
+              items: {$ref: '#/components/schemas/KeyframeMatches'}
