@@ -20,6 +20,40 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP service.
     Serve(Box<Config>),
+    /// Import a keyframe dataset (format v1 directory or archive, or Isaac Sim Replicator
+    /// output) into a project of a database, locally, with a progress bar.
+    Import(ImportArgs),
+}
+
+/// `bimloc import`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ImportArgs {
+    /// SQLite database file (created if missing).
+    #[arg(long, env = "BIMLOC_DB", default_value = "./bimloc.db")]
+    pub db: PathBuf,
+
+    /// The project to import into.
+    #[arg(long)]
+    pub project: String,
+
+    /// Create the project (named as its id) when it does not exist.
+    #[arg(long)]
+    pub create: bool,
+
+    /// Import even when the dataset was rendered from another BIM file than the project's.
+    #[arg(long)]
+    pub force: bool,
+
+    /// Threads extracting features. Default: the number of CPU cores.
+    #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
+    pub threads: Option<usize>,
+
+    /// Most bytes an archive may expand to.
+    #[arg(long, env = "BIMLOC_MAX_ARCHIVE_EXPANDED_BYTES", default_value_t = 8 << 30)]
+    pub max_archive_expanded_bytes: u64,
+
+    /// The dataset: a directory, or a .zip / .tar / .tar.gz archive.
+    pub path: PathBuf,
 }
 
 /// Log line format.
@@ -95,6 +129,19 @@ pub struct Config {
     /// Origins allowed by CORS (repeat or comma-separate; `*` for any). Default: none.
     #[arg(long, env = "BIMLOC_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
+
+    /// Most bytes a keyframe archive may expand to when unpacked (zip-bomb guard).
+    #[arg(long, env = "BIMLOC_MAX_ARCHIVE_EXPANDED_BYTES", default_value_t = 8 << 30)]
+    pub max_archive_expanded_bytes: u64,
+
+    /// Where uploaded archives are kept and unpacked while they are imported. Default: the
+    /// system's temporary directory.
+    #[arg(long, env = "BIMLOC_WORK_DIR")]
+    pub work_dir: Option<PathBuf>,
+
+    /// Threads extracting features during an import. Default: the number of CPU cores.
+    #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
+    pub import_threads: Option<usize>,
 }
 
 impl Config {
@@ -116,7 +163,28 @@ impl Config {
             upload_timeout_secs: 3600,
             shutdown_grace_secs: 30,
             cors_origins: Vec::new(),
+            max_archive_expanded_bytes: 8 << 30,
+            work_dir: None,
+            import_threads: None,
         }
+    }
+
+    /// Where imports unpack their archives.
+    pub fn work_dir(&self) -> PathBuf {
+        self.work_dir.clone().unwrap_or_else(std::env::temp_dir)
+    }
+
+    /// The import settings this configuration asks for.
+    pub fn import_options(&self, force: bool) -> crate::keyframes::import::ImportOptions {
+        let mut options = crate::keyframes::import::ImportOptions {
+            force,
+            ..Default::default()
+        };
+        options.archive_limits.max_bytes = self.max_archive_expanded_bytes;
+        if let Some(threads) = self.import_threads {
+            options.threads = threads.max(1);
+        }
+        options
     }
 
     /// Concurrent CPU-heavy requests: `cpu_workers`, or the number of cores.

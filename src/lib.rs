@@ -6,6 +6,7 @@
 //! The service: [`serve`] takes a [`config::Config`], a bound listener and a shutdown future;
 //! `main` passes a real socket and SIGTERM / Ctrl-C, tests pass `127.0.0.1:0` and a oneshot.
 
+pub mod cli;
 pub mod config;
 pub mod geometry;
 pub mod http;

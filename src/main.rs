@@ -16,6 +16,10 @@ async fn main() -> anyhow::Result<()> {
                 .with_context(|| format!("binding {}", config.bind))?;
             bimloc::serve(*config, listener, shutdown_signal()).await
         }
+        Command::Import(args) => {
+            bimloc::init_tracing(bimloc::config::LogFormat::Human);
+            bimloc::cli::import(args).await
+        }
     }
 }
 

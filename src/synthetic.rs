@@ -90,8 +90,17 @@ impl FaceTexture {
                 }
             }
         }
-        let tint = [rng.range(0.8, 1.0), rng.range(0.8, 1.0), rng.range(0.8, 1.0)];
-        Self { texels_s, texels_t, grey, tint }
+        let tint = [
+            rng.range(0.8, 1.0),
+            rng.range(0.8, 1.0),
+            rng.range(0.8, 1.0),
+        ];
+        Self {
+            texels_s,
+            texels_t,
+            grey,
+            tint,
+        }
     }
 
     /// Bilinear sample at (s, t) metres.
@@ -153,14 +162,22 @@ impl BoxRoom {
 
     /// The first surface hit by the ray `origin + t * direction`, t > 0, from inside the room:
     /// the hit point and its face.
-    pub fn cast(&self, origin: &Point3<f64>, direction: &Vector3<f64>) -> Option<(Point3<f64>, usize)> {
+    pub fn cast(
+        &self,
+        origin: &Point3<f64>,
+        direction: &Vector3<f64>,
+    ) -> Option<(Point3<f64>, usize)> {
         let mut best: Option<(f64, usize)> = None;
         for axis in 0..3 {
             let d = direction[axis];
             if d.abs() < 1e-12 {
                 continue;
             }
-            let (plane, face) = if d > 0.0 { (self.max[axis], axis * 2 + 1) } else { (self.min[axis], axis * 2) };
+            let (plane, face) = if d > 0.0 {
+                (self.max[axis], axis * 2 + 1)
+            } else {
+                (self.min[axis], axis * 2)
+            };
             let t = (plane - origin[axis]) / d;
             if t > 0.0 && best.is_none_or(|(bt, _)| t < bt) {
                 best = Some((t, face));
@@ -179,7 +196,11 @@ impl BoxRoom {
         };
         let texture = &self.faces[face];
         let g = texture.sample(s, t);
-        [g * texture.tint[0], g * texture.tint[1], g * texture.tint[2]]
+        [
+            g * texture.tint[0],
+            g * texture.tint[1],
+            g * texture.tint[2],
+        ]
     }
 
     /// Is `point` inside the room with at least `clearance` metres to every face?
@@ -233,7 +254,12 @@ impl BoxRoom {
                 }
             }
         }
-        Rendered { width, height, rgb, depth_m }
+        Rendered {
+            width,
+            height,
+            rgb,
+            depth_m,
+        }
     }
 
     /// A camera pose at `position` looking towards `yaw` (radians from world +X towards +Y) with
@@ -262,7 +288,12 @@ pub struct SyntheticFrame {
 
 /// Keyframe poses on a ring inside the room: `positions` camera centres at height `z`, each with
 /// `yaws_per_position` view directions. Deterministic.
-pub fn ring_keyframes(room: &BoxRoom, positions: usize, yaws_per_position: usize, intrinsics: Intrinsics) -> Vec<SyntheticFrame> {
+pub fn ring_keyframes(
+    room: &BoxRoom,
+    positions: usize,
+    yaws_per_position: usize,
+    intrinsics: Intrinsics,
+) -> Vec<SyntheticFrame> {
     let centre = Point3::from((room.min.coords + room.max.coords) / 2.0);
     let half = (room.max - room.min) / 2.0;
     let mut frames = Vec::new();
@@ -298,7 +329,12 @@ pub fn write_dataset(
     use std::fmt::Write as _;
     std::fs::create_dir_all(dir.join("rgb"))?;
     std::fs::create_dir_all(dir.join("depth"))?;
-    let camera = frames.first().map(|f| f.intrinsics).unwrap_or(Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 });
+    let camera = frames.first().map(|f| f.intrinsics).unwrap_or(Intrinsics {
+        fx: 1.0,
+        fy: 1.0,
+        cx: 0.0,
+        cy: 0.0,
+    });
     let manifest = serde_json::json!({
         "format": "bimloc-keyframes", "version": 1, "role": role, "units": "m",
         "camera": {"model": "pinhole", "width": width, "height": height,
@@ -306,15 +342,27 @@ pub fn write_dataset(
         "depth": {"encoding": "png16", "scale": 0.001, "kind": "z"},
         "source": {"renderer": "bimloc synthetic box room"}
     });
-    std::fs::write(dir.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_vec_pretty(&manifest)?,
+    )?;
     let mut csv = String::from("name,x,y,z,qw,qx,qy,qz,fx,fy,cx,cy\n");
     for frame in frames {
-        let rendered = room.render(&frame.world_from_camera, &frame.intrinsics, width, height, 2);
+        let rendered = room.render(
+            &frame.world_from_camera,
+            &frame.intrinsics,
+            width,
+            height,
+            2,
+        );
         image::RgbImage::from_raw(width, height, rendered.rgb)
             .expect("buffer size")
             .save(dir.join("rgb").join(format!("{}.png", frame.name)))?;
-        let depth_mm: Vec<u16> =
-            rendered.depth_m.iter().map(|d| (*d as f64 * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
+        let depth_mm: Vec<u16> = rendered
+            .depth_m
+            .iter()
+            .map(|d| (*d as f64 * 1000.0).round().clamp(0.0, 65535.0) as u16)
+            .collect();
         image::ImageBuffer::<image::Luma<u16>, _>::from_raw(width, height, depth_mm)
             .expect("buffer size")
             .save(dir.join("depth").join(format!("{}.png", frame.name)))?;
@@ -338,7 +386,12 @@ mod tests {
     #[test]
     fn depth_is_planar_and_hits_the_walls() {
         let room = BoxRoom::standard(7);
-        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 31.5, cy: 23.5 };
+        let k = Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 31.5,
+            cy: 23.5,
+        };
         let pose = BoxRoom::look(Point3::new(3.0, 2.0, 1.5), 0.0, 0.0, 0.0);
         let r = room.render(&pose, &k, 64, 48, 1);
         // Looking along +X from x = 3 at the wall x = 6: planar depth is 3 m everywhere on that wall.

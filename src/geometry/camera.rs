@@ -17,7 +17,12 @@ pub enum IntrinsicsError {
     #[error("focal lengths must be finite and positive (fx = {fx}, fy = {fy})")]
     BadFocal { fx: f64, fy: f64 },
     #[error("principal point ({cx}, {cy}) lies outside the {width}x{height} image")]
-    BadPrincipalPoint { cx: f64, cy: f64, width: u32, height: u32 },
+    BadPrincipalPoint {
+        cx: f64,
+        cy: f64,
+        width: u32,
+        height: u32,
+    },
 }
 
 impl Intrinsics {
@@ -32,7 +37,12 @@ impl Intrinsics {
             && (-0.5..width as f64 - 0.5).contains(&cx)
             && (-0.5..height as f64 - 0.5).contains(&cy);
         if !inside {
-            return Err(IntrinsicsError::BadPrincipalPoint { cx, cy, width, height });
+            return Err(IntrinsicsError::BadPrincipalPoint {
+                cx,
+                cy,
+                width,
+                height,
+            });
         }
         Ok(())
     }
@@ -69,7 +79,11 @@ impl Intrinsics {
 
     /// Row-major 3x3 camera matrix `K`.
     pub fn matrix(&self) -> [[f64; 3]; 3] {
-        [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
+        [
+            [self.fx, 0.0, self.cx],
+            [0.0, self.fy, self.cy],
+            [0.0, 0.0, 1.0],
+        ]
     }
 }
 
@@ -79,7 +93,12 @@ mod tests {
 
     #[test]
     fn project_and_back_project_round_trip() {
-        let k = Intrinsics { fx: 500.0, fy: 480.0, cx: 319.5, cy: 239.5 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 480.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
         let p = Point3::new(0.3, -0.2, 2.5);
         let uv = k.project(&p).unwrap();
         let back = k.back_project(&uv, p.z);
@@ -90,7 +109,12 @@ mod tests {
     #[test]
     fn scaling_keeps_pixel_centres() {
         // A 640x480 image halved: pixel 0 and 1 (centres 0, 1) merge into pixel 0 (centre 0.5 old).
-        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 319.5, cy: 239.5 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
         let half = k.scaled(0.5);
         assert!((half.cx - 159.5).abs() < 1e-12);
         assert!((half.cy - 119.5).abs() < 1e-12);
@@ -102,7 +126,12 @@ mod tests {
 
     #[test]
     fn validation() {
-        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 319.5, cy: 239.5 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
         assert!(k.validate(640, 480).is_ok());
         assert!(k.validate(320, 240).is_err());
         assert!(Intrinsics { fx: 0.0, ..k }.validate(640, 480).is_err());

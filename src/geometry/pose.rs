@@ -14,7 +14,10 @@ pub struct CameraFromWorld(pub Isometry3<f64>);
 impl WorldFromCamera {
     /// A pose from the camera centre in the world and the camera-to-world rotation.
     pub fn new(position: Point3<f64>, orientation: UnitQuaternion<f64>) -> Self {
-        Self(Isometry3::from_parts(Translation3::from(position.coords), orientation))
+        Self(Isometry3::from_parts(
+            Translation3::from(position.coords),
+            orientation,
+        ))
     }
 
     /// The camera centre in the world.
@@ -56,7 +59,10 @@ impl CameraFromWorld {
     /// `point_in_camera = rotation * point_in_world + translation`.
     pub fn from_matrix(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
         let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&rotation));
-        Self(Isometry3::from_parts(Translation3::from(translation), rotation))
+        Self(Isometry3::from_parts(
+            Translation3::from(translation),
+            rotation,
+        ))
     }
 
     pub fn inverse(&self) -> WorldFromCamera {
@@ -130,7 +136,12 @@ impl Quaternion {
     }
 
     pub fn from_unit(q: &UnitQuaternion<f64>) -> Self {
-        Self { qw: q.w, qx: q.i, qy: q.j, qz: q.k }
+        Self {
+            qw: q.w,
+            qx: q.i,
+            qy: q.j,
+            qz: q.k,
+        }
     }
 }
 
@@ -161,7 +172,8 @@ mod tests {
         let a = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
         let minus_a = UnitQuaternion::new_unchecked(-a.into_inner());
         assert!(angle_between_deg(&a, &minus_a) < 1e-6);
-        let half_turn = a * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+        let half_turn =
+            a * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
         assert!((angle_between_deg(&a, &half_turn) - 180.0).abs() < 1e-6);
         let small = a * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.5f64.to_radians());
         assert!((angle_between_deg(&a, &small) - 0.5).abs() < 1e-6);
@@ -182,23 +194,48 @@ mod tests {
     #[test]
     fn documented_example_quaternion_looks_along_world_x_level() {
         // docs/dataset-format.md: (0.5, -0.5, 0.5, -0.5) looks along +X with image down = -Z.
-        let q = Quaternion { qw: 0.5, qx: -0.5, qy: 0.5, qz: -0.5 }.to_unit(1e-9).unwrap();
+        let q = Quaternion {
+            qw: 0.5,
+            qx: -0.5,
+            qy: 0.5,
+            qz: -0.5,
+        }
+        .to_unit(1e-9)
+        .unwrap();
         assert!((q * Vector3::z() - Vector3::x()).norm() < 1e-12);
         assert!((q * Vector3::y() + Vector3::z()).norm() < 1e-12);
     }
 
     #[test]
     fn quaternion_tolerance() {
-        let nearly = Quaternion { qw: 1.0005, qx: 0.0, qy: 0.0, qz: 0.0 };
+        let nearly = Quaternion {
+            qw: 1.0005,
+            qx: 0.0,
+            qy: 0.0,
+            qz: 0.0,
+        };
         let unit = nearly.to_unit(Quaternion::UNIT_TOLERANCE).unwrap();
         assert!((unit.w - 1.0).abs() < 1e-12);
-        let far = Quaternion { qw: 1.1, qx: 0.0, qy: 0.0, qz: 0.0 };
+        let far = Quaternion {
+            qw: 1.1,
+            qx: 0.0,
+            qy: 0.0,
+            qz: 0.0,
+        };
         assert!(matches!(
             far.to_unit(Quaternion::UNIT_TOLERANCE),
             Err(QuaternionError::NotUnit { .. })
         ));
-        let nan = Quaternion { qw: f64::NAN, qx: 0.0, qy: 0.0, qz: 0.0 };
-        assert_eq!(nan.to_unit(Quaternion::UNIT_TOLERANCE), Err(QuaternionError::NotFinite));
+        let nan = Quaternion {
+            qw: f64::NAN,
+            qx: 0.0,
+            qy: 0.0,
+            qz: 0.0,
+        };
+        assert_eq!(
+            nan.to_unit(Quaternion::UNIT_TOLERANCE),
+            Err(QuaternionError::NotFinite)
+        );
     }
 
     #[test]
@@ -210,6 +247,8 @@ mod tests {
             camera_from_world.translation(),
         );
         let p = Point3::new(3.0, -1.0, 2.0);
-        assert!((rebuilt.point_in_camera(&p) - camera_from_world.point_in_camera(&p)).norm() < 1e-12);
+        assert!(
+            (rebuilt.point_in_camera(&p) - camera_from_world.point_in_camera(&p)).norm() < 1e-12
+        );
     }
 }

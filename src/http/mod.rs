@@ -11,6 +11,7 @@ pub mod cpu;
 pub mod error;
 pub mod extract;
 pub mod jobs;
+pub mod keyframes;
 pub mod metrics;
 pub mod planned;
 pub mod projects;
@@ -200,5 +201,6 @@ pub fn state(
         cpu,
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
+        imports: Arc::new(tokio::sync::Semaphore::new(1)),
     }
 }

@@ -18,27 +18,6 @@ pub fn routes() -> Vec<Route> {
     use Access::*;
     use BodyKind::*;
     let planned = [
-        // Keyframe import (issue 3).
-        (
-            Method::POST,
-            "/v1/projects/{project}/keyframes",
-            Admin,
-            Upload,
-        ),
-        (Method::GET, "/v1/projects/{project}/keyframes", Read, Json),
-        (
-            Method::GET,
-            "/v1/projects/{project}/keyframes/{keyframe}",
-            Read,
-            Json,
-        ),
-        (
-            Method::GET,
-            "/v1/projects/{project}/keyframes/{keyframe}/image",
-            Read,
-            Json,
-        ),
-        (Method::GET, "/v1/projects/{project}/spaces", Read, Json),
         // PoseNet model (issue 4).
         (Method::PUT, "/v1/projects/{project}/model", Admin, Upload),
         (Method::GET, "/v1/projects/{project}/model", Read, Json),

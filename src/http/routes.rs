@@ -70,6 +70,7 @@ pub fn table() -> Vec<Route> {
     routes.extend(super::projects::routes());
     routes.extend(super::bim::routes());
     routes.extend(super::jobs::routes());
+    routes.extend(super::keyframes::routes());
     routes.extend(super::planned::routes());
     routes
 }

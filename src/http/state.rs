@@ -22,4 +22,6 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// The configured bearer tokens.
     pub tokens: Arc<Tokens>,
+    /// One keyframe import runs at a time; later ones wait as `queued` jobs.
+    pub imports: Arc<tokio::sync::Semaphore>,
 }

@@ -18,7 +18,10 @@ pub struct ArchiveLimits {
 
 impl Default for ArchiveLimits {
     fn default() -> Self {
-        Self { max_bytes: 8 << 30, max_entries: 200_000 }
+        Self {
+            max_bytes: 8 << 30,
+            max_entries: 200_000,
+        }
     }
 }
 
@@ -79,7 +82,9 @@ impl Budget {
     fn entry(&mut self) -> Result<(), ArchiveError> {
         self.entries += 1;
         if self.entries > self.limits.max_entries {
-            return Err(ArchiveError::TooManyEntries { limit: self.limits.max_entries });
+            return Err(ArchiveError::TooManyEntries {
+                limit: self.limits.max_entries,
+            });
         }
         Ok(())
     }
@@ -92,13 +97,17 @@ impl Budget {
         let mut file = std::fs::File::create(path)?;
         let mut buffer = vec![0u8; 1 << 16];
         loop {
-            let n = reader.read(&mut buffer).map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
+            let n = reader
+                .read(&mut buffer)
+                .map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
             if n == 0 {
                 break;
             }
             self.bytes += n as u64;
             if self.bytes > self.limits.max_bytes {
-                return Err(ArchiveError::TooLarge { limit: self.limits.max_bytes });
+                return Err(ArchiveError::TooLarge {
+                    limit: self.limits.max_bytes,
+                });
             }
             file.write_all(&buffer[..n])?;
         }
@@ -112,7 +121,11 @@ pub fn unpack(archive: &Path, dest: &Path, limits: ArchiveLimits) -> Result<u64,
     let mut head = [0u8; 512];
     let n = std::fs::File::open(archive)?.read(&mut head)?;
     let head = &head[..n];
-    let mut budget = Budget { limits, bytes: 0, entries: 0 };
+    let mut budget = Budget {
+        limits,
+        bytes: 0,
+        entries: 0,
+    };
     if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {
         unpack_zip(archive, dest, &mut budget)?;
     } else if head.starts_with(&[0x1f, 0x8b]) {
@@ -127,15 +140,20 @@ pub fn unpack(archive: &Path, dest: &Path, limits: ArchiveLimits) -> Result<u64,
 }
 
 fn unpack_zip(archive: &Path, dest: &Path, budget: &mut Budget) -> Result<(), ArchiveError> {
-    let mut zip = zip::ZipArchive::new(std::fs::File::open(archive)?).map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
+    let mut zip = zip::ZipArchive::new(std::fs::File::open(archive)?)
+        .map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
     for i in 0..zip.len() {
-        let mut entry = zip.by_index(i).map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
+        let mut entry = zip
+            .by_index(i)
+            .map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
         budget.entry()?;
         let name = entry.name().to_string();
         if entry.is_symlink() {
             return Err(ArchiveError::Link(name));
         }
-        let Some(relative) = safe_relative(&name)? else { continue };
+        let Some(relative) = safe_relative(&name)? else {
+            continue;
+        };
         let path = dest.join(relative);
         if entry.is_dir() {
             std::fs::create_dir_all(&path)?;
@@ -148,15 +166,24 @@ fn unpack_zip(archive: &Path, dest: &Path, budget: &mut Budget) -> Result<(), Ar
 
 fn unpack_tar(reader: impl Read, dest: &Path, budget: &mut Budget) -> Result<(), ArchiveError> {
     let mut tar = tar::Archive::new(reader);
-    for entry in tar.entries().map_err(|e| ArchiveError::Corrupt(e.to_string()))? {
+    for entry in tar
+        .entries()
+        .map_err(|e| ArchiveError::Corrupt(e.to_string()))?
+    {
         let mut entry = entry.map_err(|e| ArchiveError::Corrupt(e.to_string()))?;
         budget.entry()?;
-        let name = entry.path().map_err(|e| ArchiveError::Corrupt(e.to_string()))?.to_string_lossy().into_owned();
+        let name = entry
+            .path()
+            .map_err(|e| ArchiveError::Corrupt(e.to_string()))?
+            .to_string_lossy()
+            .into_owned();
         let kind = entry.header().entry_type();
         if kind.is_symlink() || kind.is_hard_link() {
             return Err(ArchiveError::Link(name));
         }
-        let Some(relative) = safe_relative(&name)? else { continue };
+        let Some(relative) = safe_relative(&name)? else {
+            continue;
+        };
         let path = dest.join(relative);
         if kind.is_dir() {
             std::fs::create_dir_all(&path)?;
@@ -176,7 +203,8 @@ mod tests {
         let file = tempfile::NamedTempFile::new().unwrap();
         let mut zip = zip::ZipWriter::new(file.reopen().unwrap());
         for (name, data) in entries {
-            zip.start_file(*name, zip::write::SimpleFileOptions::default()).unwrap();
+            zip.start_file(*name, zip::write::SimpleFileOptions::default())
+                .unwrap();
             zip.write_all(data).unwrap();
         }
         zip.finish().unwrap();
@@ -198,7 +226,10 @@ mod tests {
         let archive = zip_with(&[("a.bin", &zeros)]);
         assert!(std::fs::metadata(archive.path()).unwrap().len() < 100_000);
         let dest = tempfile::tempdir().unwrap();
-        let limits = ArchiveLimits { max_bytes: 1 << 20, max_entries: 10 };
+        let limits = ArchiveLimits {
+            max_bytes: 1 << 20,
+            max_entries: 10,
+        };
         let err = unpack(archive.path(), dest.path(), limits).unwrap_err();
         assert_eq!(err.code(), "archive_too_large");
     }
@@ -210,7 +241,10 @@ mod tests {
         std::fs::write(src.path().join("set/rgb/a.png"), b"png").unwrap();
         let archive = tempfile::NamedTempFile::new().unwrap();
         {
-            let gz = flate2::write::GzEncoder::new(archive.reopen().unwrap(), flate2::Compression::fast());
+            let gz = flate2::write::GzEncoder::new(
+                archive.reopen().unwrap(),
+                flate2::Compression::fast(),
+            );
             let mut tar = tar::Builder::new(gz);
             tar.append_dir_all("set", src.path().join("set")).unwrap();
             tar.into_inner().unwrap().finish().unwrap();
@@ -218,9 +252,17 @@ mod tests {
         let dest = tempfile::tempdir().unwrap();
         let bytes = unpack(archive.path(), dest.path(), ArchiveLimits::default()).unwrap();
         assert_eq!(bytes, 3);
-        assert_eq!(std::fs::read(dest.path().join("set/rgb/a.png")).unwrap(), b"png");
+        assert_eq!(
+            std::fs::read(dest.path().join("set/rgb/a.png")).unwrap(),
+            b"png"
+        );
         let junk = tempfile::NamedTempFile::new().unwrap();
         std::fs::write(junk.path(), b"hello, not an archive").unwrap();
-        assert_eq!(unpack(junk.path(), dest.path(), ArchiveLimits::default()).unwrap_err().code(), "archive_format_unknown");
+        assert_eq!(
+            unpack(junk.path(), dest.path(), ArchiveLimits::default())
+                .unwrap_err()
+                .code(),
+            "archive_format_unknown"
+        );
     }
 }

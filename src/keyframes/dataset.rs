@@ -27,8 +27,17 @@ pub struct DatasetError {
 }
 
 impl DatasetError {
-    pub fn new(code: &'static str, file: impl Into<Option<String>>, message: impl Into<String>) -> Self {
-        Self { code, file: file.into(), line: None, message: message.into() }
+    pub fn new(
+        code: &'static str,
+        file: impl Into<Option<String>>,
+        message: impl Into<String>,
+    ) -> Self {
+        Self {
+            code,
+            file: file.into(),
+            line: None,
+            message: message.into(),
+        }
     }
 
     pub fn at_line(mut self, line: usize) -> Self {
@@ -66,7 +75,12 @@ pub struct CameraSpec {
 
 impl CameraSpec {
     pub fn intrinsics(&self) -> Intrinsics {
-        Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy }
+        Intrinsics {
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
     }
 }
 
@@ -121,7 +135,10 @@ pub struct Manifest {
 impl Manifest {
     /// The `source.bim_sha256` the frames were rendered from, lower-cased.
     pub fn bim_sha256(&self) -> Option<String> {
-        self.source.get("bim_sha256").and_then(|v| v.as_str()).map(|s| s.to_ascii_lowercase())
+        self.source
+            .get("bim_sha256")
+            .and_then(|v| v.as_str())
+            .map(|s| s.to_ascii_lowercase())
     }
 }
 
@@ -201,10 +218,19 @@ fn dataset_root(dir: &Path) -> Result<PathBuf, DatasetError> {
         return Ok(dir.to_path_buf());
     }
     let entries: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| DatasetError::new("dataset_unreadable", None, format!("cannot read {}: {e}", dir.display())))?
+        .map_err(|e| {
+            DatasetError::new(
+                "dataset_unreadable",
+                None,
+                format!("cannot read {}: {e}", dir.display()),
+            )
+        })?
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
+        .filter(|p| {
+            !p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+        })
         .collect();
     match entries.as_slice() {
         [only] if only.is_dir() => Ok(only.clone()),
@@ -213,14 +239,22 @@ fn dataset_root(dir: &Path) -> Result<PathBuf, DatasetError> {
 }
 
 fn rel(root: &Path, path: &Path) -> String {
-    path.strip_prefix(root).unwrap_or(path).to_string_lossy().into_owned()
+    path.strip_prefix(root)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .into_owned()
 }
 
 fn open_v1(root: &Path) -> Result<Dataset, DatasetError> {
     let manifest = read_manifest(root)?;
     let frames = read_poses(root, &manifest)?;
     let spaces = read_spaces(root)?;
-    let dataset = Dataset { root: root.to_path_buf(), manifest, frames, spaces };
+    let dataset = Dataset {
+        root: root.to_path_buf(),
+        manifest,
+        frames,
+        spaces,
+    };
     validate_files(&dataset)?;
     Ok(dataset)
 }
@@ -232,34 +266,62 @@ fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| {
         DatasetError::new("manifest_invalid", Some(file.clone()), e.to_string()).at_line(e.line())
     })?;
-    let bad = |message: String| Err(DatasetError::new("manifest_invalid", Some(file.clone()), message));
+    let bad = |message: String| {
+        Err(DatasetError::new(
+            "manifest_invalid",
+            Some(file.clone()),
+            message,
+        ))
+    };
     if manifest.format != "bimloc-keyframes" {
-        return bad(format!("format is {:?}, expected \"bimloc-keyframes\"", manifest.format));
+        return bad(format!(
+            "format is {:?}, expected \"bimloc-keyframes\"",
+            manifest.format
+        ));
     }
     if manifest.version != 1 {
         return Err(DatasetError::new(
             "unsupported_version",
             Some(file),
-            format!("version {} is not supported (this service reads version 1)", manifest.version),
+            format!(
+                "version {} is not supported (this service reads version 1)",
+                manifest.version
+            ),
         ));
     }
     if manifest.units != "m" {
-        return bad(format!("units {:?} are not supported, only \"m\"", manifest.units));
+        return bad(format!(
+            "units {:?} are not supported, only \"m\"",
+            manifest.units
+        ));
     }
     if manifest.camera.model != "pinhole" {
-        return bad(format!("camera model {:?} is not supported, only \"pinhole\"", manifest.camera.model));
+        return bad(format!(
+            "camera model {:?} is not supported, only \"pinhole\"",
+            manifest.camera.model
+        ));
     }
     let camera = &manifest.camera;
     if camera.width == 0 || camera.height == 0 || camera.width > 16384 || camera.height > 16384 {
-        return bad(format!("camera size {}x{} is out of range", camera.width, camera.height));
+        return bad(format!(
+            "camera size {}x{} is out of range",
+            camera.width, camera.height
+        ));
     }
     if let Err(e) = camera.intrinsics().validate(camera.width, camera.height) {
-        return Err(DatasetError::new("intrinsics_invalid", Some(file), format!("camera: {e}")));
+        return Err(DatasetError::new(
+            "intrinsics_invalid",
+            Some(file),
+            format!("camera: {e}"),
+        ));
     }
     match &manifest.depth {
         Some(depth) => {
             if depth.kind != "z" {
-                return bad(format!("depth kind {:?} is not supported, only \"z\" (planar depth)", depth.kind));
+                return bad(format!(
+                    "depth kind {:?} is not supported, only \"z\" (planar depth)",
+                    depth.kind
+                ));
             }
             if !(depth.scale.is_finite() && depth.scale > 0.0) {
                 return bad(format!("depth scale {} must be positive", depth.scale));
@@ -276,7 +338,9 @@ fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
 /// Is `name` a valid frame name (`[A-Za-z0-9._-]{1,128}`)?
 pub fn valid_frame_name(name: &str) -> bool {
     (1..=128).contains(&name.len())
-        && name.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'))
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'))
         && name != "."
         && name != ".."
 }
@@ -285,27 +349,59 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
     let file = "poses.csv".to_string();
     let path = root.join(&file);
     if !path.is_file() {
-        return Err(DatasetError::new("poses_missing", Some(file), "poses.csv is missing"));
+        return Err(DatasetError::new(
+            "poses_missing",
+            Some(file),
+            "poses.csv is missing",
+        ));
     }
-    let csv_err = |line: usize, message: String| DatasetError::new("csv_invalid", Some(file.clone()), message).at_line(line);
+    let csv_err = |line: usize, message: String| {
+        DatasetError::new("csv_invalid", Some(file.clone()), message).at_line(line)
+    };
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_path(&path)
         .map_err(|e| csv_err(1, e.to_string()))?;
-    let headers = reader.headers().map_err(|e| csv_err(1, e.to_string()))?.clone();
+    let headers = reader
+        .headers()
+        .map_err(|e| csv_err(1, e.to_string()))?
+        .clone();
     let required = ["name", "x", "y", "z", "qw", "qx", "qy", "qz"];
     let leading: Vec<&str> = headers.iter().take(required.len()).collect();
     if leading != required {
-        return Err(csv_err(1, format!("header must start with {}, found {}", required.join(","), leading.join(","))));
+        return Err(csv_err(
+            1,
+            format!(
+                "header must start with {}, found {}",
+                required.join(","),
+                leading.join(",")
+            ),
+        ));
     }
     let column = |name: &str| headers.iter().position(|h| h == name);
-    let intrinsic_columns: Vec<Option<usize>> = ["fx", "fy", "cx", "cy"].iter().map(|c| column(c)).collect();
+    let intrinsic_columns: Vec<Option<usize>> =
+        ["fx", "fy", "cx", "cy"].iter().map(|c| column(c)).collect();
     let per_frame_intrinsics = match intrinsic_columns.iter().filter(|c| c.is_some()).count() {
         0 => None,
-        4 => Some(intrinsic_columns.iter().map(|c| c.unwrap()).collect::<Vec<_>>()),
-        _ => return Err(csv_err(1, "per-frame intrinsics need all four columns fx,fy,cx,cy".into())),
+        4 => Some(
+            intrinsic_columns
+                .iter()
+                .map(|c| c.unwrap())
+                .collect::<Vec<_>>(),
+        ),
+        _ => {
+            return Err(csv_err(
+                1,
+                "per-frame intrinsics need all four columns fx,fy,cx,cy".into(),
+            ));
+        }
     };
-    let (space_col, storey_col, path_col, index_col) = (column("space"), column("storey"), column("path"), column("index"));
+    let (space_col, storey_col, path_col, index_col) = (
+        column("space"),
+        column("storey"),
+        column("path"),
+        column("index"),
+    );
     let camera = &manifest.camera;
     let depth = manifest.depth.as_ref();
     let mut names = HashSet::new();
@@ -315,9 +411,12 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
         let record = record.map_err(|e| csv_err(line, e.to_string()))?;
         let number = |index: usize| -> Result<f64, DatasetError> {
             let text = record.get(index).unwrap_or("");
-            let value: f64 = text
-                .parse()
-                .map_err(|_| csv_err(line, format!("column {}: {text:?} is not a number", &headers[index])))?;
+            let value: f64 = text.parse().map_err(|_| {
+                csv_err(
+                    line,
+                    format!("column {}: {text:?} is not a number", &headers[index]),
+                )
+            })?;
             if !value.is_finite() {
                 return Err(DatasetError::new(
                     "pose_invalid",
@@ -330,30 +429,66 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
         };
         let name = record.get(0).unwrap_or("").to_string();
         if !valid_frame_name(&name) {
-            return Err(csv_err(line, format!("frame name {name:?} is not [A-Za-z0-9._-]{{1,128}}")));
+            return Err(csv_err(
+                line,
+                format!("frame name {name:?} is not [A-Za-z0-9._-]{{1,128}}"),
+            ));
         }
         if !names.insert(name.clone()) {
-            return Err(DatasetError::new("duplicate_name", Some(file.clone()), format!("frame {name} appears twice"))
-                .at_line(line));
+            return Err(DatasetError::new(
+                "duplicate_name",
+                Some(file.clone()),
+                format!("frame {name} appears twice"),
+            )
+            .at_line(line));
         }
         let position = Point3::new(number(1)?, number(2)?, number(3)?);
-        let quaternion = Quaternion { qw: number(4)?, qx: number(5)?, qy: number(6)?, qz: number(7)? };
-        let orientation = quaternion.to_unit(Quaternion::UNIT_TOLERANCE).map_err(|e| {
-            DatasetError::new("pose_invalid", Some(file.clone()), format!("frame {name}: {e}")).at_line(line)
-        })?;
+        let quaternion = Quaternion {
+            qw: number(4)?,
+            qx: number(5)?,
+            qy: number(6)?,
+            qz: number(7)?,
+        };
+        let orientation = quaternion
+            .to_unit(Quaternion::UNIT_TOLERANCE)
+            .map_err(|e| {
+                DatasetError::new(
+                    "pose_invalid",
+                    Some(file.clone()),
+                    format!("frame {name}: {e}"),
+                )
+                .at_line(line)
+            })?;
         let intrinsics = match &per_frame_intrinsics {
             Some(cols) => {
-                let k = Intrinsics { fx: number(cols[0])?, fy: number(cols[1])?, cx: number(cols[2])?, cy: number(cols[3])? };
+                let k = Intrinsics {
+                    fx: number(cols[0])?,
+                    fy: number(cols[1])?,
+                    cx: number(cols[2])?,
+                    cy: number(cols[3])?,
+                };
                 k.validate(camera.width, camera.height).map_err(|e| {
-                    DatasetError::new("intrinsics_invalid", Some(file.clone()), format!("frame {name}: {e}")).at_line(line)
+                    DatasetError::new(
+                        "intrinsics_invalid",
+                        Some(file.clone()),
+                        format!("frame {name}: {e}"),
+                    )
+                    .at_line(line)
                 })?;
                 k
             }
             None => camera.intrinsics(),
         };
-        let text = |col: Option<usize>| col.and_then(|c| record.get(c)).filter(|s| !s.is_empty()).map(str::to_string);
+        let text = |col: Option<usize>| {
+            col.and_then(|c| record.get(c))
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+        };
         let index = match text(index_col) {
-            Some(t) => Some(t.parse::<i64>().map_err(|_| csv_err(line, format!("column index: {t:?} is not an integer")))?),
+            Some(t) => Some(
+                t.parse::<i64>()
+                    .map_err(|_| csv_err(line, format!("column index: {t:?} is not an integer")))?,
+            ),
             None => None,
         };
         let rgb = ["png", "jpg", "jpeg"]
@@ -361,8 +496,12 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
             .map(|ext| root.join("rgb").join(format!("{name}.{ext}")))
             .find(|p| p.is_file())
             .ok_or_else(|| {
-                DatasetError::new("file_missing", Some(format!("rgb/{name}.png")), format!("frame {name} has no image in rgb/ (.png or .jpg)"))
-                    .at_line(line)
+                DatasetError::new(
+                    "file_missing",
+                    Some(format!("rgb/{name}.png")),
+                    format!("frame {name} has no image in rgb/ (.png or .jpg)"),
+                )
+                .at_line(line)
             })?;
         let depth = match depth {
             Some(spec) => {
@@ -372,7 +511,11 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
                 };
                 let path = root.join("depth").join(format!("{name}.{ext}"));
                 if path.is_file() {
-                    Some(DepthFile { path, encoding: spec.encoding, scale: spec.scale })
+                    Some(DepthFile {
+                        path,
+                        encoding: spec.encoding,
+                        scale: spec.scale,
+                    })
                 } else if manifest.role == Role::Keyframes {
                     return Err(DatasetError::new(
                         "file_missing",
@@ -400,7 +543,11 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
         });
     }
     if frames.is_empty() {
-        return Err(DatasetError::new("dataset_empty", Some(file), "poses.csv lists no frames"));
+        return Err(DatasetError::new(
+            "dataset_empty",
+            Some(file),
+            "poses.csv lists no frames",
+        ));
     }
     Ok(frames)
 }
@@ -411,16 +558,23 @@ fn read_spaces(root: &Path) -> Result<Vec<SpaceRecord>, DatasetError> {
     if !path.is_file() {
         return Ok(Vec::new());
     }
-    let bytes = std::fs::read(&path).map_err(|e| DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()))?;
-    let spaces: SpacesFile = serde_json::from_slice(&bytes)
-        .map_err(|e| DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()).at_line(e.line()))?;
+    let bytes = std::fs::read(&path)
+        .map_err(|e| DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()))?;
+    let spaces: SpacesFile = serde_json::from_slice(&bytes).map_err(|e| {
+        DatasetError::new("spaces_invalid", Some(file.clone()), e.to_string()).at_line(e.line())
+    })?;
     for space in &spaces.spaces {
-        let finite = space.footprint.iter().flatten().all(|v| v.is_finite()) && space.z_min.is_finite() && space.z_max.is_finite();
+        let finite = space.footprint.iter().flatten().all(|v| v.is_finite())
+            && space.z_min.is_finite()
+            && space.z_max.is_finite();
         if space.footprint.len() < 3 || !finite || space.z_max < space.z_min {
             return Err(DatasetError::new(
                 "spaces_invalid",
                 Some(file),
-                format!("space {}: footprint needs at least 3 finite vertices and z_min <= z_max", space.number),
+                format!(
+                    "space {}: footprint needs at least 3 finite vertices and z_min <= z_max",
+                    space.number
+                ),
             ));
         }
     }
@@ -431,43 +585,57 @@ fn read_spaces(root: &Path) -> Result<Vec<SpaceRecord>, DatasetError> {
 pub fn validate_files(dataset: &Dataset) -> Result<(), DatasetError> {
     for frame in &dataset.frames {
         let rgb_name = rel(&dataset.root, &frame.rgb);
-        let (w, h, _) = image_header(&frame.rgb).map_err(|e| DatasetError::new("image_invalid", Some(rgb_name.clone()), e))?;
+        let (w, h, _) = image_header(&frame.rgb)
+            .map_err(|e| DatasetError::new("image_invalid", Some(rgb_name.clone()), e))?;
         if (w, h) != (frame.width, frame.height) {
             return Err(DatasetError::new(
                 "image_size_mismatch",
                 Some(rgb_name),
-                format!("image is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+                format!(
+                    "image is {w}x{h}, the intrinsics are for {}x{}",
+                    frame.width, frame.height
+                ),
             ));
         }
         if let Some(depth) = &frame.depth {
             let depth_name = rel(&dataset.root, &depth.path);
             match depth.encoding {
                 DepthEncoding::Png16 => {
-                    let (w, h, color) =
-                        image_header(&depth.path).map_err(|e| DatasetError::new("depth_invalid", Some(depth_name.clone()), e))?;
+                    let (w, h, color) = image_header(&depth.path).map_err(|e| {
+                        DatasetError::new("depth_invalid", Some(depth_name.clone()), e)
+                    })?;
                     if color != image::ColorType::L16 {
                         return Err(DatasetError::new(
                             "depth_encoding_mismatch",
                             Some(depth_name),
-                            format!("depth must be a 16-bit one-channel PNG (png16), found {color:?}"),
+                            format!(
+                                "depth must be a 16-bit one-channel PNG (png16), found {color:?}"
+                            ),
                         ));
                     }
                     if (w, h) != (frame.width, frame.height) {
                         return Err(DatasetError::new(
                             "image_size_mismatch",
                             Some(depth_name),
-                            format!("depth is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+                            format!(
+                                "depth is {w}x{h}, the intrinsics are for {}x{}",
+                                frame.width, frame.height
+                            ),
                         ));
                     }
                 }
                 DepthEncoding::Npy => {
-                    let (h, w) = super::depth::npy_shape(&depth.path)
-                        .map_err(|e| DatasetError::new("depth_encoding_mismatch", Some(depth_name.clone()), e))?;
+                    let (h, w) = super::depth::npy_shape(&depth.path).map_err(|e| {
+                        DatasetError::new("depth_encoding_mismatch", Some(depth_name.clone()), e)
+                    })?;
                     if (w, h) != (frame.width as usize, frame.height as usize) {
                         return Err(DatasetError::new(
                             "image_size_mismatch",
                             Some(depth_name),
-                            format!("depth is {w}x{h}, the intrinsics are for {}x{}", frame.width, frame.height),
+                            format!(
+                                "depth is {w}x{h}, the intrinsics are for {}x{}",
+                                frame.width, frame.height
+                            ),
                         ));
                     }
                 }
@@ -483,7 +651,9 @@ fn image_header(path: &Path) -> Result<(u32, u32, image::ColorType), String> {
         .map_err(|e| e.to_string())?
         .with_guessed_format()
         .map_err(|e| e.to_string())?;
-    let decoder = reader.into_decoder().map_err(|e| format!("not a readable PNG or JPEG: {e}"))?;
+    let decoder = reader
+        .into_decoder()
+        .map_err(|e| format!("not a readable PNG or JPEG: {e}"))?;
     let (w, h) = decoder.dimensions();
     Ok((w, h, decoder.color_type()))
 }

@@ -36,20 +36,41 @@ pub fn decode(bytes: &[u8], encoding: DepthEncoding, scale: f64) -> Result<Depth
             let decoded = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
                 .map_err(|e| format!("not a PNG: {e}"))?;
             let image::DynamicImage::ImageLuma16(gray) = decoded else {
-                return Err(format!("depth must be a 16-bit one-channel PNG, found {:?}", decoded.color()));
+                return Err(format!(
+                    "depth must be a 16-bit one-channel PNG, found {:?}",
+                    decoded.color()
+                ));
             };
             let (width, height) = gray.dimensions();
-            let metres = gray.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect();
-            Ok(DepthMap { width, height, metres })
+            let metres = gray
+                .into_raw()
+                .into_iter()
+                .map(|v| (v as f64 * scale) as f32)
+                .collect();
+            Ok(DepthMap {
+                width,
+                height,
+                metres,
+            })
         }
         DepthEncoding::Npy => {
             let (shape, data) = parse_npy_f32(bytes)?;
             let (height, width) = shape;
             let metres = data
                 .into_iter()
-                .map(|v| if v.is_finite() && v > 0.0 { (v as f64 * scale) as f32 } else { 0.0 })
+                .map(|v| {
+                    if v.is_finite() && v > 0.0 {
+                        (v as f64 * scale) as f32
+                    } else {
+                        0.0
+                    }
+                })
                 .collect();
-            Ok(DepthMap { width: width as u32, height: height as u32, metres })
+            Ok(DepthMap {
+                width: width as u32,
+                height: height as u32,
+                metres,
+            })
         }
     }
 }
@@ -77,15 +98,22 @@ fn parse_npy_header(bytes: &[u8]) -> Result<((usize, usize), usize), String> {
             if bytes.len() < 12 {
                 return Err("truncated .npy header".into());
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         _ => return Err(format!(".npy format version {major} is not supported")),
     };
-    let header = bytes.get(start..start + header_len).ok_or("truncated .npy header")?;
+    let header = bytes
+        .get(start..start + header_len)
+        .ok_or("truncated .npy header")?;
     let header = std::str::from_utf8(header).map_err(|_| "the .npy header is not text")?;
     let descr = dict_value(header, "descr").ok_or("the .npy header has no descr")?;
     if !descr.contains("<f4") {
-        return Err(format!("depth .npy must hold little-endian float32 ('<f4'), found {descr}"));
+        return Err(format!(
+            "depth .npy must hold little-endian float32 ('<f4'), found {descr}"
+        ));
     }
     if dict_value(header, "fortran_order").is_some_and(|v| v.trim().starts_with("True")) {
         return Err("depth .npy must be C-ordered".into());
@@ -97,11 +125,18 @@ fn parse_npy_header(bytes: &[u8]) -> Result<((usize, usize), usize), String> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|_| format!("bad .npy shape ({inner})")))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| format!("bad .npy shape ({inner})"))
+        })
         .collect::<Result<_, _>>()?;
     let shape = match dims.as_slice() {
         [h, w] | [h, w, 1] => (*h, *w),
-        _ => return Err(format!("depth .npy must have shape (H, W) or (H, W, 1), found ({inner})")),
+        _ => {
+            return Err(format!(
+                "depth .npy must have shape (H, W) or (H, W, 1), found ({inner})"
+            ));
+        }
     };
     Ok((shape, start + header_len))
 }
@@ -127,15 +162,28 @@ fn parse_npy_f32(bytes: &[u8]) -> Result<((usize, usize), Vec<f32>), String> {
     let ((h, w), offset) = parse_npy_header(bytes)?;
     let data = &bytes[offset..];
     if data.len() != h * w * 4 {
-        return Err(format!("depth .npy holds {} bytes of data, shape needs {}", data.len(), h * w * 4));
+        return Err(format!(
+            "depth .npy holds {} bytes of data, shape needs {}",
+            data.len(),
+            h * w * 4
+        ));
     }
-    let values = data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let values = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     Ok(((h, w), values))
 }
 
 /// Writes a float32 `.npy` (format 1.0) of shape (height, width). For tests and converters.
-pub fn write_npy_f32(path: &Path, width: usize, height: usize, values: &[f32]) -> std::io::Result<()> {
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({height}, {width}), }}");
+pub fn write_npy_f32(
+    path: &Path,
+    width: usize,
+    height: usize,
+    values: &[f32],
+) -> std::io::Result<()> {
+    let mut header =
+        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({height}, {width}), }}");
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
     }
@@ -174,20 +222,33 @@ mod tests {
         bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
         bytes.extend_from_slice(header.as_bytes());
         bytes.extend_from_slice(&[0u8; 8]);
-        assert!(decode(&bytes, DepthEncoding::Npy, 1.0).unwrap_err().contains("float32"));
+        assert!(
+            decode(&bytes, DepthEncoding::Npy, 1.0)
+                .unwrap_err()
+                .contains("float32")
+        );
     }
 
     #[test]
     fn png16_scale() {
-        let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![1500u16, 0]).unwrap();
+        let img =
+            image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![1500u16, 0]).unwrap();
         let mut bytes = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).unwrap();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
         let map = decode(&bytes, DepthEncoding::Png16, 0.001).unwrap();
         assert!((map.metres[0] - 1.5).abs() < 1e-6);
         assert_eq!(map.at(1, 0), None);
         let rgb = image::RgbImage::new(2, 1);
         let mut bytes = Vec::new();
-        rgb.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).unwrap();
+        rgb.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
         assert!(decode(&bytes, DepthEncoding::Png16, 0.001).is_err());
     }
 }

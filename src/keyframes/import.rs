@@ -28,11 +28,19 @@ pub struct ImportError {
 
 impl ImportError {
     fn client(code: &'static str, message: impl Into<String>) -> Self {
-        Self { code, message: message.into(), client: true }
+        Self {
+            code,
+            message: message.into(),
+            client: true,
+        }
     }
 
     fn server(message: impl std::fmt::Display) -> Self {
-        Self { code: "import_failed", message: message.to_string(), client: false }
+        Self {
+            code: "import_failed",
+            message: message.to_string(),
+            client: false,
+        }
     }
 }
 
@@ -76,7 +84,9 @@ impl Default for ImportOptions {
             force: false,
             archive_limits: ArchiveLimits::default(),
             features: FeatureConfig::default(),
-            threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
+            threads: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2),
             chunk: 16,
         }
     }
@@ -90,15 +100,28 @@ pub struct Prepared {
 
 /// Unpacks `source` when it is a file (zip, tar, tar.gz) into a temporary directory under
 /// `work_dir`, and opens and validates the dataset. Blocking: call off the async threads.
-pub fn prepare(source: &Path, work_dir: &Path, options: &ImportOptions) -> Result<Prepared, ImportError> {
+pub fn prepare(
+    source: &Path,
+    work_dir: &Path,
+    options: &ImportOptions,
+) -> Result<Prepared, ImportError> {
     if source.is_dir() {
-        return Ok(Prepared { dataset: dataset::open(source)?, _unpacked: None });
+        return Ok(Prepared {
+            dataset: dataset::open(source)?,
+            _unpacked: None,
+        });
     }
     std::fs::create_dir_all(work_dir).map_err(ImportError::server)?;
-    let unpacked = tempfile::Builder::new().prefix("bimloc-import-").tempdir_in(work_dir).map_err(ImportError::server)?;
+    let unpacked = tempfile::Builder::new()
+        .prefix("bimloc-import-")
+        .tempdir_in(work_dir)
+        .map_err(ImportError::server)?;
     archive::unpack(source, unpacked.path(), options.archive_limits)?;
     let dataset = dataset::open(unpacked.path())?;
-    Ok(Prepared { dataset, _unpacked: Some(unpacked) })
+    Ok(Prepared {
+        dataset,
+        _unpacked: Some(unpacked),
+    })
 }
 
 /// Progress of a running import: phase, done, total.
@@ -126,20 +149,7 @@ pub async fn run(
 ) -> Result<ImportSummary, ImportError> {
     let started = std::time::Instant::now();
     let dataset = Arc::new(prepared.dataset);
-    if dataset.manifest.role != Role::Keyframes {
-        return Err(ImportError::client("wrong_role", "manifest.json: role is \"queries\"; only a keyframes set can be imported"));
-    }
-    if let (Some(project_sha), Some(dataset_sha)) = (store::bim::sha256(pool, project_id).await?, dataset.manifest.bim_sha256()) {
-        if project_sha != dataset_sha && !options.force {
-            return Err(ImportError::client(
-                "bim_mismatch",
-                format!(
-                    "manifest.json: source.bim_sha256 is {dataset_sha}, but the project's BIM model is {project_sha}; \
-                     the keyframes were rendered from another file (use force to import anyway)"
-                ),
-            ));
-        }
-    }
+    check(pool, project_id, &dataset, options.force).await?;
     let manifest_json = serde_json::to_value(&dataset.manifest).map_err(ImportError::server)?;
     let config_json = serde_json::to_value(options.features).map_err(ImportError::server)?;
     let set_id = store::keyframes::create_staging(
@@ -216,24 +226,37 @@ async fn fill_and_activate(
     Ok((count, spaces.map(|s| s.len()), counts))
 }
 
-fn process_frame(root: &Path, frame: &dataset::Frame, features: &FeatureConfig) -> Result<NewKeyframe, ImportError> {
+fn process_frame(
+    root: &Path,
+    frame: &dataset::Frame,
+    features: &FeatureConfig,
+) -> Result<NewKeyframe, ImportError> {
     let rel = |p: &PathBuf| p.strip_prefix(root).unwrap_or(p).display().to_string();
     let image = std::fs::read(&frame.rgb).map_err(ImportError::server)?;
     let image_format = match image::guess_format(&image) {
         Ok(image::ImageFormat::Png) => "png",
         Ok(image::ImageFormat::Jpeg) => "jpeg",
-        _ => return Err(ImportError::client("image_invalid", format!("{}: not a PNG or JPEG", rel(&frame.rgb)))),
+        _ => {
+            return Err(ImportError::client(
+                "image_invalid",
+                format!("{}: not a PNG or JPEG", rel(&frame.rgb)),
+            ));
+        }
     };
     let rgb = image::load_from_memory(&image)
         .map_err(|e| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb))))?
         .into_rgb8();
-    let depth_file = frame
-        .depth
-        .as_ref()
-        .ok_or_else(|| ImportError::client("file_missing", format!("keyframe {} has no depth", frame.name)))?;
+    let depth_file = frame.depth.as_ref().ok_or_else(|| {
+        ImportError::client(
+            "file_missing",
+            format!("keyframe {} has no depth", frame.name),
+        )
+    })?;
     let depth_bytes = std::fs::read(&depth_file.path).map_err(ImportError::server)?;
-    let depth_map = depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale)
-        .map_err(|e| ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path))))?;
+    let depth_map =
+        depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale).map_err(|e| {
+            ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path)))
+        })?;
     let extracted = extract_keyframe_features(&rgb, &depth_map, frame, features)
         .map_err(|e| ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb))))?;
     let depth_format = match depth_file.encoding {
@@ -255,4 +278,93 @@ fn process_frame(root: &Path, frame: &dataset::Frame, features: &FeatureConfig) 
         depth: Some((depth_format, depth_file.scale, depth_bytes)),
         features: extracted,
     })
+}
+
+/// Checks that the prepared dataset may be imported into `project_id`: it is a keyframe set, and
+/// it was rendered from the project's BIM model (unless `force`). Cheap; [`run`] repeats it.
+pub async fn check(
+    pool: &Pool,
+    project_id: &str,
+    dataset: &Dataset,
+    force: bool,
+) -> Result<(), ImportError> {
+    if dataset.manifest.role != Role::Keyframes {
+        return Err(ImportError::client(
+            "wrong_role",
+            "manifest.json: role is \"queries\"; only a keyframes set can be imported",
+        ));
+    }
+    if let (Some(project_sha), Some(dataset_sha)) = (
+        store::bim::sha256(pool, project_id).await?,
+        dataset.manifest.bim_sha256(),
+    ) {
+        if project_sha != dataset_sha && !force {
+            return Err(ImportError::client(
+                "bim_mismatch",
+                format!(
+                    "manifest.json: source.bim_sha256 is {dataset_sha}, but the project's BIM model is {project_sha}; \
+                     the keyframes were rendered from another file (use force to import anyway)"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Runs [`run`] as a background job recorded in the `job` table: `queued` until `gate` gives a
+/// permit (one import at a time), then `running` with progress, then `succeeded` with the
+/// summary or `failed` with the error's code and message. Returns the job as created.
+pub async fn spawn_job(
+    pool: Pool,
+    project_id: String,
+    prepared: Prepared,
+    options: ImportOptions,
+    gate: Arc<tokio::sync::Semaphore>,
+) -> Result<store::jobs::Job, sqlx::Error> {
+    let job = store::jobs::create(&pool, "keyframe_import", Some(&project_id)).await?;
+    let job_id = job.id.clone();
+    tokio::spawn(async move {
+        let _permit = gate.acquire_owned().await;
+        if let Err(e) = store::jobs::set_running(&pool, &job_id).await {
+            tracing::error!(%job_id, error = %e, "could not mark the import job running");
+        }
+        // Progress: the extraction threads publish the latest value, one task writes it.
+        let (tx, mut rx) = tokio::sync::watch::channel(("queued", 0u64, 0u64));
+        let progress: ProgressFn = Arc::new(move |phase, done, total| {
+            let _ = tx.send((phase, done, total));
+        });
+        let writer_pool = pool.clone();
+        let writer_job = job_id.clone();
+        let writer = tokio::spawn(async move {
+            while rx.changed().await.is_ok() {
+                let (phase, done, total) = *rx.borrow_and_update();
+                if let Err(e) =
+                    store::jobs::set_progress(&writer_pool, &writer_job, phase, done, total).await
+                {
+                    tracing::warn!(job_id = %writer_job, error = %e, "could not record import progress");
+                }
+            }
+        });
+        let outcome = run(&pool, &project_id, prepared, &options, progress).await;
+        let _ = writer.await; // the sender is gone with `progress`: the writer ends after the last value
+        let recorded = match &outcome {
+            Ok(summary) => {
+                tracing::info!(%job_id, project = %project_id, keyframes = summary.keyframes, seconds = summary.seconds, "keyframes imported");
+                store::jobs::succeed(
+                    &pool,
+                    &job_id,
+                    &serde_json::to_value(summary).unwrap_or_default(),
+                )
+                .await
+            }
+            Err(e) => {
+                tracing::warn!(%job_id, project = %project_id, code = e.code, error = %e.message, "keyframe import failed");
+                store::jobs::fail(&pool, &job_id, e.code, &e.message).await
+            }
+        };
+        if let Err(e) = recorded {
+            tracing::error!(%job_id, error = %e, "could not record the import job's outcome");
+        }
+    });
+    Ok(job)
 }

@@ -12,7 +12,9 @@ use std::path::Path;
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 use serde::Deserialize;
 
-use super::dataset::{CameraSpec, Dataset, DatasetError, DepthEncoding, DepthFile, Frame, Manifest, Role};
+use super::dataset::{
+    CameraSpec, Dataset, DatasetError, DepthEncoding, DepthFile, Frame, Manifest, Role,
+};
 use crate::geometry::{Intrinsics, WorldFromCamera, opencv_from_gl_camera};
 
 /// `camera_params_NNNN.json`, the fields we use.
@@ -40,7 +42,10 @@ fn frame_ids(dir: &Path) -> std::io::Result<Vec<String>> {
         .filter_map(|e| e.ok())
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
-            let id = name.strip_prefix("camera_params_")?.strip_suffix(".json")?.to_string();
+            let id = name
+                .strip_prefix("camera_params_")?
+                .strip_suffix(".json")?
+                .to_string();
             id.bytes().all(|b| b.is_ascii_digit()).then_some(id)
         })
         .collect();
@@ -55,18 +60,32 @@ fn frame_ids(dir: &Path) -> std::io::Result<Vec<String>> {
 /// is the USD camera's pose, whose translation is scaled to metres and whose axes are turned to
 /// OpenCV's by [`opencv_from_gl_camera`]. The projection (also transposed) gives
 /// `fx = P[0][0] * W / 2`, `fy = P[1][1] * H / 2`; the principal point is the image centre.
-pub fn world_from_camera_from_replicator(params: &ReplicatorCameraParams) -> Result<(WorldFromCamera, Intrinsics), String> {
+pub fn world_from_camera_from_replicator(
+    params: &ReplicatorCameraParams,
+) -> Result<(WorldFromCamera, Intrinsics), String> {
     if params.camera_view_transform.len() != 16 || params.camera_projection.len() != 16 {
         return Err("cameraViewTransform and cameraProjection need 16 numbers each".into());
     }
-    if !params.camera_view_transform.iter().chain(&params.camera_projection).all(|v| v.is_finite()) {
+    if !params
+        .camera_view_transform
+        .iter()
+        .chain(&params.camera_projection)
+        .all(|v| v.is_finite())
+    {
         return Err("camera matrices hold non-finite numbers".into());
     }
     let view = Matrix4::from_row_slice(&params.camera_view_transform).transpose();
     let rotation: Matrix3<f64> = view.fixed_view::<3, 3>(0, 0).into_owned();
     let det = rotation.determinant();
-    if (det - 1.0).abs() > 1e-3 || (rotation.transpose() * rotation - Matrix3::identity()).abs().max() > 1e-3 {
-        return Err(format!("cameraViewTransform's rotation is not orthonormal (det {det:.6})"));
+    if (det - 1.0).abs() > 1e-3
+        || (rotation.transpose() * rotation - Matrix3::identity())
+            .abs()
+            .max()
+            > 1e-3
+    {
+        return Err(format!(
+            "cameraViewTransform's rotation is not orthonormal (det {det:.6})"
+        ));
     }
     let camera_from_world_gl = Isometry3::from_parts(
         Translation3::from(view.fixed_view::<3, 1>(0, 3).into_owned()),
@@ -88,24 +107,42 @@ pub fn world_from_camera_from_replicator(params: &ReplicatorCameraParams) -> Res
 /// Reads BasicWriter output into a validated [`Dataset`] (role `keyframes`; depth from
 /// `distance_to_image_plane`).
 pub fn open_replicator(root: &Path) -> Result<Dataset, DatasetError> {
-    let ids = frame_ids(root).map_err(|e| DatasetError::new("dataset_unreadable", None, e.to_string()))?;
+    let ids = frame_ids(root)
+        .map_err(|e| DatasetError::new("dataset_unreadable", None, e.to_string()))?;
     let mut frames = Vec::new();
     let mut camera: Option<CameraSpec> = None;
     for id in ids {
         let params_name = format!("camera_params_{id}.json");
-        let bytes = std::fs::read(root.join(&params_name))
-            .map_err(|e| DatasetError::new("file_missing", Some(params_name.clone()), e.to_string()))?;
-        let params: ReplicatorCameraParams = serde_json::from_slice(&bytes)
-            .map_err(|e| DatasetError::new("camera_params_invalid", Some(params_name.clone()), e.to_string()).at_line(e.line()))?;
-        let (world_from_camera, intrinsics) = world_from_camera_from_replicator(&params)
-            .map_err(|e| DatasetError::new("camera_params_invalid", Some(params_name.clone()), e))?;
+        let bytes = std::fs::read(root.join(&params_name)).map_err(|e| {
+            DatasetError::new("file_missing", Some(params_name.clone()), e.to_string())
+        })?;
+        let params: ReplicatorCameraParams = serde_json::from_slice(&bytes).map_err(|e| {
+            DatasetError::new(
+                "camera_params_invalid",
+                Some(params_name.clone()),
+                e.to_string(),
+            )
+            .at_line(e.line())
+        })?;
+        let (world_from_camera, intrinsics) =
+            world_from_camera_from_replicator(&params).map_err(|e| {
+                DatasetError::new("camera_params_invalid", Some(params_name.clone()), e)
+            })?;
         let [width, height] = params.render_product_resolution;
-        intrinsics
-            .validate(width, height)
-            .map_err(|e| DatasetError::new("intrinsics_invalid", Some(params_name.clone()), e.to_string()))?;
+        intrinsics.validate(width, height).map_err(|e| {
+            DatasetError::new(
+                "intrinsics_invalid",
+                Some(params_name.clone()),
+                e.to_string(),
+            )
+        })?;
         let rgb = root.join(format!("rgb_{id}.png"));
         if !rgb.is_file() {
-            return Err(DatasetError::new("file_missing", Some(format!("rgb_{id}.png")), format!("frame {id} has no image")));
+            return Err(DatasetError::new(
+                "file_missing",
+                Some(format!("rgb_{id}.png")),
+                format!("frame {id} has no image"),
+            ));
         }
         let depth_path = root.join(format!("distance_to_image_plane_{id}.npy"));
         if !depth_path.is_file() {
@@ -131,14 +168,19 @@ pub fn open_replicator(root: &Path) -> Result<Dataset, DatasetError> {
             width,
             height,
             rgb,
-            depth: Some(DepthFile { path: depth_path, encoding: DepthEncoding::Npy, scale: params.meters_per_scene_unit }),
+            depth: Some(DepthFile {
+                path: depth_path,
+                encoding: DepthEncoding::Npy,
+                scale: params.meters_per_scene_unit,
+            }),
             space: None,
             storey: None,
             path: None,
             index: id.parse().ok(),
         });
     }
-    let camera = camera.ok_or_else(|| DatasetError::new("dataset_empty", None, "no Replicator frames found"))?;
+    let camera = camera
+        .ok_or_else(|| DatasetError::new("dataset_empty", None, "no Replicator frames found"))?;
     let mut source = serde_json::Map::new();
     source.insert("renderer".into(), "isaac-sim replicator basicwriter".into());
     let manifest = Manifest {
@@ -147,10 +189,19 @@ pub fn open_replicator(root: &Path) -> Result<Dataset, DatasetError> {
         role: Role::Keyframes,
         units: "m".into(),
         camera,
-        depth: Some(super::dataset::DepthSpec { encoding: DepthEncoding::Npy, scale: 1.0, kind: "z".into() }),
+        depth: Some(super::dataset::DepthSpec {
+            encoding: DepthEncoding::Npy,
+            scale: 1.0,
+            kind: "z".into(),
+        }),
         source,
     };
-    let dataset = Dataset { root: root.to_path_buf(), manifest, frames, spaces: Vec::new() };
+    let dataset = Dataset {
+        root: root.to_path_buf(),
+        manifest,
+        frames,
+        spaces: Vec::new(),
+    };
     super::dataset::validate_files(&dataset)?;
     Ok(dataset)
 }
@@ -200,7 +251,12 @@ mod tests {
             meters_per_scene_unit: meters_per_unit,
         };
         let (pose, k) = world_from_camera_from_replicator(&params).unwrap();
-        assert!(pose.distance_to(&truth) < 1e-9, "position {:?} vs {:?}", pose.position(), truth.position());
+        assert!(
+            pose.distance_to(&truth) < 1e-9,
+            "position {:?} vs {:?}",
+            pose.position(),
+            truth.position()
+        );
         assert!(pose.angle_to_deg(&truth) < 1e-7);
         assert!((k.fx - fx).abs() < 1e-9 && (k.fy - fy).abs() < 1e-9);
         assert_eq!((k.cx, k.cy), (319.5, 239.5));
@@ -219,6 +275,10 @@ mod tests {
             render_product_resolution: [64, 48],
             meters_per_scene_unit: 1.0,
         };
-        assert!(world_from_camera_from_replicator(&params).unwrap_err().contains("orthonormal"));
+        assert!(
+            world_from_camera_from_replicator(&params)
+                .unwrap_err()
+                .contains("orthonormal")
+        );
     }
 }

@@ -59,7 +59,10 @@ pub fn depth_at(depth: &DepthMap, uv: &Point2<f64>, config: &LiftConfig) -> Opti
         inv(ru - 1, rv - 1)? + inv(ru + 1, rv + 1)? - 2.0 * id,
         inv(ru - 1, rv + 1)? + inv(ru + 1, rv - 1)? - 2.0 * id,
     ];
-    if curvature.iter().any(|c| c.abs() > config.max_relative_curvature * id) {
+    if curvature
+        .iter()
+        .any(|c| c.abs() > config.max_relative_curvature * id)
+    {
         return None;
     }
     let (wu, wv) = (uv.x - u0 as f64, uv.y - v0 as f64);
@@ -153,16 +156,29 @@ mod tests {
     #[test]
     fn creases_are_refused() {
         // Two planes meeting at u = 32 (a room corner): continuous depth, but a kink.
-        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 31.5, cy: 23.5 };
+        let k = Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 31.5,
+            cy: 23.5,
+        };
         let mut metres = Vec::new();
         for _v in 0..48 {
             for u in 0..64 {
                 let x = (u as f64 - k.cx) / k.fx;
-                let z = if u < 32 { 3.0 / (1.0 + 0.5 * x) } else { 3.0 / (1.0 - 0.5 * x) };
+                let z = if u < 32 {
+                    3.0 / (1.0 + 0.5 * x)
+                } else {
+                    3.0 / (1.0 - 0.5 * x)
+                };
                 metres.push(z as f32);
             }
         }
-        let depth = DepthMap { width: 64, height: 48, metres };
+        let depth = DepthMap {
+            width: 64,
+            height: 48,
+            metres,
+        };
         let cfg = LiftConfig::default();
         assert!(depth_at(&depth, &Point2::new(31.7, 20.0), &cfg).is_none());
         assert!(depth_at(&depth, &Point2::new(20.0, 20.0), &cfg).is_some());

@@ -42,7 +42,11 @@ impl KeyframeFeatures {
 
     /// `uv_in_image` as little-endian f32 pairs.
     pub fn uv_blob(&self) -> Vec<u8> {
-        self.keypoints.iter().flat_map(|k| k.uv_in_image).flat_map(f32::to_le_bytes).collect()
+        self.keypoints
+            .iter()
+            .flat_map(|k| k.uv_in_image)
+            .flat_map(f32::to_le_bytes)
+            .collect()
     }
 
     /// size, angle, response, octave as little-endian f32 quadruples.
@@ -60,15 +64,33 @@ impl KeyframeFeatures {
 
     /// points_in_world as little-endian f64 triples.
     pub fn points_blob(&self) -> Vec<u8> {
-        self.points_in_world.iter().flat_map(|p| [p.x, p.y, p.z]).flat_map(f64::to_le_bytes).collect()
+        self.points_in_world
+            .iter()
+            .flat_map(|p| [p.x, p.y, p.z])
+            .flat_map(f64::to_le_bytes)
+            .collect()
     }
 
     /// Rebuilds features from their stored blobs; `None` when the blobs disagree in length.
-    pub fn from_blobs(count: usize, uv: &[u8], meta: &[u8], descriptors: &[u8], points: &[u8]) -> Option<Self> {
-        if uv.len() != count * 8 || meta.len() != count * 16 || descriptors.len() != count * 32 || points.len() != count * 24 {
+    pub fn from_blobs(
+        count: usize,
+        uv: &[u8],
+        meta: &[u8],
+        descriptors: &[u8],
+        points: &[u8],
+    ) -> Option<Self> {
+        if uv.len() != count * 8
+            || meta.len() != count * 16
+            || descriptors.len() != count * 32
+            || points.len() != count * 24
+        {
             return None;
         }
-        let f32s = |b: &[u8]| b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
+        let f32s = |b: &[u8]| {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect::<Vec<_>>()
+        };
         let uv = f32s(uv);
         let meta = f32s(meta);
         let keypoints = (0..count)
@@ -80,10 +102,22 @@ impl KeyframeFeatures {
                 octave: meta[4 * i + 3] as i32,
             })
             .collect();
-        let descriptors = descriptors.chunks_exact(32).map(|c| c.try_into().unwrap()).collect();
-        let p: Vec<f64> = points.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-        let points_in_world = (0..count).map(|i| Point3::new(p[3 * i], p[3 * i + 1], p[3 * i + 2])).collect();
-        Some(Self { keypoints, descriptors, points_in_world })
+        let descriptors = descriptors
+            .chunks_exact(32)
+            .map(|c| c.try_into().unwrap())
+            .collect();
+        let p: Vec<f64> = points
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let points_in_world = (0..count)
+            .map(|i| Point3::new(p[3 * i], p[3 * i + 1], p[3 * i + 2]))
+            .collect();
+        Some(Self {
+            keypoints,
+            descriptors,
+            points_in_world,
+        })
     }
 }
 
@@ -96,15 +130,35 @@ pub fn extract_keyframe_features(
     config: &FeatureConfig,
 ) -> Result<KeyframeFeatures, String> {
     if (depth.width, depth.height) != rgb.dimensions() {
-        return Err(format!("depth is {}x{}, image {}x{}", depth.width, depth.height, rgb.width(), rgb.height()));
+        return Err(format!(
+            "depth is {}x{}, image {}x{}",
+            depth.width,
+            depth.height,
+            rgb.width(),
+            rgb.height()
+        ));
     }
     let gray = vision::to_gray(rgb);
     let features = vision::extract_orb(&gray, &config.orb).map_err(|e| e.to_string())?;
-    let uv: Vec<Point2<f64>> =
-        features.keypoints.iter().map(|k| Point2::new(k.uv_in_image[0] as f64, k.uv_in_image[1] as f64)).collect();
-    let lifted = lift::lift_keypoints(&uv, depth, &frame.intrinsics, &frame.world_from_camera, &config.lift);
+    let uv: Vec<Point2<f64>> = features
+        .keypoints
+        .iter()
+        .map(|k| Point2::new(k.uv_in_image[0] as f64, k.uv_in_image[1] as f64))
+        .collect();
+    let lifted = lift::lift_keypoints(
+        &uv,
+        depth,
+        &frame.intrinsics,
+        &frame.world_from_camera,
+        &config.lift,
+    );
     let mut out = KeyframeFeatures::default();
-    for ((keypoint, descriptor), point) in features.keypoints.into_iter().zip(features.descriptors).zip(lifted) {
+    for ((keypoint, descriptor), point) in features
+        .keypoints
+        .into_iter()
+        .zip(features.descriptors)
+        .zip(lifted)
+    {
         if let Some(point_in_world) = point {
             out.keypoints.push(keypoint);
             out.descriptors.push(descriptor);

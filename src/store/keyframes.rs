@@ -59,7 +59,11 @@ pub async fn create_staging(
 }
 
 /// Inserts keyframes with their features into a (staging) set, in one transaction.
-pub async fn insert(pool: &Pool, set_id: &str, keyframes: &[NewKeyframe]) -> Result<(), sqlx::Error> {
+pub async fn insert(
+    pool: &Pool,
+    set_id: &str,
+    keyframes: &[NewKeyframe],
+) -> Result<(), sqlx::Error> {
     let mut tx = pool.begin().await?;
     for kf in keyframes {
         let p = kf.world_from_camera.position();
@@ -120,10 +124,22 @@ pub async fn insert(pool: &Pool, set_id: &str, keyframes: &[NewKeyframe]) -> Res
 
 /// Makes the staging set `set_id` the project's active set, removing the previous one, and
 /// replaces the project's spaces when `spaces` is given. One transaction.
-pub async fn activate(pool: &Pool, project_id: &str, set_id: &str, spaces: Option<&[SpaceRecord]>) -> Result<u64, sqlx::Error> {
+pub async fn activate(
+    pool: &Pool,
+    project_id: &str,
+    set_id: &str,
+    spaces: Option<&[SpaceRecord]>,
+) -> Result<u64, sqlx::Error> {
     let mut tx = pool.begin().await?;
-    let count: i64 = sqlx::query("select count(*) from keyframe where set_id = ?").bind(set_id).fetch_one(&mut *tx).await?.get(0);
-    sqlx::query("delete from keyframe_set where project_id = ? and state = 'active'").bind(project_id).execute(&mut *tx).await?;
+    let count: i64 = sqlx::query("select count(*) from keyframe where set_id = ?")
+        .bind(set_id)
+        .fetch_one(&mut *tx)
+        .await?
+        .get(0);
+    sqlx::query("delete from keyframe_set where project_id = ? and state = 'active'")
+        .bind(project_id)
+        .execute(&mut *tx)
+        .await?;
     sqlx::query("update keyframe_set set state = 'active', keyframe_count = ?, activated_at = ? where id = ? and state = 'staging'")
         .bind(count)
         .bind(now())
@@ -131,7 +147,10 @@ pub async fn activate(pool: &Pool, project_id: &str, set_id: &str, spaces: Optio
         .execute(&mut *tx)
         .await?;
     if let Some(spaces) = spaces {
-        sqlx::query("delete from space where project_id = ?").bind(project_id).execute(&mut *tx).await?;
+        sqlx::query("delete from space where project_id = ?")
+            .bind(project_id)
+            .execute(&mut *tx)
+            .await?;
         for space in spaces {
             sqlx::query(
                 "insert into space (project_id, number, name, storey, elevation, z_min, z_max, footprint)
@@ -156,7 +175,11 @@ pub async fn activate(pool: &Pool, project_id: &str, set_id: &str, spaces: Optio
 
 /// Deletes a set and everything in it.
 pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
-    sqlx::query("delete from keyframe_set where id = ?").bind(set_id).execute(pool).await.map(|_| ())
+    sqlx::query("delete from keyframe_set where id = ?")
+        .bind(set_id)
+        .execute(pool)
+        .await
+        .map(|_| ())
 }
 
 /// The project's active set id, if any.
@@ -200,7 +223,14 @@ pub struct PositionJson {
 impl PoseJson {
     pub fn from_pose(pose: &WorldFromCamera) -> Self {
         let p = pose.position();
-        Self { position: PositionJson { x: p.x, y: p.y, z: p.z }, orientation: Quaternion::from_unit(&pose.orientation()) }
+        Self {
+            position: PositionJson {
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            },
+            orientation: Quaternion::from_unit(&pose.orientation()),
+        }
     }
 }
 
@@ -209,14 +239,28 @@ const SUMMARY_COLUMNS: &str = "k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.
 
 fn summary_from_row(row: &sqlx::sqlite::SqliteRow) -> KeyframeSummary {
     let pose = PoseJson {
-        position: PositionJson { x: row.get("x"), y: row.get("y"), z: row.get("z") },
-        orientation: Quaternion { qw: row.get("qw"), qx: row.get("qx"), qy: row.get("qy"), qz: row.get("qz") },
+        position: PositionJson {
+            x: row.get("x"),
+            y: row.get("y"),
+            z: row.get("z"),
+        },
+        orientation: Quaternion {
+            qw: row.get("qw"),
+            qx: row.get("qx"),
+            qy: row.get("qy"),
+            qz: row.get("qz"),
+        },
     };
     KeyframeSummary {
         id: row.get("id"),
         name: row.get("name"),
         pose,
-        intrinsics: Intrinsics { fx: row.get("fx"), fy: row.get("fy"), cx: row.get("cx"), cy: row.get("cy") },
+        intrinsics: Intrinsics {
+            fx: row.get("fx"),
+            fy: row.get("fy"),
+            cx: row.get("cx"),
+            cy: row.get("cy"),
+        },
         width: row.get::<i64, _>("width") as u32,
         height: row.get::<i64, _>("height") as u32,
         space: row.get("space_number"),
@@ -228,31 +272,53 @@ fn summary_from_row(row: &sqlx::sqlite::SqliteRow) -> KeyframeSummary {
 }
 
 /// A page of the project's active keyframes with ids greater than `after`, by id.
-pub async fn list(pool: &Pool, project_id: &str, after: i64, limit: i64) -> Result<Vec<KeyframeSummary>, sqlx::Error> {
+pub async fn list(
+    pool: &Pool,
+    project_id: &str,
+    after: i64,
+    limit: i64,
+) -> Result<Vec<KeyframeSummary>, sqlx::Error> {
     let sql = format!(
         "select {SUMMARY_COLUMNS} from keyframe k
          join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
          left join keyframe_feature f on f.keyframe_id = k.id
          where k.id > ? order by k.id limit ?"
     );
-    let rows = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(project_id).bind(after).bind(limit).fetch_all(pool).await?;
+    let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+        .bind(project_id)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(pool)
+        .await?;
     Ok(rows.iter().map(summary_from_row).collect())
 }
 
 /// One active keyframe of the project.
-pub async fn get(pool: &Pool, project_id: &str, keyframe_id: i64) -> Result<Option<KeyframeSummary>, sqlx::Error> {
+pub async fn get(
+    pool: &Pool,
+    project_id: &str,
+    keyframe_id: i64,
+) -> Result<Option<KeyframeSummary>, sqlx::Error> {
     let sql = format!(
         "select {SUMMARY_COLUMNS} from keyframe k
          join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
          left join keyframe_feature f on f.keyframe_id = k.id
          where k.id = ?"
     );
-    let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(project_id).bind(keyframe_id).fetch_optional(pool).await?;
+    let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+        .bind(project_id)
+        .bind(keyframe_id)
+        .fetch_optional(pool)
+        .await?;
     Ok(row.as_ref().map(summary_from_row))
 }
 
 /// The image file of an active keyframe: (`png` | `jpeg`, bytes).
-pub async fn image(pool: &Pool, project_id: &str, keyframe_id: i64) -> Result<Option<(String, Vec<u8>)>, sqlx::Error> {
+pub async fn image(
+    pool: &Pool,
+    project_id: &str,
+    keyframe_id: i64,
+) -> Result<Option<(String, Vec<u8>)>, sqlx::Error> {
     let row = sqlx::query(
         "select k.image_format, k.image from keyframe k
          join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
@@ -296,13 +362,30 @@ pub async fn load_features(pool: &Pool, set_id: &str) -> Result<Vec<IndexedKeyfr
             row.get::<&[u8], _>("descriptors"),
             row.get::<&[u8], _>("points_in_world"),
         )
-        .ok_or_else(|| sqlx::Error::Decode(format!("keyframe {}: feature blobs disagree with the count", row.get::<i64, _>("id")).into()))?;
-        let q = nalgebra::Quaternion::new(row.get("qw"), row.get("qx"), row.get("qy"), row.get("qz"));
+        .ok_or_else(|| {
+            sqlx::Error::Decode(
+                format!(
+                    "keyframe {}: feature blobs disagree with the count",
+                    row.get::<i64, _>("id")
+                )
+                .into(),
+            )
+        })?;
+        let q =
+            nalgebra::Quaternion::new(row.get("qw"), row.get("qx"), row.get("qy"), row.get("qz"));
         out.push(IndexedKeyframe {
             id: row.get("id"),
             name: row.get("name"),
-            world_from_camera: WorldFromCamera::new(Point3::new(row.get("x"), row.get("y"), row.get("z")), UnitQuaternion::from_quaternion(q)),
-            intrinsics: Intrinsics { fx: row.get("fx"), fy: row.get("fy"), cx: row.get("cx"), cy: row.get("cy") },
+            world_from_camera: WorldFromCamera::new(
+                Point3::new(row.get("x"), row.get("y"), row.get("z")),
+                UnitQuaternion::from_quaternion(q),
+            ),
+            intrinsics: Intrinsics {
+                fx: row.get("fx"),
+                fy: row.get("fy"),
+                cx: row.get("cx"),
+                cy: row.get("cy"),
+            },
             features,
         });
     }

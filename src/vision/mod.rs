@@ -39,7 +39,11 @@ pub struct MatchConfig {
 
 impl Default for MatchConfig {
     fn default() -> Self {
-        Self { ratio: 0.8, max_distance: 64.0, mutual: true }
+        Self {
+            ratio: 0.8,
+            max_distance: 64.0,
+            mutual: true,
+        }
     }
 }
 
@@ -59,7 +63,11 @@ fn descriptor_mat(descriptors: &[Descriptor]) -> Result<Mat, VisionError> {
 }
 
 /// Matches `query` descriptors against `train` descriptors (see [`MatchConfig`]).
-pub fn match_descriptors(query: &[Descriptor], train: &[Descriptor], config: &MatchConfig) -> Result<Vec<Match>, VisionError> {
+pub fn match_descriptors(
+    query: &[Descriptor],
+    train: &[Descriptor],
+    config: &MatchConfig,
+) -> Result<Vec<Match>, VisionError> {
     if query.len() < 2 || train.len() < 2 {
         return Ok(Vec::new());
     }
@@ -82,7 +90,11 @@ pub fn match_descriptors(query: &[Descriptor], train: &[Descriptor], config: &Ma
             continue;
         }
         let (q, t) = (best.query_idx as usize, best.train_idx as usize);
-        candidates.push(Match { query: q, train: t, distance: best.distance });
+        candidates.push(Match {
+            query: q,
+            train: t,
+            distance: best.distance,
+        });
         if best_for_train[t].is_none_or(|(_, d)| best.distance < d) {
             best_for_train[t] = Some((q, best.distance));
         }
@@ -124,7 +136,10 @@ mod tests {
         assert!(pairs.contains(&(1, 9)));
         // The near copy loses the mutual check to the exact copy.
         assert!(!pairs.contains(&(2, 5)));
-        let no_mutual = MatchConfig { mutual: false, ..MatchConfig::default() };
+        let no_mutual = MatchConfig {
+            mutual: false,
+            ..MatchConfig::default()
+        };
         let matches = match_descriptors(&query, &train, &no_mutual).unwrap();
         assert_eq!(matches.len(), 3);
     }

@@ -65,7 +65,15 @@ pub struct OrbConfig {
 
 impl Default for OrbConfig {
     fn default() -> Self {
-        Self { max_features: 2000, scale_factor: 1.2, levels: 8, fast_threshold: 7, patch_size: 19, grid_cols: 8, grid_rows: 6 }
+        Self {
+            max_features: 2000,
+            scale_factor: 1.2,
+            levels: 8,
+            fast_threshold: 7,
+            patch_size: 19,
+            grid_cols: 8,
+            grid_rows: 6,
+        }
     }
 }
 
@@ -74,7 +82,13 @@ impl OrbConfig {
     pub fn name(&self) -> String {
         format!(
             "orb-n{}-s{}-l{}-f{}-p{}-g{}x{}",
-            self.max_features, self.scale_factor, self.levels, self.fast_threshold, self.patch_size, self.grid_cols, self.grid_rows
+            self.max_features,
+            self.scale_factor,
+            self.levels,
+            self.fast_threshold,
+            self.patch_size,
+            self.grid_cols,
+            self.grid_rows
         )
     }
 }
@@ -85,7 +99,8 @@ pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Featur
     if width < 2 * config.patch_size as u32 || height < 2 * config.patch_size as u32 {
         return Ok(Features::default());
     }
-    let image = Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
+    let image =
+        Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
     // Over-detect, then keep the strongest keypoints of each grid cell.
     let mut orb = ORB::create(
         (config.max_features * 3) as i32,
@@ -124,13 +139,20 @@ pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Featur
 
 /// Keeps at most `max_features` keypoints, an equal share per grid cell by response, handing the
 /// share of sparse cells to the others.
-fn spread_over_grid(detected: &Vector<KeyPoint>, width: u32, height: u32, config: &OrbConfig) -> Result<Vec<KeyPoint>, VisionError> {
+fn spread_over_grid(
+    detected: &Vector<KeyPoint>,
+    width: u32,
+    height: u32,
+    config: &OrbConfig,
+) -> Result<Vec<KeyPoint>, VisionError> {
     let cells = (config.grid_cols * config.grid_rows).max(1) as usize;
     let mut buckets: Vec<Vec<KeyPoint>> = vec![Vec::new(); cells];
     for kp in detected.iter() {
         let pt = kp.pt();
-        let col = ((pt.x / width as f32 * config.grid_cols as f32) as u32).min(config.grid_cols - 1);
-        let row = ((pt.y / height as f32 * config.grid_rows as f32) as u32).min(config.grid_rows - 1);
+        let col =
+            ((pt.x / width as f32 * config.grid_cols as f32) as u32).min(config.grid_cols - 1);
+        let row =
+            ((pt.y / height as f32 * config.grid_rows as f32) as u32).min(config.grid_rows - 1);
         buckets[(row * config.grid_cols + col) as usize].push(kp);
     }
     for bucket in &mut buckets {

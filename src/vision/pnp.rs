@@ -53,7 +53,14 @@ pub struct PnpConfig {
 
 impl Default for PnpConfig {
     fn default() -> Self {
-        Self { solver: PnpSolver::Ap3p, iterations: 2000, reprojection_threshold_px: 3.0, confidence: 0.9999, min_inliers: 15, refine: true }
+        Self {
+            solver: PnpSolver::Ap3p,
+            iterations: 2000,
+            reprojection_threshold_px: 3.0,
+            confidence: 0.9999,
+            min_inliers: 15,
+            refine: true,
+        }
     }
 }
 
@@ -74,7 +81,11 @@ fn camera_matrix(intrinsics: &Intrinsics) -> Result<Mat, VisionError> {
 
 fn rvec_tvec(camera_from_world: &CameraFromWorld) -> Result<(Mat, Mat), VisionError> {
     let r = camera_from_world.rotation_matrix();
-    let rows: [[f64; 3]; 3] = [[r[(0, 0)], r[(0, 1)], r[(0, 2)]], [r[(1, 0)], r[(1, 1)], r[(1, 2)]], [r[(2, 0)], r[(2, 1)], r[(2, 2)]]];
+    let rows: [[f64; 3]; 3] = [
+        [r[(0, 0)], r[(0, 1)], r[(0, 2)]],
+        [r[(1, 0)], r[(1, 1)], r[(1, 2)]],
+        [r[(2, 0)], r[(2, 1)], r[(2, 2)]],
+    ];
     let r_mat = Mat::from_slice_2d(&rows)?;
     let mut rvec = Mat::default();
     opencv::calib3d::rodrigues_def(&r_mat, &mut rvec)?;
@@ -92,7 +103,11 @@ fn pose_from_rvec_tvec(rvec: &Mat, tvec: &Mat) -> Result<CameraFromWorld, Vision
             r[(i, j)] = *r_mat.at_2d::<f64>(i as i32, j as i32)?;
         }
     }
-    let t = Vector3::new(*tvec.at::<f64>(0)?, *tvec.at::<f64>(1)?, *tvec.at::<f64>(2)?);
+    let t = Vector3::new(
+        *tvec.at::<f64>(0)?,
+        *tvec.at::<f64>(1)?,
+        *tvec.at::<f64>(2)?,
+    );
     Ok(CameraFromWorld::from_matrix(r, t))
 }
 
@@ -107,10 +122,12 @@ pub fn reprojection_errors(
     points_in_world
         .iter()
         .zip(uv_in_image)
-        .map(|(p, uv)| match intrinsics.project(&camera_from_world.point_in_camera(p)) {
-            Some(projected) => (projected - uv).norm(),
-            None => f64::INFINITY,
-        })
+        .map(
+            |(p, uv)| match intrinsics.project(&camera_from_world.point_in_camera(p)) {
+                Some(projected) => (projected - uv).norm(),
+                None => f64::INFINITY,
+            },
+        )
         .collect()
 }
 
@@ -131,15 +148,27 @@ pub fn solve_pnp_ransac(
     intrinsics: &Intrinsics,
     config: &PnpConfig,
 ) -> Result<Option<PnpSolution>, VisionError> {
-    assert_eq!(points_in_world.len(), uv_in_image.len(), "one 3D point per 2D point");
+    assert_eq!(
+        points_in_world.len(),
+        uv_in_image.len(),
+        "one 3D point per 2D point"
+    );
     if points_in_world.len() < config.min_inliers.max(4) {
         return Ok(None);
     }
     // Centre the world points: PnP is better conditioned near the origin than at building scale.
-    let centre = points_in_world.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords) / points_in_world.len() as f64;
-    let object: Vector<Point3d> =
-        points_in_world.iter().map(|p| Point3d::new(p.x - centre.x, p.y - centre.y, p.z - centre.z)).collect();
-    let image: Vector<Point2d> = uv_in_image.iter().map(|uv| Point2d::new(uv.x, uv.y)).collect();
+    let centre = points_in_world
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + p.coords)
+        / points_in_world.len() as f64;
+    let object: Vector<Point3d> = points_in_world
+        .iter()
+        .map(|p| Point3d::new(p.x - centre.x, p.y - centre.y, p.z - centre.z))
+        .collect();
+    let image: Vector<Point2d> = uv_in_image
+        .iter()
+        .map(|uv| Point2d::new(uv.x, uv.y))
+        .collect();
     let k = camera_matrix(intrinsics)?;
     let no_distortion = Mat::default();
     let mut rvec = Mat::default();
@@ -187,11 +216,29 @@ pub fn solve_pnp_ransac(
             if inliers.len() < config.min_inliers.max(4) {
                 break;
             }
-            let object_in: Vector<Point3d> = inliers.iter().map(|&i| object.get(i)).collect::<Result<_, _>>()?;
-            let image_in: Vector<Point2d> = inliers.iter().map(|&i| image.get(i)).collect::<Result<_, _>>()?;
+            let object_in: Vector<Point3d> = inliers
+                .iter()
+                .map(|&i| object.get(i))
+                .collect::<Result<_, _>>()?;
+            let image_in: Vector<Point2d> = inliers
+                .iter()
+                .map(|&i| image.get(i))
+                .collect::<Result<_, _>>()?;
             let (mut r, mut t) = rvec_tvec(&unshift(&camera_from_world))?;
-            let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 1e-10)?;
-            opencv::calib3d::solve_pnp_refine_lm(&object_in, &image_in, &k, &no_distortion, &mut r, &mut t, criteria)?;
+            let criteria = TermCriteria::new(
+                TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+                30,
+                1e-10,
+            )?;
+            opencv::calib3d::solve_pnp_refine_lm(
+                &object_in,
+                &image_in,
+                &k,
+                &no_distortion,
+                &mut r,
+                &mut t,
+                criteria,
+            )?;
             camera_from_world = shift(pose_from_rvec_tvec(&r, &t)?);
             inliers = select(&camera_from_world);
         }
@@ -202,7 +249,11 @@ pub fn solve_pnp_ransac(
     let errors = reprojection_errors(&camera_from_world, intrinsics, points_in_world, uv_in_image);
     let mut inlier_errors: Vec<f64> = inliers.iter().map(|&i| errors[i]).collect();
     let median_reprojection_error_px = median(&mut inlier_errors);
-    Ok(Some(PnpSolution { camera_from_world, inliers, median_reprojection_error_px }))
+    Ok(Some(PnpSolution {
+        camera_from_world,
+        inliers,
+        median_reprojection_error_px,
+    }))
 }
 
 #[cfg(test)]
@@ -216,13 +267,22 @@ mod tests {
     /// noise: over 20 seeded trials, every solution is within 1 cm / 0.1 deg.
     #[test]
     fn recovers_pose_with_outliers_at_building_scale() {
-        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 319.5, cy: 239.5 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
         let mut good = 0;
         for seed in 0..20 {
             let mut rng = Rng::new(seed);
             let truth = WorldFromCamera::new(
                 Point3::new(30.0 + rng.range(-2.0, 2.0), 8.0 + rng.range(-2.0, 2.0), 4.6),
-                UnitQuaternion::from_euler_angles(-1.5 + rng.range(-0.2, 0.2), rng.range(-0.2, 0.2), rng.range(-3.0, 3.0)),
+                UnitQuaternion::from_euler_angles(
+                    -1.5 + rng.range(-0.2, 0.2),
+                    rng.range(-0.2, 0.2),
+                    rng.range(-3.0, 3.0),
+                ),
             );
             let camera_from_world = truth.inverse();
             let mut world = Vec::new();
@@ -241,7 +301,9 @@ mod tests {
                 };
                 uv.push(observed);
             }
-            let solution = solve_pnp_ransac(&world, &uv, &k, &PnpConfig::default()).unwrap().unwrap();
+            let solution = solve_pnp_ransac(&world, &uv, &k, &PnpConfig::default())
+                .unwrap()
+                .unwrap();
             let estimate = solution.camera_from_world.inverse();
             let dt = estimate.distance_to(&truth);
             let dr = estimate.angle_to_deg(&truth);
@@ -255,9 +317,18 @@ mod tests {
 
     #[test]
     fn too_few_points_is_no_solution() {
-        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 319.5, cy: 239.5 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
         let world = vec![Point3::new(0.0, 0.0, 5.0); 5];
         let uv = vec![Point2::new(319.5, 239.5); 5];
-        assert!(solve_pnp_ransac(&world, &uv, &k, &PnpConfig::default()).unwrap().is_none());
+        assert!(
+            solve_pnp_ransac(&world, &uv, &k, &PnpConfig::default())
+                .unwrap()
+                .is_none()
+        );
     }
 }
