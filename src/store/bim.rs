@@ -15,7 +15,7 @@ pub struct NewBim<'a> {
 /// Stores (or replaces) the project's IFC file, in one transaction with the project's
 /// `updated_at`.
 pub async fn put(pool: &Pool, project_id: &str, bim: &NewBim<'_>) -> Result<(), sqlx::Error> {
-    let mut tx = pool.begin().await?;
+    let mut tx = pool.begin_with("begin immediate").await?;
     sqlx::query(
         "insert into bim_model (project_id, file_name, sha256, size_bytes, schema_name, \
          originating_system, content, uploaded_at) values (?, ?, ?, ?, ?, ?, ?, ?) \

@@ -64,7 +64,7 @@ pub async fn insert(
     set_id: &str,
     keyframes: &[NewKeyframe],
 ) -> Result<(), sqlx::Error> {
-    let mut tx = pool.begin().await?;
+    let mut tx = pool.begin_with("begin immediate").await?;
     for kf in keyframes {
         let p = kf.world_from_camera.position();
         let q = Quaternion::from_unit(&kf.world_from_camera.orientation());
@@ -130,7 +130,7 @@ pub async fn activate(
     set_id: &str,
     spaces: Option<&[SpaceRecord]>,
 ) -> Result<u64, sqlx::Error> {
-    let mut tx = pool.begin().await?;
+    let mut tx = pool.begin_with("begin immediate").await?;
     let count: i64 = sqlx::query("select count(*) from keyframe where set_id = ?")
         .bind(set_id)
         .fetch_one(&mut *tx)

@@ -195,7 +195,7 @@ pub async fn list(pool: &Pool) -> Result<Vec<Project>, sqlx::Error> {
 /// model, localizations, jobs: the foreign keys cascade) in one transaction. `false` when there
 /// was no such project.
 pub async fn delete(pool: &Pool, id: &str) -> Result<bool, sqlx::Error> {
-    let mut tx = pool.begin().await?;
+    let mut tx = pool.begin_with("begin immediate").await?;
     let deleted = sqlx::query("delete from project where id = ?")
         .bind(id)
         .execute(&mut *tx)
