@@ -237,7 +237,7 @@ def build_material(
         key = b.node("ShaderNodeVectorMath", operation="DOT_PRODUCT")
         b.link(geo.outputs["Normal"], key.inputs[0])
         key.inputs[1].default_value = (0.42, 0.64, 0.64)
-        light = b.remap(b.math("ABSOLUTE", key.outputs["Value"]), 0.55, 1.0)
+        light = b.remap(b.math("ABSOLUTE", key.outputs["Value"]), 0.5, 0.95)
         lit = b.node("ShaderNodeVectorMath", operation="SCALE")
         b.link(shaded.outputs[0], lit.inputs[0])
         b.link(light, lit.inputs["Scale"])

@@ -7,9 +7,10 @@ under each room's ceiling. Each frame is rendered twice:
 * **RGB** with Cycles (CPU) at the preset's samples, optionally denoised: procedural textures
   need a path tracer, and Workbench cannot show them;
 * **depth and semantic** with Workbench, without anti-aliasing, into one float EXR: its Z pass
-  is exact planar depth along the optical axis (it matches Cycles' within 0.1 mm) and flat
-  object colours carry the element ids. Glass is left out of this pass, so depth and labels
-  show what the RGB image shows through windows; background reads 0 in both.
+  is exact planar depth along the optical axis (it matches Cycles' within 0.1 mm), and the
+  flat colours of one merged label mesh carry the class and element ids. Glass is left out of
+  this pass, so depth and labels show what the RGB image shows through windows; background
+  reads 0 in both.
 
 Renders are resumable: a frame whose files exist is skipped unless ``overwrite``. Files are
 written under a temporary name and renamed, so an interrupted run leaves no half file.
@@ -158,7 +159,10 @@ def place_camera(cam_obj, pose: WorldFromCamera) -> None:
 # --- scene ---------------------------------------------------------------------------------------
 
 
-def _mesh_object(bpy, name: str, vertices: np.ndarray, triangles: np.ndarray):
+def _mesh_object(
+    bpy, name: str, vertices: np.ndarray, triangles: np.ndarray, corner_rgb: np.ndarray | None = None
+):
+    """A mesh object from triangles; ``corner_rgb`` ``(3M, 3)`` becomes its active colour."""
     mesh = bpy.data.meshes.new(name)
     n_v, n_t = len(vertices), len(triangles)
     mesh.vertices.add(n_v)
@@ -168,6 +172,11 @@ def _mesh_object(bpy, name: str, vertices: np.ndarray, triangles: np.ndarray):
     mesh.polygons.add(n_t)
     mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * n_t, 3, dtype=np.int32))
     mesh.update(calc_edges=True)
+    if corner_rgb is not None:  # before validate(), which may drop degenerate faces
+        attr = mesh.color_attributes.new("label", "FLOAT_COLOR", "CORNER")
+        rgba = np.column_stack([corner_rgb, np.ones(len(corner_rgb))]).astype(np.float32)
+        attr.data.foreach_set("color", rgba.ravel())
+        mesh.color_attributes.active_color = attr
     mesh.validate(verbose=False)
     return bpy.data.objects.new(name, mesh)
 
@@ -214,7 +223,6 @@ class BlenderScene:
         for el in self.elements:
             el_seed = float(rng.uniform(0.0, 100.0))
             el_tint = 1.0 + look.tint_strength * rng.uniform(-1.0, 1.0, size=3)
-            sem = semantic_color(class_index[el.ifc_class], el.index)
             for k, part in enumerate(el.parts):
                 family = family_for(el.ifc_class, part.style.is_glass)
                 key = (family, part.style.name)
@@ -231,10 +239,12 @@ class BlenderScene:
                 obj.data.materials.append(materials[key])
                 obj["bimloc_seed"] = el_seed
                 obj["bimloc_tint"] = [float(c) for c in el_tint]
-                obj.color = (sem[0] / 255.0, sem[1] / 255.0, sem[2] / 255.0, 1.0)
                 collection.objects.link(obj)
                 if part.style.is_glass:
                     self.glass_objects.append(obj)
+        self.element_objects = [o for o in collection.objects if o.type == "MESH"]
+        self.label_object = self._label_mesh(bpy, class_index)
+        collection.objects.link(self.label_object)
         self.light_base: list[float] = []
         for room in rooms:
             pts = _light_points(room)
@@ -268,6 +278,34 @@ class BlenderScene:
             self.build_seconds,
         )
 
+    def _label_mesh(self, bpy, class_index: dict[str, int]):
+        """All opaque geometry in one mesh whose face-corner colours are the label encoding.
+
+        Workbench draws one object in a fraction of the time it takes for a thousand, and the
+        colours are exact (a float attribute, flat-shaded, no anti-aliasing).
+        """
+        verts, tris, colors = [], [], []
+        offset = 0
+        for el in self.elements:
+            c = np.array(semantic_color(class_index[el.ifc_class], el.index), dtype=np.float32) / 255.0
+            for part in el.parts:
+                if part.style.is_glass:
+                    continue
+                verts.append(part.vertices)
+                tris.append(part.triangles + offset)
+                colors.append(np.repeat(c[None], len(part.triangles) * 3, axis=0))
+                offset += len(part.vertices)
+        obj = _mesh_object(
+            bpy, "bimloc-labels", np.concatenate(verts), np.concatenate(tris), np.concatenate(colors)
+        )
+        obj.hide_render = True
+        return obj
+
+    def _show(self, labels: bool) -> None:
+        self.label_object.hide_render = not labels
+        for obj in self.element_objects:
+            obj.hide_render = labels
+
     # -- engines ----------------------------------------------------------------------------------
 
     def use_cycles(self, cfg: RenderConfig) -> None:
@@ -289,12 +327,13 @@ class BlenderScene:
         cy.seed = 0
         sc.render.use_persistent_data = True
         sc.render.film_transparent = False
-        sc.view_settings.view_transform = "AgX"
+        # Unlit keyframes hold display colours already: Standard keeps their contrast, which AgX's
+        # film curve flattens; lit renders need AgX's highlight roll-off to look like photos.
+        sc.view_settings.view_transform = "Standard" if self.look.unlit else "AgX"
         sc.view_settings.look = "None"
         sc.view_settings.exposure = self.look.exposure
         sc.render.dither_intensity = 1.0
-        for obj in self.glass_objects:
-            obj.hide_render = False
+        self._show(labels=False)
         for light, base in zip(self.lights, self.light_base, strict=True):
             light.energy = base * cfg.light_scale
         s = sc.render.image_settings
@@ -309,7 +348,7 @@ class BlenderScene:
         sc.render.engine = "BLENDER_WORKBENCH"
         sh = sc.display.shading
         sh.light = "FLAT"
-        sh.color_type = "OBJECT"
+        sh.color_type = "VERTEX"
         sh.background_type = "WORLD"
         for attr in (
             "show_object_outline",
@@ -327,13 +366,12 @@ class BlenderScene:
         sc.view_settings.look = "None"
         sc.view_settings.exposure = 0.0
         sc.render.dither_intensity = 0.0
-        for obj in self.glass_objects:
-            obj.hide_render = True
+        self._show(labels=True)
         s = sc.render.image_settings
         s.media_type = "MULTI_LAYER_IMAGE"
         s.file_format = "OPEN_EXR_MULTILAYER"
         s.color_depth = "32"
-        s.exr_codec = "ZIP"
+        s.exr_codec = "NONE"
 
     # -- one frame --------------------------------------------------------------------------------
 
@@ -502,6 +540,7 @@ def _write_stats(out: Path, stats: RenderStats, cfg: RenderConfig, look: SceneLo
     path = out / "render-stats.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     summary = stats.summary()
-    if not stats.rendered and previous.get("timing"):
-        summary = previous["timing"]  # a resumed run that rendered nothing keeps the timings
+    for key, value in previous.get("timing", {}).items():
+        if summary.get(key) is None:  # a resumed run keeps the timings of passes it skipped
+            summary[key] = value
     path.write_text(json.dumps({"timing": summary, "settings": renderer_settings(cfg, look)}, indent=1))
