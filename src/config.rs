@@ -142,6 +142,17 @@ pub struct Config {
     /// Threads extracting features during an import. Default: the number of CPU cores.
     #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
     pub import_threads: Option<usize>,
+
+    /// The ONNX Runtime shared library (libonnxruntime.so.1.NN, NN >= 24) to load at start-up.
+    /// Default: `.ort/lib/libonnxruntime.so` (where scripts/setup.sh puts it) in the current
+    /// directory, else under the directory bimloc was built in.
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub ort_dylib_path: Option<PathBuf>,
+
+    /// Intra-op threads of each PoseNet session (ONNX Runtime). 1 suits small machines: more
+    /// threads on few cores made latency worse, not better.
+    #[arg(long, env = "BIMLOC_ONNX_THREADS", default_value_t = 1)]
+    pub onnx_threads: usize,
 }
 
 impl Config {
@@ -166,6 +177,8 @@ impl Config {
             max_archive_expanded_bytes: 8 << 30,
             work_dir: None,
             import_threads: None,
+            ort_dylib_path: None,
+            onnx_threads: 1,
         }
     }
 
@@ -206,7 +219,7 @@ mod tests {
         let built = Config::with_db("x.db");
         // Environment variables may be set where tests run; compare what they cannot touch here.
         assert_eq!(format!("{:?}", built.log_format), "Human");
-        if std::env::vars().all(|(k, _)| !k.starts_with("BIMLOC_")) {
+        if std::env::vars().all(|(k, _)| !k.starts_with("BIMLOC_") && k != "ORT_DYLIB_PATH") {
             assert_eq!(format!("{parsed:?}"), format!("{built:?}"));
         }
     }

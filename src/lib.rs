@@ -12,6 +12,7 @@ pub mod geometry;
 pub mod http;
 pub mod ifc;
 pub mod keyframes;
+pub mod posenet;
 pub mod store;
 pub mod synthetic;
 pub mod vision;
@@ -28,7 +29,8 @@ use crate::config::{Config, LogFormat};
 /// finish for at most `--shutdown-grace-secs`.
 ///
 /// Before serving: reads the tokens, refuses an open (token-less) service on a non-loopback
-/// address unless `--insecure-open`, opens and migrates the database, and recovers from a crash
+/// address unless `--insecure-open`, loads ONNX Runtime (`--ort-dylib-path`; a missing library
+/// is an error naming the path tried), opens and migrates the database, and recovers from a crash
 /// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted).
 pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
 where
@@ -47,6 +49,8 @@ where
         }
         tracing::warn!(%addr, "no tokens configured: everyone may read and write");
     }
+    posenet::init_runtime(config.ort_dylib_path.as_deref())
+        .context("loading ONNX Runtime (needed for PoseNet models)")?;
     let pool = store::open(&config.db).await?;
     let recovered = store::recover(&pool).await.context("start-up recovery")?;
     if recovered != store::Recovered::default() {

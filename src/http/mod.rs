@@ -13,6 +13,7 @@ pub mod extract;
 pub mod jobs;
 pub mod keyframes;
 pub mod metrics;
+pub mod model;
 pub mod planned;
 pub mod projects;
 pub mod routes;
@@ -195,6 +196,7 @@ pub fn state(
     tokens: auth::Tokens,
 ) -> AppState {
     let cpu = cpu::CpuLimiter::new(config.cpu_workers());
+    let config_onnx_threads = config.onnx_threads;
     AppState {
         pool,
         config: Arc::new(config),
@@ -202,5 +204,9 @@ pub fn state(
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
         imports: Arc::new(tokio::sync::Semaphore::new(1)),
+        models: crate::posenet::ModelCache::new(
+            crate::posenet::ModelCache::DEFAULT_CAPACITY,
+            config_onnx_threads,
+        ),
     }
 }

@@ -18,9 +18,6 @@ pub fn routes() -> Vec<Route> {
     use Access::*;
     use BodyKind::*;
     let planned = [
-        // PoseNet model (issue 4).
-        (Method::PUT, "/v1/projects/{project}/model", Admin, Upload),
-        (Method::GET, "/v1/projects/{project}/model", Read, Json),
         // Localize and its history (issues 4 and 8).
         (
             Method::POST,

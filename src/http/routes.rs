@@ -71,6 +71,7 @@ pub fn table() -> Vec<Route> {
     routes.extend(super::bim::routes());
     routes.extend(super::jobs::routes());
     routes.extend(super::keyframes::routes());
+    routes.extend(super::model::routes());
     routes.extend(super::planned::routes());
     routes
 }

@@ -24,4 +24,6 @@ pub struct AppState {
     pub tokens: Arc<Tokens>,
     /// One keyframe import runs at a time; later ones wait as `queued` jobs.
     pub imports: Arc<tokio::sync::Semaphore>,
+    /// Loaded PoseNet models, keyed by the ONNX file's sha256.
+    pub models: crate::posenet::ModelCache,
 }

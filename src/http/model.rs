@@ -1,0 +1,140 @@
+//! `/v1/projects/{project}/model`: the project's PoseNet model (ONNX, contract `posenet-v1`).
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::Method;
+use sha2::{Digest, Sha256};
+
+use super::auth::Access;
+use super::error::{ApiError, ApiResult};
+use super::extract::{ApiMultipart, ApiPath};
+use super::routes::{BodyKind, Route};
+use super::state::AppState;
+use crate::posenet::ContractError;
+use crate::store::models::{self, Model};
+use crate::store::projects;
+
+pub fn routes() -> Vec<Route> {
+    vec![
+        Route::new(
+            Method::PUT,
+            "/v1/projects/{project}/model",
+            Access::Admin,
+            BodyKind::Upload,
+            put,
+        ),
+        Route::new(
+            Method::GET,
+            "/v1/projects/{project}/model",
+            Access::Read,
+            BodyKind::Json,
+            get,
+        ),
+    ]
+}
+
+/// SQLite's largest BLOB (SQLITE_MAX_LENGTH's default), bytes: the largest model we can store.
+pub const MAX_STORED_BYTES: usize = 1_000_000_000;
+
+/// A refused model as the API answers it: 415 `not_onnx`, 422 `model_contract_violation`; a
+/// runtime fault is a 500.
+fn refused(file_name: &str, err: ContractError) -> ApiError {
+    match err {
+        ContractError::NotOnnx(reason) => ApiError::UnsupportedMediaType {
+            code: "not_onnx",
+            message: format!("{file_name:?} is not an ONNX model: {reason}"),
+        },
+        ContractError::ContractViolation(reason) => ApiError::unprocessable(
+            "model_contract_violation",
+            format!("{file_name:?} breaks contract posenet-v1: {reason}"),
+        ),
+        ContractError::Runtime(e) => ApiError::internal(e),
+    }
+}
+
+async fn put(
+    State(state): State<AppState>,
+    ApiPath(project): ApiPath<String>,
+    mut form: ApiMultipart,
+) -> ApiResult<Json<Model>> {
+    let max = form.limit().min(MAX_STORED_BYTES);
+    let mut upload = None;
+    while let Some(mut field) = form.next_field().await? {
+        if field.name() != Some("model") {
+            continue; // other fields are ignored (drained by the next next_field)
+        }
+        let file_name = field.file_name().unwrap_or("model.onnx").to_owned();
+        let mut content = Vec::new();
+        let mut hasher = Sha256::new();
+        while let Some(chunk) = field.chunk().await? {
+            if content.len() + chunk.len() > max {
+                return Err(ApiError::PayloadTooLarge { limit: max });
+            }
+            hasher.update(&chunk);
+            content.extend_from_slice(&chunk);
+        }
+        upload = Some((file_name, content, hex::encode(hasher.finalize())));
+    }
+    // Checked after reading the body, so that the client reads the answer (not a reset).
+    if !projects::exists(&state.pool, &project).await? {
+        return Err(ApiError::project_not_found(&project));
+    }
+    let Some((file_name, content, sha256)) = upload else {
+        return Err(ApiError::invalid(
+            "missing_field",
+            "the multipart form has no `model` field",
+        ));
+    };
+    // Loading the model checks its contract and leaves it warm in the cache for localize.
+    let models_cache = state.models.clone();
+    let key = sha256.clone();
+    let name = file_name.clone();
+    let (content, info) = state
+        .cpu
+        .run(move || {
+            let model = models_cache
+                .get_or_load(&key, || content.clone())
+                .map_err(|e| refused(&name, e))?;
+            Ok((content, model.info().clone()))
+        })
+        .await?;
+    models::put(
+        &state.pool,
+        &project,
+        &models::NewModel {
+            file_name: &file_name,
+            sha256: &sha256,
+            contract: &info.contract,
+            input_width: info.input_width,
+            input_height: info.input_height,
+            mean: info.mean,
+            std: info.std,
+            properties: &info.metadata,
+            onnx: &content,
+        },
+    )
+    .await?;
+    tracing::info!(
+        %project, %sha256, size = content.len(), contract = %info.contract,
+        input = %format!("{}x{}", info.input_width, info.input_height),
+        "PoseNet model stored"
+    );
+    let stored = models::get(&state.pool, &project)
+        .await?
+        .ok_or_else(|| ApiError::project_not_found(&project))?;
+    Ok(Json(stored))
+}
+
+async fn get(
+    State(state): State<AppState>,
+    ApiPath(project): ApiPath<String>,
+) -> ApiResult<Json<Model>> {
+    match models::get(&state.pool, &project).await? {
+        Some(model) => Ok(Json(model)),
+        None if projects::exists(&state.pool, &project).await? => Err(ApiError::not_found(
+            "model_not_found",
+            format!("project {project:?} has no PoseNet model"),
+        )),
+        None => Err(ApiError::project_not_found(&project)),
+    }
+}
