@@ -12,6 +12,7 @@ pub mod geometry;
 pub mod http;
 pub mod ifc;
 pub mod keyframes;
+pub mod localize;
 pub mod posenet;
 pub mod store;
 pub mod synthetic;

@@ -8,7 +8,7 @@ mod orb;
 mod pnp;
 
 pub use orb::{Descriptor, Features, Keypoint, OrbConfig, extract_orb};
-pub use pnp::{PnpConfig, PnpSolution, PnpSolver, solve_pnp_ransac};
+pub use pnp::{PnpConfig, PnpSolution, PnpSolver, reprojection_errors, solve_pnp_ransac};
 
 use opencv::core::{DMatch, Vector};
 use opencv::features2d::{BFMatcher, DescriptorMatcherTraitConst};
