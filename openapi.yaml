@@ -386,8 +386,12 @@ paths:
       description: |
         An ONNX file that keeps contract `posenet-v1` (`docs/model-contract.md`): input `image`
         float32 `[N,3,H,W]`; outputs `position` `[N,3]` and `orientation` `[N,4]`
-        (`qw,qx,qy,qz`). A file that is not ONNX, or breaks the contract, is refused with 422
-        `invalid_model` saying what is wrong; nothing is stored then.
+        (`qw,qx,qy,qz`); input size, mean and std from its metadata properties (`bimloc.*`). A
+        file that is not ONNX is refused with 415 `not_onnx`; an ONNX model that breaks the
+        contract (names, element types, shapes, metadata) or that ONNX Runtime cannot load with
+        422 `model_contract_violation`. The message says what is wrong; nothing is stored then.
+        The model is loaded (and kept warm for localize) before it is stored, so this takes a
+        CPU worker.
       security: [{bearerAuth: []}]
       requestBody:
         required: true
@@ -412,8 +416,16 @@ paths:
         '403': {$ref: '#/components/responses/Forbidden'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
         '413': {$ref: '#/components/responses/PayloadTooLarge'}
-        '415': {$ref: '#/components/responses/UnsupportedMediaType'}
-        '422': {$ref: '#/components/responses/Unprocessable'}
+        '415':
+          description: '`not_onnx`: the file is not an ONNX model; `unsupported_media_type`: the body is not multipart.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+        '422':
+          description: '`model_contract_violation`: an ONNX model that breaks contract posenet-v1; the message says what is wrong.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
         '503': {$ref: '#/components/responses/Busy'}
     get:
       tags: [model]
@@ -649,7 +661,7 @@ components:
         application/json:
           schema: {$ref: '#/components/schemas/Error'}
     Unprocessable:
-      description: 'Well-formed but unusable content: `invalid_model`, `no_model`, ... (see the message).'
+      description: 'Well-formed but unusable content: `model_contract_violation`, `no_model`, ... (see the message).'
       content:
         application/json:
           schema: {$ref: '#/components/schemas/Error'}
@@ -774,27 +786,28 @@ components:
       type: object
       required: [file_name, sha256, size_bytes, contract, input_width, input_height, mean, std, metadata, uploaded_at]
       properties:
-        file_name: {type: string}
-        sha256: {type: string}
+        file_name: {type: string, description: The uploaded file name, as given.}
+        sha256: {type: string, description: Lower-case hex SHA-256 of the ONNX file.}
         size_bytes: {type: integer, minimum: 0}
-        contract: {type: string}
-        input_width: {type: integer, minimum: 1}
-        input_height: {type: integer, minimum: 1}
+        contract: {type: string, description: '`posenet-v1`.'}
+        input_width: {type: integer, minimum: 1, description: Network input width, pixels.}
+        input_height: {type: integer, minimum: 1, description: Network input height, pixels.}
         mean:
           type: array
           items: {type: number}
           minItems: 3
           maxItems: 3
-          description: Per-channel RGB mean the input is normalised with.
+          description: 'Per-channel RGB mean (0..1 scale) the input is normalised with: `(rgb / 255 - mean) / std`.'
         std:
           type: array
           items: {type: number}
           minItems: 3
           maxItems: 3
+          description: Per-channel RGB standard deviation (0..1 scale).
         metadata:
           type: object
           additionalProperties: {type: string}
-          description: Every metadata property of the ONNX model.
+          description: 'Every metadata property of the ONNX model (`bimloc.contract`, `bimloc.input_size`, `bimloc.mean`, `bimloc.std`, `bimloc.preset`, `bimloc.dataset_sha256`, and any other), as strings.'
         uploaded_at: {type: string, format: date-time}
 
     Position:

@@ -330,6 +330,31 @@ fn a_missing_runtime_is_a_clear_start_up_error() {
     }
 }
 
+/// `value` has exactly the properties of `openapi.yaml`'s schema `name`, all of them required.
+fn assert_matches_schema(value: &serde_json::Value, name: &str) {
+    let text = std::fs::read_to_string(root().join("openapi.yaml")).expect("openapi.yaml");
+    let spec: serde_yaml::Value = serde_yaml::from_str(&text).expect("YAML");
+    let schema = &spec["components"]["schemas"][name];
+    let strings = |v: &serde_yaml::Value| -> std::collections::BTreeSet<String> {
+        v.as_sequence()
+            .expect("a list")
+            .iter()
+            .map(|k| k.as_str().expect("string").to_owned())
+            .collect()
+    };
+    let required = strings(&schema["required"]);
+    let properties: std::collections::BTreeSet<String> = schema["properties"]
+        .as_mapping()
+        .expect("properties")
+        .keys()
+        .map(|k| k.as_str().expect("string").to_owned())
+        .collect();
+    let answered: std::collections::BTreeSet<String> =
+        value.as_object().expect("object").keys().cloned().collect();
+    assert_eq!(answered, properties, "{name}: answer vs schema properties");
+    assert_eq!(answered, required, "{name}: answer vs schema required");
+}
+
 fn form(file_name: &str, bytes: Vec<u8>) -> reqwest::multipart::Form {
     reqwest::multipart::Form::new().part(
         "model",
@@ -390,13 +415,7 @@ async fn model_upload_get_and_project_summary() {
     assert_eq!(body["metadata"]["bimloc.preset"], "test-tiny-32");
     assert_eq!(body["metadata"]["bimloc.contract"], "posenet-v1");
     assert!(body["uploaded_at"].as_str().unwrap().ends_with('Z'));
-    let keys: Vec<&str> = body
-        .as_object()
-        .unwrap()
-        .keys()
-        .map(String::as_str)
-        .collect();
-    assert_eq!(keys.len(), 10, "{keys:?}");
+    assert_matches_schema(&body, "Model");
 
     // GET answers the same summary, to a client token too.
     let got = s
@@ -412,6 +431,7 @@ async fn model_upload_get_and_project_summary() {
     assert_eq!(project["model"]["contract"], "posenet-v1");
     assert_eq!(project["model"]["input_width"], 32);
     assert_eq!(project["model"]["uploaded_at"], body["uploaded_at"]);
+    assert_matches_schema(&project["model"], "ModelSummary");
 
     // The model survives a restart (stored, not just cached).
     let s = s.restart().await;

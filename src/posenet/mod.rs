@@ -224,10 +224,35 @@ fn open_session(onnx: &[u8], intra_threads: usize) -> Result<Session, ContractEr
             _ => ContractError::ContractViolation(format!(
                 "ONNX Runtime cannot load the model{ir}: {} (posenet-v1 models use opset 17, IR \
                  version 8)",
-                e.message()
+                without_source_location(e.message())
             )),
         }
     })
+}
+
+/// ONNX Runtime's message without the C++ location it may start with
+/// (`/onnxruntime_src/...cc:256 onnxruntime::Model::Model(...) Unsupported model IR version`).
+fn without_source_location(message: &str) -> &str {
+    if !message.starts_with('/') {
+        return message;
+    }
+    let Some(open) = message.find('(') else {
+        return message;
+    };
+    let mut depth = 0usize;
+    for (i, c) in message[open..].char_indices() {
+        match c {
+            '(' => depth += 1,
+            ')' => {
+                depth -= 1;
+                if depth == 0 {
+                    return message[open + i + 1..].trim_start();
+                }
+            }
+            _ => {}
+        }
+    }
+    message
 }
 
 /// Loads `onnx` and checks contract `posenet-v1`: what the model says about itself, or why it
@@ -409,6 +434,18 @@ mod tests {
             "invalid_model_output"
         );
         assert!(to_pose([f32::NAN, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]).is_err());
+    }
+
+    #[test]
+    fn runtime_messages_lose_their_source_location() {
+        let raw = "/onnxruntime_src/onnxruntime/core/graph/model.cc:256 \
+                   onnxruntime::Model::Model(onnx::ModelProto&&, const onnxruntime::PathString&) \
+                   Unsupported model IR version: 14, max supported IR version: 13";
+        assert_eq!(
+            without_source_location(raw),
+            "Unsupported model IR version: 14, max supported IR version: 13"
+        );
+        assert_eq!(without_source_location("plain (text)"), "plain (text)");
     }
 
     #[test]
