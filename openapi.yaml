@@ -19,8 +19,6 @@ info:
     `request_timeout` (408), `payload_too_large` (413), `unsupported_media_type` (415),
     `invalid_json`, `missing_field`, `invalid_body`, `invalid_query`, `invalid_path`,
     `invalid_multipart` (400), `busy` (503, with `Retry-After`), `internal` (500).
-    Routes of this contract that the running build does not serve yet answer 501
-    `not_implemented`.
 
     **Auth.** Bearer tokens (`Authorization: Bearer TOKEN`). When any token is configured:
     every `GET` under `/v1` needs a client or an admin token, `localize` needs a client or an

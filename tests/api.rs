@@ -257,7 +257,10 @@ async fn tokens_decide_who_may_do_what() {
         .unwrap();
     // Past auth: the body (none here) is what is wrong, or the route is not served yet.
     let status = res.status().as_u16();
-    assert!(![401, 403].contains(&status), "a client token may localize: {status}");
+    assert!(
+        ![401, 403].contains(&status),
+        "a client token may localize: {status}"
+    );
     let res = s
         .as_client(s.client.post(s.url("/v1/projects/p/keyframes")))
         .send()
@@ -633,38 +636,4 @@ async fn health_readiness_and_request_ids() {
     let res = s.client.get(s.url("/readyz")).send().await.unwrap();
     assert_eq!(res.headers()["x-request-id"].len(), 36, "a generated uuid");
     assert_eq!(expect_json(res, 200).await["status"], "ready");
-}
-
-/// Every route still in `http::planned` answers 501 `not_implemented` after auth.
-#[tokio::test]
-async fn planned_routes_answer_not_implemented() {
-    let s = TestServer::start().await;
-    s.create_project("p").await;
-    for route in bimloc::http::planned::routes() {
-        let path = route
-            .path
-            .replace("{project}", "p")
-            .replace("{keyframe}", "1")
-            .replace("{localization}", "x");
-        let res = s
-            .client
-            .request(route.method.clone(), s.url(&path))
-            .send()
-            .await
-            .unwrap();
-        expect_error(res, 401, "unauthorized").await;
-        let res = s
-            .admin(s.client.request(route.method.clone(), s.url(&path)))
-            .send()
-            .await
-            .unwrap();
-        let body = expect_error(res, 501, "not_implemented").await;
-        assert!(
-            body["error"]["message"]
-                .as_str()
-                .unwrap()
-                .contains(route.path),
-            "{body}"
-        );
-    }
 }

@@ -22,37 +22,68 @@ async fn stored_points_reproject_and_lie_on_the_walls() {
     let dir = tempfile::tempdir().unwrap();
     let room = BoxRoom::standard(42);
     let (width, height) = (320, 240);
-    let k = Intrinsics { fx: 260.0, fy: 260.0, cx: 159.5, cy: 119.5 };
+    let k = Intrinsics {
+        fx: 260.0,
+        fy: 260.0,
+        cx: 159.5,
+        cy: 119.5,
+    };
     let frames = ring_keyframes(&room, 4, 3, k);
     let data = dir.path().join("set");
     write_dataset(&data, &room, &frames, width, height, "keyframes").unwrap();
 
     let pool = store::open(&dir.path().join("bimloc.db")).await.unwrap();
-    store::projects::create(&pool, &store::projects::NewProject { id: "box", name: "Box", description: "" })
-        .await
-        .unwrap()
-        .unwrap();
+    store::projects::create(
+        &pool,
+        &store::projects::NewProject {
+            id: "box",
+            name: "Box",
+            description: "",
+        },
+    )
+    .await
+    .unwrap()
+    .unwrap();
     let options = ImportOptions::default();
     let prepared = import::prepare(&data, dir.path(), &options).unwrap();
     let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
     let seen_c = seen.clone();
-    let progress: import::ProgressFn = Arc::new(move |phase, done, total| seen_c.lock().unwrap().push((phase, done, total)));
-    let summary = import::run(&pool, "box", prepared, &options, progress).await.unwrap();
+    let progress: import::ProgressFn =
+        Arc::new(move |phase, done, total| seen_c.lock().unwrap().push((phase, done, total)));
+    let summary = import::run(&pool, "box", prepared, &options, progress)
+        .await
+        .unwrap();
     assert_eq!(summary.keyframes, 12);
     let seen = seen.lock().unwrap().clone();
     assert_eq!(seen.first(), Some(&("extracting_features", 0, 12)));
     assert!(seen.contains(&("extracting_features", 12, 12)));
 
-    let set = store::keyframes::active_set_id(&pool, "box").await.unwrap().unwrap();
+    let set = store::keyframes::active_set_id(&pool, "box")
+        .await
+        .unwrap()
+        .unwrap();
     let keyframes = store::keyframes::load_features(&pool, &set).await.unwrap();
     assert_eq!(keyframes.len(), 12);
     let mut worst_px: f64 = 0.0;
     let mut worst_m: f64 = 0.0;
     for kf in &keyframes {
-        assert!(kf.features.len() >= 300, "keyframe {} has only {} lifted features", kf.name, kf.features.len());
+        assert!(
+            kf.features.len() >= 300,
+            "keyframe {} has only {} lifted features",
+            kf.name,
+            kf.features.len()
+        );
         let camera_from_world = kf.world_from_camera.inverse();
-        for (keypoint, point_in_world) in kf.features.keypoints.iter().zip(&kf.features.points_in_world) {
-            let uv = kf.intrinsics.project(&camera_from_world.point_in_camera(point_in_world)).unwrap();
+        for (keypoint, point_in_world) in kf
+            .features
+            .keypoints
+            .iter()
+            .zip(&kf.features.points_in_world)
+        {
+            let uv = kf
+                .intrinsics
+                .project(&camera_from_world.point_in_camera(point_in_world))
+                .unwrap();
             let du = uv.x - keypoint.uv_in_image[0] as f64;
             let dv = uv.y - keypoint.uv_in_image[1] as f64;
             worst_px = worst_px.max((du * du + dv * dv).sqrt());

@@ -413,7 +413,7 @@ async fn bad_datasets_get_clear_errors() {
 
     // A row with a missing column.
     let res = import_spoiled(&server, &dir(), |d, _| {
-        rewrite_poses(d, |l| l.rsplitn(2, ',').nth(1).unwrap().to_string())
+        rewrite_poses(d, |l| l.rsplit_once(',').unwrap().0.to_string())
     })
     .await;
     expect_error(res, 422, "csv_invalid").await;

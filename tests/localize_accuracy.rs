@@ -115,7 +115,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
             max_pixels: 50_000_000,
             model_sha256: None,
         };
-        let answer =
+        let (answer, _) =
             localize::localize(Some(&index), &request, None, &LocalizeConfig::default()).unwrap();
         let p = answer.pose.position;
         let o = answer.pose.orientation;

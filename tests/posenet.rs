@@ -4,53 +4,15 @@
 
 mod support;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
 
 use bimloc::posenet::{self, ModelCache, PoseNet};
 use sha2::{Digest, Sha256};
-use support::{TestServer, expect_error, expect_json};
+use support::{TestServer, expect_error, expect_json, posenet_fixtures as fixtures};
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// The tools venv (`scripts/setup.sh` creates it; `BIMLOC_TOOLS_VENV` overrides where).
-fn tools_python() -> PathBuf {
-    let venv = std::env::var_os("BIMLOC_TOOLS_VENV")
-        .map_or_else(|| root().join(".venv-tools"), PathBuf::from);
-    let python = venv.join("bin/python");
-    assert!(
-        python.exists(),
-        "{} is missing: run `make setup` (scripts/setup.sh)",
-        python.display()
-    );
-    python
-}
-
-/// The fixture models, built once per test binary into a temporary directory.
-fn fixtures() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = tempfile::Builder::new()
-            .prefix("bimloc-posenet-")
-            .tempdir()
-            .expect("temp dir")
-            .keep();
-        let out = Command::new(tools_python())
-            .arg(root().join("tests/fixtures/make_test_model.py"))
-            .arg(&dir)
-            .output()
-            .expect("run make_test_model.py");
-        assert!(
-            out.status.success(),
-            "make_test_model.py failed:\n{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        dir
-    })
 }
 
 fn model(name: &str) -> Vec<u8> {

@@ -54,10 +54,6 @@ pub enum ApiError {
     #[error("{message}")]
     Unprocessable { code: &'static str, message: String },
 
-    /// 501 `not_implemented`: a route of the planned API that this build does not serve yet.
-    #[error("not implemented yet: {0}")]
-    NotImplemented(String),
-
     /// 503 `busy` with `Retry-After`: every CPU worker is taken.
     #[error("the service is busy; retry in {retry_after_secs} s")]
     Busy { retry_after_secs: u32 },
@@ -139,7 +135,6 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::NotImplemented(_) => StatusCode::NOT_IMPLEMENTED,
             ApiError::Busy { .. } | ApiError::NotReady => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -158,7 +153,6 @@ impl ApiError {
             ApiError::MethodNotAllowed => "method_not_allowed",
             ApiError::Timeout(_) => "request_timeout",
             ApiError::PayloadTooLarge { .. } => "payload_too_large",
-            ApiError::NotImplemented(_) => "not_implemented",
             ApiError::Busy { .. } => "busy",
             ApiError::NotReady => "not_ready",
             ApiError::Internal(_) => "internal",

@@ -12,9 +12,9 @@ pub mod error;
 pub mod extract;
 pub mod jobs;
 pub mod keyframes;
+pub mod localize;
 pub mod metrics;
 pub mod model;
-pub mod planned;
 pub mod projects;
 pub mod routes;
 pub mod state;
@@ -204,6 +204,7 @@ pub fn state(
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
         imports: Arc::new(tokio::sync::Semaphore::new(1)),
+        index: crate::localize::IndexCache::default(),
         models: crate::posenet::ModelCache::new(
             crate::posenet::ModelCache::DEFAULT_CAPACITY,
             config_onnx_threads,

@@ -72,6 +72,6 @@ pub fn table() -> Vec<Route> {
     routes.extend(super::jobs::routes());
     routes.extend(super::keyframes::routes());
     routes.extend(super::model::routes());
-    routes.extend(super::planned::routes());
+    routes.extend(super::localize::routes());
     routes
 }

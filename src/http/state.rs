@@ -26,4 +26,6 @@ pub struct AppState {
     pub imports: Arc<tokio::sync::Semaphore>,
     /// Loaded PoseNet models, keyed by the ONNX file's sha256.
     pub models: crate::posenet::ModelCache,
+    /// Per-project keyframe indexes for localize, reloaded when the active set changes.
+    pub index: crate::localize::IndexCache,
 }

@@ -297,16 +297,16 @@ pub async fn check(
     if let (Some(project_sha), Some(dataset_sha)) = (
         store::bim::sha256(pool, project_id).await?,
         dataset.manifest.bim_sha256(),
-    ) {
-        if project_sha != dataset_sha && !force {
-            return Err(ImportError::client(
-                "bim_mismatch",
-                format!(
-                    "manifest.json: source.bim_sha256 is {dataset_sha}, but the project's BIM model is {project_sha}; \
-                     the keyframes were rendered from another file (use force to import anyway)"
-                ),
-            ));
-        }
+    ) && project_sha != dataset_sha
+        && !force
+    {
+        return Err(ImportError::client(
+            "bim_mismatch",
+            format!(
+                "manifest.json: source.bim_sha256 is {dataset_sha}, but the project's BIM model is {project_sha}; \
+                 the keyframes were rendered from another file (use force to import anyway)"
+            ),
+        ));
     }
     Ok(())
 }

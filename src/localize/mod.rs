@@ -136,13 +136,22 @@ pub struct IntrinsicsJson {
     pub source: IntrinsicsSource,
 }
 
-/// The inlier matches between the photo and its best keyframe (for the viewer).
+/// One PnP inlier: where the photo saw it, where the keyframe saw it, where it is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct InlierMatches {
+pub struct InlierMatch {
+    /// Pixels of the uploaded (upright) photo, OpenCV convention.
+    pub uv_in_photo: [f32; 2],
+    /// Pixels of the keyframe image.
+    pub uv_in_keyframe: [f32; 2],
+    pub point_in_world: [f64; 3],
+}
+
+/// The inliers that came from one keyframe (for the viewer).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeMatches {
     pub keyframe_id: i64,
-    /// `[u_photo, v_photo, u_keyframe, v_keyframe]`, pixels of the uploaded (upright) photo and
-    /// of the keyframe image.
-    pub pairs: Vec<[f32; 4]>,
+    pub keyframe_name: String,
+    pub inliers: Vec<InlierMatch>,
 }
 
 /// The answer to a localize request.
@@ -167,9 +176,10 @@ pub struct Answer {
     pub space: Option<SpaceRef>,
     pub timings_ms: Timings,
     pub model_sha256: Option<String>,
-    /// Kept with stored localizations; not part of the answer.
+    /// The inliers per keyframe, best keyframe first: kept with stored localizations, not part
+    /// of the answer.
     #[serde(skip)]
-    pub inlier_matches: Option<InlierMatches>,
+    pub matches: Vec<KeyframeMatches>,
 }
 
 /// The refinement's result.
@@ -181,7 +191,7 @@ pub struct Refinement {
     pub correspondences: usize,
     pub reprojection_error_px: Option<f64>,
     pub keyframes: Vec<KeyframeUse>,
-    pub inlier_matches: Option<InlierMatches>,
+    pub matches: Vec<KeyframeMatches>,
     pub features_ms: f64,
     pub matching_ms: f64,
     pub pnp_ms: f64,
@@ -196,7 +206,7 @@ impl Refinement {
             correspondences: 0,
             reprojection_error_px: None,
             keyframes: Vec::new(),
-            inlier_matches: None,
+            matches: Vec::new(),
             features_ms: 0.0,
             matching_ms: 0.0,
             pnp_ms: 0.0,
@@ -328,7 +338,7 @@ pub fn refine(
         correspondences,
         reprojection_error_px: None,
         keyframes: uses,
-        inlier_matches: None,
+        matches: Vec::new(),
         features_ms,
         matching_ms,
         pnp_ms: 0.0,
@@ -355,32 +365,29 @@ pub fn refine(
     for &i in &solution.inliers {
         result.keyframes[origin[i].0].inliers += 1;
     }
-    let best = result
-        .keyframes
+    let s = scale as f32;
+    let mut matches: Vec<KeyframeMatches> = candidates
         .iter()
-        .enumerate()
-        .max_by_key(|(_, u)| u.inliers)
-        .map(|(k, _)| k);
-    if let Some(best) = best {
-        let kf = candidates[best];
-        let pairs = solution
-            .inliers
-            .iter()
-            .filter(|&&i| origin[i].0 == best)
-            .map(|&i| {
-                let (_, q, t) = origin[i];
-                let [u, v] = features.keypoints[q].uv_in_image;
-                let [ku, kv] = kf.features.keypoints[t].uv_in_image;
-                // Back to the uploaded photo's pixels (OpenCV convention).
-                let s = scale as f32;
-                [(u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5, ku, kv]
-            })
-            .collect();
-        result.inlier_matches = Some(InlierMatches {
+        .map(|kf| KeyframeMatches {
             keyframe_id: kf.id,
-            pairs,
+            keyframe_name: kf.name.clone(),
+            inliers: Vec::new(),
+        })
+        .collect();
+    for &i in &solution.inliers {
+        let (k, q, t) = origin[i];
+        let [u, v] = features.keypoints[q].uv_in_image;
+        let p = candidates[k].features.points_in_world[t];
+        matches[k].inliers.push(InlierMatch {
+            // Back to the uploaded photo's pixels (OpenCV convention).
+            uv_in_photo: [(u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5],
+            uv_in_keyframe: candidates[k].features.keypoints[t].uv_in_image,
+            point_in_world: [p.x, p.y, p.z],
         });
     }
+    matches.retain(|m| !m.inliers.is_empty());
+    matches.sort_by_key(|m| std::cmp::Reverse(m.inliers.len()));
+    result.matches = matches;
     result.inliers = solution.inliers.len();
     result.reprojection_error_px = Some(solution.median_reprojection_error_px / scale);
     result.pose = Some(solution.camera_from_world.inverse());
@@ -423,6 +430,9 @@ fn polygon_area(polygon: &[[f64; 2]]) -> f64 {
         / 2.0
 }
 
+/// The coarse stage: PoseNet on the upright photo.
+pub type CoarseFn<'a> = &'a dyn Fn(&image::RgbImage) -> Result<WorldFromCamera, String>;
+
 /// A localize request, decoded.
 pub struct Request<'a> {
     pub image: &'a [u8],
@@ -446,14 +456,14 @@ pub enum LocalizeError {
     Model(String),
 }
 
-/// Runs the whole way for one photo. CPU-heavy and blocking: call it off the async threads.
+/// Runs the whole way for one photo; the answer and the decoded photo. CPU-heavy and blocking: call it off the async threads.
 /// `posenet` gives the coarse pose when the request has no prior.
 pub fn localize(
     index: Option<&ProjectIndex>,
     request: &Request<'_>,
-    posenet: Option<&dyn Fn(&image::RgbImage) -> Result<WorldFromCamera, String>>,
+    posenet: Option<CoarseFn<'_>>,
     config: &LocalizeConfig,
-) -> Result<Answer, LocalizeError> {
+) -> Result<(Answer, Photo), LocalizeError> {
     let total = Instant::now();
     let started = Instant::now();
     let photo = photo::decode(request.image, request.intrinsics, request.max_pixels)?;
@@ -490,7 +500,7 @@ pub fn localize(
         });
     let (width, height) = photo.rgb.dimensions();
     let k = photo.intrinsics;
-    Ok(Answer {
+    let answer = Answer {
         pose: PoseJson::from_pose(&pose),
         frame: "world_from_camera",
         refined: refinement.pose.is_some(),
@@ -527,8 +537,9 @@ pub fn localize(
             CoarseSource::Posenet => request.model_sha256.clone(),
             CoarseSource::Prior => None,
         },
-        inlier_matches: refinement.inlier_matches,
-    })
+        matches: refinement.matches,
+    };
+    Ok((answer, photo))
 }
 
 #[cfg(test)]

@@ -6,6 +6,7 @@
 pub mod bim;
 pub mod jobs;
 pub mod keyframes;
+pub mod localizations;
 pub mod models;
 pub mod projects;
 

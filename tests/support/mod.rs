@@ -10,7 +10,8 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use bimloc::config::Config;
@@ -249,4 +250,43 @@ impl Drop for TestServer {
     fn drop(&mut self) {
         let _ = self.stop_now();
     }
+}
+
+/// The tools venv (`scripts/setup.sh` creates it; `BIMLOC_TOOLS_VENV` overrides where).
+pub fn tools_python() -> PathBuf {
+    let venv = std::env::var_os("BIMLOC_TOOLS_VENV").map_or_else(
+        || Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-tools"),
+        PathBuf::from,
+    );
+    let python = venv.join("bin/python");
+    assert!(
+        python.exists(),
+        "{} is missing: run `make setup` (scripts/setup.sh)",
+        python.display()
+    );
+    python
+}
+
+/// The fixture models, built once per test binary into a temporary directory.
+pub fn posenet_fixtures() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::Builder::new()
+            .prefix("bimloc-posenet-")
+            .tempdir()
+            .expect("temp dir")
+            .keep();
+        let out = Command::new(tools_python())
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/make_test_model.py"))
+            .arg(&dir)
+            .output()
+            .expect("run make_test_model.py");
+        assert!(
+            out.status.success(),
+            "make_test_model.py failed:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        dir
+    })
 }

@@ -1,0 +1,338 @@
+//! `POST /v1/projects/{project}/localize` and the localization history.
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{HeaderValue, Method, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+
+use super::auth::Access;
+use super::error::{ApiError, ApiResult};
+use super::extract::{ApiMultipart, ApiPath, ApiQuery};
+use super::routes::{BodyKind, Route};
+use super::state::AppState;
+use crate::geometry::{Intrinsics, Point3, Quaternion, WorldFromCamera};
+use crate::localize::{self, LocalizeConfig, LocalizeError, Options, PhotoError, Request};
+use crate::store::keyframes::PositionJson;
+use crate::store::{localizations, models, projects};
+
+pub fn routes() -> Vec<Route> {
+    use Access::*;
+    use BodyKind::*;
+    vec![
+        Route::new(
+            Method::POST,
+            "/v1/projects/{project}/localize",
+            Localize,
+            Image,
+            localize_photo,
+        ),
+        Route::new(
+            Method::GET,
+            "/v1/projects/{project}/localizations",
+            Read,
+            Json,
+            list,
+        ),
+        Route::new(
+            Method::GET,
+            "/v1/projects/{project}/localizations/{localization}",
+            Read,
+            Json,
+            get,
+        ),
+        Route::new(
+            Method::GET,
+            "/v1/projects/{project}/localizations/{localization}/thumbnail",
+            Read,
+            Json,
+            thumbnail,
+        ),
+    ]
+}
+
+/// Decoded photos may have at most this many pixels (decompression bombs stop here).
+pub const MAX_PHOTO_PIXELS: u64 = 80_000_000;
+
+/// The `prior` field.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PriorJson {
+    position: PositionJson,
+    orientation: Quaternion,
+}
+
+fn parse_json<T: serde::de::DeserializeOwned>(field: &str, text: &str) -> ApiResult<T> {
+    serde_json::from_str(text)
+        .map_err(|e| ApiError::invalid("invalid_field", format!("{field}: {e}")))
+}
+
+fn photo_error(e: PhotoError) -> ApiError {
+    let code = e.code();
+    let message = e.to_string();
+    match e {
+        PhotoError::Empty => ApiError::invalid(code, message),
+        PhotoError::UnsupportedFormat => ApiError::UnsupportedMediaType { code, message },
+        _ => ApiError::unprocessable(code, message),
+    }
+}
+
+async fn localize_photo(
+    State(state): State<AppState>,
+    ApiPath(project): ApiPath<String>,
+    mut form: ApiMultipart,
+) -> ApiResult<Response> {
+    let max_image = state.config.max_image_bytes;
+    let (mut image, mut intrinsics, mut prior, mut options) =
+        (None, None, None, Options::default());
+    while let Some(field) = form.next_field().await? {
+        let name = field.name().map(str::to_owned);
+        match name.as_deref() {
+            Some("image") => image = Some(field.bytes(max_image).await?),
+            Some("intrinsics") => {
+                let k: Intrinsics = parse_json("intrinsics", &field.text(4096).await?)?;
+                intrinsics = Some(k);
+            }
+            Some("prior") => {
+                let p: PriorJson = parse_json("prior", &field.text(4096).await?)?;
+                let q = p
+                    .orientation
+                    .to_unit(0.05)
+                    .map_err(|e| ApiError::invalid("invalid_field", format!("prior: {e}")))?;
+                let position = Point3::new(p.position.x, p.position.y, p.position.z);
+                if !position.coords.iter().all(|v| v.is_finite()) {
+                    return Err(ApiError::invalid(
+                        "invalid_field",
+                        "prior: position must be finite",
+                    ));
+                }
+                prior = Some(WorldFromCamera::new(position, q));
+            }
+            Some("options") => options = parse_json("options", &field.text(4096).await?)?,
+            _ => {}
+        }
+    }
+    if !projects::exists(&state.pool, &project).await? {
+        return Err(ApiError::project_not_found(&project));
+    }
+    let image = image.ok_or_else(|| {
+        ApiError::invalid("missing_field", "the multipart form has no `image` field")
+    })?;
+    let index = state.index.get(&state.pool, &project).await?;
+    // The coarse stage: the client's prior, else the project's model.
+    let model = match prior {
+        Some(_) => None,
+        None => {
+            let Some(sha256) = models::sha256(&state.pool, &project).await? else {
+                return Err(ApiError::unprocessable(
+                    "no_coarse_pose",
+                    "the project has no PoseNet model: upload one (PUT .../model) or send a `prior` pose",
+                ));
+            };
+            let bytes = match state.models.lookup(&sha256) {
+                Some(_) => None,
+                None => models::get_bytes(&state.pool, &project)
+                    .await?
+                    .map(|m| m.onnx),
+            };
+            Some((sha256, bytes))
+        }
+    };
+    let cache = state.models.clone();
+    let store = options.store;
+    let (answer, thumbnail) = state
+        .cpu
+        .run(move || {
+            let (model_sha256, net) = match model {
+                Some((sha, bytes)) => {
+                    let net = cache
+                        .get_or_load(&sha, || bytes.unwrap_or_default())
+                        .map_err(|e| {
+                            ApiError::internal(anyhow::anyhow!("loading the project's model: {e}"))
+                        })?;
+                    (Some(sha), Some(net))
+                }
+                None => (None, None),
+            };
+            let coarse = net.as_ref().map(|net| {
+                move |rgb: &image::RgbImage| {
+                    net.predict(rgb)
+                        .map(|(pose, _)| pose)
+                        .map_err(|e| e.to_string())
+                }
+            });
+            let request = Request {
+                image: &image,
+                intrinsics,
+                prior,
+                options,
+                max_pixels: MAX_PHOTO_PIXELS,
+                model_sha256,
+            };
+            let posenet: Option<localize::CoarseFn<'_>> =
+                coarse.as_ref().map(|f| f as localize::CoarseFn<'_>);
+            let (answer, photo) = localize::localize(
+                index.as_deref(),
+                &request,
+                posenet,
+                &LocalizeConfig::default(),
+            )
+            .map_err(|e| match e {
+                LocalizeError::Photo(p) => photo_error(p),
+                LocalizeError::NoCoarsePose => {
+                    ApiError::unprocessable("no_coarse_pose", e.to_string())
+                }
+                LocalizeError::Model(m) => ApiError::internal(anyhow::anyhow!("PoseNet: {m}")),
+            })?;
+            let thumbnail = store.then(|| thumbnail_jpeg(&photo.rgb)).flatten();
+            Ok((answer, thumbnail))
+        })
+        .await?;
+    tracing::info!(
+        %project,
+        refined = answer.refined,
+        reason = answer.reason,
+        inliers = answer.inliers,
+        keyframes = ?answer.keyframes.iter().map(|k| (k.id, k.matches, k.inliers)).collect::<Vec<_>>(),
+        total_ms = answer.timings_ms.total,
+        "localized"
+    );
+    let mut body = serde_json::to_value(&answer).map_err(ApiError::internal)?;
+    let id = uuid::Uuid::new_v4().to_string();
+    body["id"] = id.clone().into();
+    body["created_at"] = crate::store::now().into();
+    body["stored"] = store.into();
+    if store {
+        let mut stored = body.clone();
+        let [w, h] = answer.image_size;
+        stored["image_width"] = w.into();
+        stored["image_height"] = h.into();
+        stored["thumbnail_scale"] = thumbnail_scale(w, h).into();
+        stored["matches"] = serde_json::to_value(&answer.matches).map_err(ApiError::internal)?;
+        localizations::insert(
+            &state.pool,
+            &id,
+            &project,
+            answer.refined,
+            &stored,
+            thumbnail.as_deref(),
+        )
+        .await?;
+    }
+    Ok(Json(body).into_response())
+}
+
+/// Thumbnail pixels per photo pixel: the thumbnail's longer side is at most 640 pixels.
+fn thumbnail_scale(width: u32, height: u32) -> f64 {
+    (640.0 / width.max(height) as f64).min(1.0)
+}
+
+/// The photo as a JPEG whose longer side is at most 640 pixels.
+fn thumbnail_jpeg(rgb: &image::RgbImage) -> Option<Vec<u8>> {
+    let (w, h) = rgb.dimensions();
+    let scale = thumbnail_scale(w, h);
+    let small = if scale < 1.0 {
+        let (nw, nh) = (
+            ((w as f64) * scale).round().max(1.0) as u32,
+            ((h as f64) * scale).round().max(1.0) as u32,
+        );
+        image::imageops::resize(rgb, nw, nh, image::imageops::FilterType::Triangle)
+    } else {
+        rgb.clone()
+    };
+    let mut bytes = Vec::new();
+    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85);
+    small.write_with_encoder(encoder).ok()?;
+    Some(bytes)
+}
+
+#[derive(Debug, Deserialize)]
+struct ListQuery {
+    /// 1..=500, default 50.
+    limit: Option<i64>,
+    /// The `next_cursor` of the previous page.
+    cursor: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct LocalizationPage {
+    /// Stored answers, newest first, without their match details.
+    localizations: Vec<serde_json::Value>,
+    next_cursor: Option<String>,
+}
+
+fn without_matches(l: localizations::Localization) -> serde_json::Value {
+    let mut l = l.result;
+    if let Some(obj) = l.as_object_mut() {
+        for detail in ["matches", "image_width", "image_height", "thumbnail_scale"] {
+            obj.remove(detail);
+        }
+    }
+    l
+}
+
+async fn list(
+    State(state): State<AppState>,
+    ApiPath(project): ApiPath<String>,
+    ApiQuery(query): ApiQuery<ListQuery>,
+) -> ApiResult<Json<LocalizationPage>> {
+    if !projects::exists(&state.pool, &project).await? {
+        return Err(ApiError::project_not_found(&project));
+    }
+    let limit = query.limit.unwrap_or(50);
+    if !(1..=500).contains(&limit) {
+        return Err(ApiError::invalid(
+            "invalid_query",
+            "limit must be between 1 and 500",
+        ));
+    }
+    let cursor = query.cursor.filter(|c| !c.is_empty());
+    let mut items =
+        localizations::list(&state.pool, &project, cursor.as_deref(), limit + 1).await?;
+    let more = items.len() as i64 > limit;
+    items.truncate(limit as usize);
+    let next_cursor = more.then(|| items.last().map(|l| l.id.clone())).flatten();
+    Ok(Json(LocalizationPage {
+        localizations: items.into_iter().map(without_matches).collect(),
+        next_cursor,
+    }))
+}
+
+fn not_found(id: &str) -> ApiError {
+    ApiError::not_found(
+        "localization_not_found",
+        format!("no localization {id:?} in this project"),
+    )
+}
+
+/// One stored localization with its inlier matches per keyframe (`LocalizationDetail`).
+async fn get(
+    State(state): State<AppState>,
+    ApiPath((project, id)): ApiPath<(String, String)>,
+) -> ApiResult<Json<serde_json::Value>> {
+    if !projects::exists(&state.pool, &project).await? {
+        return Err(ApiError::project_not_found(&project));
+    }
+    localizations::get(&state.pool, &project, &id)
+        .await?
+        .map(|l| Json(l.result))
+        .ok_or_else(|| not_found(&id))
+}
+
+async fn thumbnail(
+    State(state): State<AppState>,
+    ApiPath((project, id)): ApiPath<(String, String)>,
+) -> ApiResult<Response> {
+    if !projects::exists(&state.pool, &project).await? {
+        return Err(ApiError::project_not_found(&project));
+    }
+    let bytes = localizations::thumbnail(&state.pool, &project, &id)
+        .await?
+        .ok_or_else(|| not_found(&id))?;
+    let mut response = Body::from(bytes).into_response();
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/jpeg"));
+    Ok(response)
+}

@@ -1,0 +1,108 @@
+//! The localization history of a project.
+
+use serde::Serialize;
+use sqlx::Row;
+
+use super::{Pool, now};
+
+/// Stores a localize answer (with its inlier matches) as `id`, and the photo's thumbnail.
+pub async fn insert(
+    pool: &Pool,
+    id: &str,
+    project_id: &str,
+    refined: bool,
+    result: &serde_json::Value,
+    thumbnail: Option<&[u8]>,
+) -> Result<(), sqlx::Error> {
+    let created_at = result
+        .get("created_at")
+        .and_then(|v| v.as_str())
+        .map(str::to_owned)
+        .unwrap_or_else(now);
+    sqlx::query(
+        "insert into localization (id, project_id, created_at, refined, result, thumbnail) values (?, ?, ?, ?, ?, ?)",
+    )
+    .bind(id)
+    .bind(project_id)
+    .bind(&created_at)
+    .bind(refined as i64)
+    .bind(result.to_string())
+    .bind(thumbnail)
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
+/// A stored localization: when, and the answer as it was given (plus `inlier_matches`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Localization {
+    pub id: String,
+    pub created_at: String,
+    pub refined: bool,
+    pub result: serde_json::Value,
+    pub has_thumbnail: bool,
+}
+
+fn from_row(row: &sqlx::sqlite::SqliteRow) -> Localization {
+    Localization {
+        id: row.get("id"),
+        created_at: row.get("created_at"),
+        refined: row.get::<i64, _>("refined") != 0,
+        result: serde_json::from_str(row.get::<&str, _>("result")).unwrap_or_default(),
+        has_thumbnail: row.get::<i64, _>("has_thumbnail") != 0,
+    }
+}
+
+/// The newest localizations first: at most `limit`, older than the `before` id's time when given.
+pub async fn list(
+    pool: &Pool,
+    project_id: &str,
+    before: Option<&str>,
+    limit: i64,
+) -> Result<Vec<Localization>, sqlx::Error> {
+    let rows = sqlx::query(
+        "select id, created_at, refined, result, thumbnail is not null as has_thumbnail from localization
+         where project_id = ?1
+           and (?2 is null or (created_at, id) < (select created_at, id from localization where id = ?2))
+         order by created_at desc, id desc limit ?3",
+    )
+    .bind(project_id)
+    .bind(before)
+    .bind(limit)
+    .fetch_all(pool)
+    .await?;
+    Ok(rows.iter().map(from_row).collect())
+}
+
+/// One localization of the project.
+pub async fn get(
+    pool: &Pool,
+    project_id: &str,
+    id: &str,
+) -> Result<Option<Localization>, sqlx::Error> {
+    let row = sqlx::query(
+        "select id, created_at, refined, result, thumbnail is not null as has_thumbnail from localization
+         where project_id = ? and id = ?",
+    )
+    .bind(project_id)
+    .bind(id)
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.as_ref().map(from_row))
+}
+
+/// The JPEG thumbnail of one localization's photo.
+pub async fn thumbnail(
+    pool: &Pool,
+    project_id: &str,
+    id: &str,
+) -> Result<Option<Vec<u8>>, sqlx::Error> {
+    sqlx::query_scalar::<_, Option<Vec<u8>>>(
+        "select thumbnail from localization where project_id = ? and id = ?",
+    )
+    .bind(project_id)
+    .bind(id)
+    .fetch_optional(pool)
+    .await
+    .map(Option::flatten)
+}

@@ -1,0 +1,450 @@
+//! `POST /v1/projects/{project}/localize` over real HTTP: refinement with a prior, the stored
+//! history with its inlier matches and thumbnail, the PoseNet path with a real ONNX model, and
+//! the failure paths with their codes.
+
+mod support;
+
+use std::time::{Duration, Instant};
+
+use bimloc::geometry::{Intrinsics, Point3, UnitQuaternion, WorldFromCamera};
+use bimloc::synthetic::{BoxRoom, ring_keyframes, write_dataset};
+use serde_json::{Value, json};
+use support::{TestServer, expect_error, expect_json, posenet_fixtures};
+
+/// A project `box` with 48 keyframes (320x240) of the standard room and its space.
+async fn project_with_keyframes(server: &TestServer, room: &BoxRoom) {
+    server.create_project("box").await;
+    let work = tempfile::tempdir().unwrap();
+    let dir = work.path().join("set");
+    let k = Intrinsics {
+        fx: 260.0,
+        fy: 260.0,
+        cx: 159.5,
+        cy: 119.5,
+    };
+    write_dataset(
+        &dir,
+        room,
+        &ring_keyframes(room, 8, 6, k),
+        320,
+        240,
+        "keyframes",
+    )
+    .unwrap();
+    let spaces = json!({"spaces": [{"number": "R1", "name": "Box room", "storey": "EG", "elevation": 0.0,
+        "z_min": 0.0, "z_max": 3.0, "footprint": [[0, 0], [6, 0], [6, 4], [0, 4]]}]});
+    std::fs::write(dir.join("spaces.json"), spaces.to_string()).unwrap();
+    let mut archive = Vec::new();
+    {
+        let gz = flate2::write::GzEncoder::new(&mut archive, flate2::Compression::fast());
+        let mut tar = tar::Builder::new(gz);
+        tar.append_dir_all("set", &dir).unwrap();
+        tar.into_inner().unwrap().finish().unwrap();
+    }
+    let form = reqwest::multipart::Form::new().part(
+        "archive",
+        reqwest::multipart::Part::bytes(archive).file_name("set.tar.gz"),
+    );
+    let res = server
+        .admin(server.client.post(server.url("/v1/projects/box/keyframes")))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let job = expect_json(res, 202).await;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let job = server
+            .get_json(&format!("/v1/jobs/{}", job["id"].as_str().unwrap()), 200)
+            .await;
+        match job["status"].as_str() {
+            Some("succeeded") => break,
+            Some("failed") => panic!("import failed: {job}"),
+            _ => {}
+        }
+        assert!(Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn png(rgb: &image::RgbImage) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    rgb.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .unwrap();
+    bytes
+}
+
+/// A 640x480 photo of the room at `truth` with the given intrinsics.
+fn photo(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8> {
+    let r = room.render(truth, k, 640, 480, 2);
+    png(&image::RgbImage::from_raw(640, 480, r.rgb).unwrap())
+}
+
+fn pose_json(p: &WorldFromCamera) -> Value {
+    let q = p.orientation();
+    let c = p.position();
+    json!({"position": {"x": c.x, "y": c.y, "z": c.z}, "orientation": {"qw": q.w, "qx": q.i, "qy": q.j, "qz": q.k}})
+}
+
+fn pose_of(v: &Value) -> WorldFromCamera {
+    let p = &v["position"];
+    let o = &v["orientation"];
+    let f = |v: &Value| v.as_f64().unwrap();
+    WorldFromCamera::new(
+        Point3::new(f(&p["x"]), f(&p["y"]), f(&p["z"])),
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f(&o["qw"]),
+            f(&o["qx"]),
+            f(&o["qy"]),
+            f(&o["qz"]),
+        )),
+    )
+}
+
+async fn localize(
+    server: &TestServer,
+    image: Vec<u8>,
+    fields: &[(&str, String)],
+    token: Option<&str>,
+) -> reqwest::Response {
+    let mut form = reqwest::multipart::Form::new().part(
+        "image",
+        reqwest::multipart::Part::bytes(image).file_name("photo.png"),
+    );
+    for (name, value) in fields {
+        form = form.text(name.to_string(), value.clone());
+    }
+    let mut req = server
+        .client
+        .post(server.url("/v1/projects/box/localize"))
+        .multipart(form);
+    if let Some(token) = token {
+        req = req.bearer_auth(token);
+    }
+    req.send().await.unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_photo_with_a_prior_is_refined_stored_and_listed() {
+    let server = TestServer::start().await;
+    let room = BoxRoom::standard(21);
+    project_with_keyframes(&server, &room).await;
+
+    let k = Intrinsics {
+        fx: 560.0,
+        fy: 560.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let truth = BoxRoom::look(Point3::new(2.4, 1.7, 1.45), 0.9, 0.1, 0.03);
+    let prior = WorldFromCamera::new(
+        truth.position() + nalgebra::Vector3::new(0.5, -0.4, 0.2),
+        UnitQuaternion::from_euler_angles(0.1, -0.15, 0.2) * truth.orientation(),
+    );
+    let fields = [
+        (
+            "intrinsics",
+            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+        ),
+        ("prior", pose_json(&prior).to_string()),
+        ("options", json!({"store": true}).to_string()),
+    ];
+    // A client token may localize.
+    let client = server.client_token.clone();
+    let answer = expect_json(
+        localize(&server, photo(&room, &truth, &k), &fields, Some(&client)).await,
+        200,
+    )
+    .await;
+    assert_eq!(answer["refined"], true, "{answer}");
+    assert_eq!(answer["frame"], "world_from_camera");
+    assert_eq!(answer["coarse_source"], "prior");
+    assert_eq!(answer["reason"], Value::Null);
+    assert_eq!(answer["intrinsics"]["source"], "request");
+    assert_eq!(answer["space"]["number"], "R1");
+    assert_eq!(answer["stored"], true);
+    assert!(answer["inliers"].as_u64().unwrap() >= 100, "{answer}");
+    let estimate = pose_of(&answer["pose"]);
+    assert!(
+        estimate.distance_to(&truth) < 0.05,
+        "{} m",
+        estimate.distance_to(&truth)
+    );
+    assert!(estimate.angle_to_deg(&truth) < 1.0);
+    assert!(pose_of(&answer["coarse_pose"]).distance_to(&prior) < 1e-9);
+    for stage in ["decode", "coarse", "features", "matching", "pnp", "total"] {
+        assert!(answer["timings_ms"][stage].as_f64().unwrap() >= 0.0);
+    }
+    let used: u64 = answer["keyframes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k["inliers"].as_u64().unwrap())
+        .sum();
+    assert_eq!(used, answer["inliers"].as_u64().unwrap());
+
+    // The history: listed, with details (inlier matches that reproject) and a thumbnail.
+    let id = answer["id"].as_str().unwrap();
+    let page = server.get_json("/v1/projects/box/localizations", 200).await;
+    assert_eq!(page["localizations"].as_array().unwrap().len(), 1);
+    assert_eq!(page["localizations"][0]["id"], id);
+    assert!(page["localizations"][0].get("matches").is_none());
+    let detail = server
+        .get_json(&format!("/v1/projects/box/localizations/{id}"), 200)
+        .await;
+    assert_eq!(detail["image_width"], 640);
+    let best = &detail["matches"][0];
+    let inliers = best["inliers"].as_array().unwrap();
+    assert!(!inliers.is_empty());
+    let camera_from_world = estimate.inverse();
+    for m in inliers {
+        let p = &m["point_in_world"];
+        let point = Point3::new(
+            p[0].as_f64().unwrap(),
+            p[1].as_f64().unwrap(),
+            p[2].as_f64().unwrap(),
+        );
+        let uv = k
+            .project(&camera_from_world.point_in_camera(&point))
+            .unwrap();
+        let du = uv.x - m["uv_in_photo"][0].as_f64().unwrap();
+        let dv = uv.y - m["uv_in_photo"][1].as_f64().unwrap();
+        assert!(
+            (du * du + dv * dv).sqrt() < 6.0,
+            "inlier off by ({du}, {dv}) px"
+        );
+    }
+    let thumb = server
+        .admin(
+            server
+                .client
+                .get(server.url(&format!("/v1/projects/box/localizations/{id}/thumbnail"))),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(thumb.status(), 200);
+    assert_eq!(thumb.headers()["content-type"], "image/jpeg");
+    let thumb = image::load_from_memory(&thumb.bytes().await.unwrap()).unwrap();
+    assert_eq!((thumb.width(), thumb.height()), (640, 480));
+    assert_eq!(
+        server.get_json("/v1/projects/box", 200).await["counts"]["localizations"],
+        1
+    );
+    expect_error(
+        server
+            .admin(
+                server
+                    .client
+                    .get(server.url("/v1/projects/box/localizations/nope")),
+            )
+            .send()
+            .await
+            .unwrap(),
+        404,
+        "localization_not_found",
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn failures_answer_with_codes_and_unrefinable_photos_get_the_coarse_pose() {
+    let server = TestServer::start().await;
+    let room = BoxRoom::standard(22);
+    project_with_keyframes(&server, &room).await;
+    let admin = server.admin_token.clone();
+    let prior = pose_json(&BoxRoom::look(Point3::new(3.0, 2.0, 1.5), 0.0, 0.0, 0.0)).to_string();
+    let with_prior = [("prior", prior.clone())];
+
+    // A blank photo: 200, coarse pose, refined false, with a reason.
+    let blank = png(&image::RgbImage::from_pixel(
+        640,
+        480,
+        image::Rgb([128, 128, 128]),
+    ));
+    let answer = expect_json(
+        localize(&server, blank.clone(), &with_prior, Some(&admin)).await,
+        200,
+    )
+    .await;
+    assert_eq!(answer["refined"], false);
+    assert_eq!(answer["reason"], "too_few_matches");
+    assert_eq!(answer["intrinsics"]["source"], "default");
+    assert!(pose_of(&answer["pose"]).distance_to(&pose_of(&answer["coarse_pose"])) < 1e-12);
+    // refine: false answers the coarse pose.
+    let answer = expect_json(
+        localize(
+            &server,
+            blank.clone(),
+            &[
+                ("prior", prior.clone()),
+                ("options", r#"{"refine": false}"#.into()),
+            ],
+            Some(&admin),
+        )
+        .await,
+        200,
+    )
+    .await;
+    assert_eq!(answer["reason"], "refine_disabled");
+
+    expect_error(
+        localize(
+            &server,
+            b"\x00garbage bytes".to_vec(),
+            &with_prior,
+            Some(&admin),
+        )
+        .await,
+        415,
+        "unsupported_image_format",
+    )
+    .await;
+    expect_error(
+        localize(&server, Vec::new(), &with_prior, Some(&admin)).await,
+        400,
+        "empty_image",
+    )
+    .await;
+    expect_error(
+        localize(
+            &server,
+            blank[..blank.len() / 2].to_vec(),
+            &with_prior,
+            Some(&admin),
+        )
+        .await,
+        422,
+        "image_invalid",
+    )
+    .await;
+    // A decompression bomb: a tiny PNG whose header declares 30000 x 30000 pixels.
+    let mut bomb = png(&image::RgbImage::new(8, 8));
+    bomb[16..20].copy_from_slice(&30_000u32.to_be_bytes());
+    bomb[20..24].copy_from_slice(&30_000u32.to_be_bytes());
+    let mut crc = flate2::Crc::new();
+    crc.update(&bomb[12..29]);
+    bomb[29..33].copy_from_slice(&crc.sum().to_be_bytes());
+    expect_error(
+        localize(&server, bomb, &with_prior, Some(&admin)).await,
+        422,
+        "image_too_large",
+    )
+    .await;
+    // No model and no prior.
+    expect_error(
+        localize(&server, blank.clone(), &[], Some(&admin)).await,
+        422,
+        "no_coarse_pose",
+    )
+    .await;
+    // Bad JSON fields.
+    expect_error(
+        localize(
+            &server,
+            blank.clone(),
+            &[("prior", "{not json".into())],
+            Some(&admin),
+        )
+        .await,
+        400,
+        "invalid_field",
+    )
+    .await;
+    expect_error(
+        localize(
+            &server,
+            blank.clone(),
+            &[
+                ("prior", prior.clone()),
+                ("options", r#"{"bogus": 1}"#.into()),
+            ],
+            Some(&admin),
+        )
+        .await,
+        400,
+        "invalid_field",
+    )
+    .await;
+    let bad_k = json!({"fx": -5, "fy": 500, "cx": 320, "cy": 240}).to_string();
+    expect_error(
+        localize(
+            &server,
+            blank.clone(),
+            &[("prior", prior.clone()), ("intrinsics", bad_k)],
+            Some(&admin),
+        )
+        .await,
+        422,
+        "intrinsics_invalid",
+    )
+    .await;
+    // Auth.
+    expect_error(
+        localize(&server, blank.clone(), &with_prior, None).await,
+        401,
+        "unauthorized",
+    )
+    .await;
+    // Nothing was stored by any of this.
+    assert_eq!(
+        server.get_json("/v1/projects/box", 200).await["counts"]["localizations"],
+        0
+    );
+}
+
+/// The coarse stage with a real ONNX model: the answer's coarse pose is the model's output for
+/// the decoded photo.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_prior_the_model_gives_the_coarse_pose() {
+    let server = TestServer::start().await;
+    let room = BoxRoom::standard(23);
+    project_with_keyframes(&server, &room).await;
+    let onnx = std::fs::read(posenet_fixtures().join("good.onnx")).unwrap();
+    let form = reqwest::multipart::Form::new().part(
+        "model",
+        reqwest::multipart::Part::bytes(onnx.clone()).file_name("posenet.onnx"),
+    );
+    let model = expect_json(
+        server
+            .admin(server.client.put(server.url("/v1/projects/box/model")))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        200,
+    )
+    .await;
+
+    let k = Intrinsics {
+        fx: 560.0,
+        fy: 560.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.5), -2.0, 0.0, 0.0);
+    let bytes = photo(&room, &truth, &k);
+    let admin = server.admin_token.clone();
+    let answer = expect_json(
+        localize(&server, bytes.clone(), &[], Some(&admin)).await,
+        200,
+    )
+    .await;
+    assert_eq!(answer["coarse_source"], "posenet");
+    assert_eq!(answer["model_sha256"], model["sha256"]);
+    bimloc::posenet::init_runtime(None).unwrap();
+    let net = bimloc::posenet::PoseNet::load(&onnx, 1).unwrap();
+    let rgb = image::load_from_memory(&bytes).unwrap().into_rgb8();
+    let (expected, _) = net.predict(&rgb).unwrap();
+    let coarse = pose_of(&answer["coarse_pose"]);
+    assert!(
+        coarse.distance_to(&expected) < 1e-4,
+        "{:?} vs {:?}",
+        coarse.position(),
+        expected.position()
+    );
+    assert!(coarse.angle_to_deg(&expected) < 1e-3);
+}
