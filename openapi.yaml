@@ -261,8 +261,15 @@ paths:
         the answer is the job; follow it at `/v1/jobs/{job}`. All or nothing: a failed or
         interrupted import leaves the previous keyframe set intact. When the project has a BIM
         model and the manifest's `source.bim_sha256` names another file, the import fails with
-        `bim_mismatch` unless `force` is true. The archive is checked before the job starts
-        as far as it can be cheaply (400 `invalid_archive`).
+        `bim_mismatch` (409) unless `force` is true. The archive is unpacked and validated
+        before the job starts, so bad input answers at once: 415 `archive_format_unknown`; 422
+        `archive_unsafe_path` (zip-slip, links), `archive_too_large` (expands past
+        `--max-archive-expanded-bytes`), `manifest_missing`, `manifest_invalid`,
+        `unsupported_version`, `poses_missing`, `csv_invalid`, `pose_invalid` (NaN, non-unit
+        quaternion), `duplicate_name`, `file_missing`, `image_size_mismatch`,
+        `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`; the
+        message names the file and, for poses.csv, the line. Failures while features are
+        extracted (e.g. `image_invalid`, `depth_invalid`) fail the job with that code.
       security: [{bearerAuth: []}]
       requestBody:
         required: true
@@ -295,12 +302,13 @@ paths:
         '403': {$ref: '#/components/responses/Forbidden'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
         '409':
-          description: '`import_running`: an import of this project is running.'
+          description: '`bim_mismatch`: the dataset was rendered from another BIM file than the project''s (see `force`). Imports queue one after the other; a second one waits as a `queued` job.'
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Error'}
         '413': {$ref: '#/components/responses/PayloadTooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
+        '422': {$ref: '#/components/responses/Unprocessable'}
         '503': {$ref: '#/components/responses/Busy'}
     get:
       tags: [keyframes]
@@ -454,7 +462,11 @@ paths:
         Coarse pose from the project's PoseNet model (or from `prior`), then ORB matching against
         the keyframes nearest it and PnP-RANSAC. A photo that cannot be refined still gets the
         coarse pose with `refined: false` and a `reason`. Without a model and without `prior`:
-        422 `no_model`. Corrupt, empty or enormous images: 400 `invalid_image` / 413.
+        422 `no_coarse_pose`. Images: 400 `empty_image`, 415 `unsupported_image_format` (not
+        JPEG or PNG), 422 `image_invalid` (corrupt or truncated), 422 `image_too_large` (more
+        than 80 megapixels: decompression bombs), 413 `payload_too_large` (over
+        `--max-image-bytes`); 400 `invalid_field` for malformed `intrinsics`, `prior` or
+        `options` JSON, 422 `intrinsics_invalid` for unusable intrinsics.
         With `options.store` the answer is kept in the project's history.
       security: [{bearerAuth: []}]
       requestBody:
@@ -984,8 +996,8 @@ components:
     Localization:
       type: object
       required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source,
-                 inliers, inlier_ratio, reprojection_error_px, keyframes, intrinsics, space,
-                 timings_ms, model_sha256]
+                 inliers, inlier_ratio, reprojection_error_px, correspondences, keyframes, intrinsics,
+                 image_size, space, timings_ms, model_sha256]
       properties:
         id: {type: string, description: 'The localization''s id (a UUID); in the history when `stored`.'}
         created_at: {type: string, format: date-time}
@@ -995,18 +1007,25 @@ components:
         refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
         reason:
           type: [string, 'null']
-          description: 'Why it was not refined: `too_few_matches`, `too_few_inliers`, `no_keyframes`, `refine_disabled`, ...'
+          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 ORB correspondences), `too_few_inliers` (no pose with 15 inliers), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
         coarse_pose: {$ref: '#/components/schemas/Pose'}
         coarse_source: {type: string, enum: [posenet, prior]}
         inliers: {type: integer, minimum: 0}
         inlier_ratio: {type: number, minimum: 0, maximum: 1}
         reprojection_error_px:
           type: [number, 'null']
-          description: Median reprojection error of the inliers, pixels.
+          description: Median reprojection error of the inliers, pixels of the uploaded photo.
+        correspondences: {type: integer, minimum: 0, description: 2D-3D correspondences pooled from the matched keyframes (RANSAC's input).}
         keyframes:
           type: array
           items: {$ref: '#/components/schemas/MatchedKeyframe'}
         intrinsics: {$ref: '#/components/schemas/UsedIntrinsics'}
+        image_size:
+          type: array
+          description: '`[width, height]` of the upright photo, pixels.'
+          items: {type: integer}
+          minItems: 2
+          maxItems: 2
         space:
           oneOf:
             - $ref: '#/components/schemas/SpaceRef'

@@ -11,7 +11,7 @@ use bimloc::geometry::Intrinsics;
 use bimloc::keyframes::depth::write_npy_f32;
 use bimloc::synthetic::{BoxRoom, SyntheticFrame, ring_keyframes, write_dataset};
 use serde_json::{Value, json};
-use support::{TestServer, expect_error, expect_json};
+use support::{TestServer, assert_matches_schema, expect_error, expect_json};
 
 const W: u32 = 160;
 const H: u32 = 120;
@@ -152,11 +152,8 @@ async fn import_pages_images_spaces_and_replacement() {
     assert_eq!(job["result"]["keyframes"], 12);
     assert_eq!(job["progress"]["done"], 12);
     assert_eq!(job["progress"]["total"], 12);
-    assert!(
-        seen.iter()
-            .any(|(phase, _, total)| phase == "extracting_features" && *total == 12),
-        "{seen:?}"
-    );
+    // The import may outrun the polling; the crash test sees progress mid-way.
+    assert!(seen.iter().any(|(_, _, total)| *total == 12), "{seen:?}");
 
     let project = server.get_json("/v1/projects/box", 200).await;
     assert_eq!(project["counts"]["keyframes"], 12);
@@ -200,6 +197,8 @@ async fn import_pages_images_spaces_and_replacement() {
         .get_json(&format!("/v1/projects/box/keyframes/{id}"), 200)
         .await;
     assert_eq!(&one, first_kf);
+    assert_matches_schema(&one, "Keyframe");
+    assert_matches_schema(&page, "KeyframePage");
     let q = &one["pose"]["orientation"];
     let norm: f64 = ["qw", "qx", "qy", "qz"]
         .iter()
@@ -250,6 +249,8 @@ async fn import_pages_images_spaces_and_replacement() {
 
     let spaces = server.get_json("/v1/projects/box/spaces", 200).await;
     assert_eq!(spaces["spaces"][0]["number"], "R1");
+    assert_matches_schema(&spaces["spaces"][0], "Space");
+    assert_matches_schema(&job, "Job");
     assert_eq!(
         spaces["spaces"][0]["footprint"].as_array().unwrap().len(),
         4

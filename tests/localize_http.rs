@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use bimloc::geometry::{Intrinsics, Point3, UnitQuaternion, WorldFromCamera};
 use bimloc::synthetic::{BoxRoom, ring_keyframes, write_dataset};
 use serde_json::{Value, json};
-use support::{TestServer, expect_error, expect_json, posenet_fixtures};
+use support::{TestServer, assert_matches_schema, expect_error, expect_json, posenet_fixtures};
 
 /// A project `box` with 48 keyframes (320x240) of the standard room and its space.
 async fn project_with_keyframes(server: &TestServer, room: &BoxRoom) {
@@ -160,6 +160,7 @@ async fn a_photo_with_a_prior_is_refined_stored_and_listed() {
     )
     .await;
     assert_eq!(answer["refined"], true, "{answer}");
+    assert_matches_schema(&answer, "Localization");
     assert_eq!(answer["frame"], "world_from_camera");
     assert_eq!(answer["coarse_source"], "prior");
     assert_eq!(answer["reason"], Value::Null);

@@ -9,7 +9,9 @@ use std::process::Command;
 
 use bimloc::posenet::{self, ModelCache, PoseNet};
 use sha2::{Digest, Sha256};
-use support::{TestServer, expect_error, expect_json, posenet_fixtures as fixtures};
+use support::{
+    TestServer, assert_matches_schema, expect_error, expect_json, posenet_fixtures as fixtures,
+};
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -293,29 +295,6 @@ fn a_missing_runtime_is_a_clear_start_up_error() {
 }
 
 /// `value` has exactly the properties of `openapi.yaml`'s schema `name`, all of them required.
-fn assert_matches_schema(value: &serde_json::Value, name: &str) {
-    let text = std::fs::read_to_string(root().join("openapi.yaml")).expect("openapi.yaml");
-    let spec: serde_yaml::Value = serde_yaml::from_str(&text).expect("YAML");
-    let schema = &spec["components"]["schemas"][name];
-    let strings = |v: &serde_yaml::Value| -> std::collections::BTreeSet<String> {
-        v.as_sequence()
-            .expect("a list")
-            .iter()
-            .map(|k| k.as_str().expect("string").to_owned())
-            .collect()
-    };
-    let required = strings(&schema["required"]);
-    let properties: std::collections::BTreeSet<String> = schema["properties"]
-        .as_mapping()
-        .expect("properties")
-        .keys()
-        .map(|k| k.as_str().expect("string").to_owned())
-        .collect();
-    let answered: std::collections::BTreeSet<String> =
-        value.as_object().expect("object").keys().cloned().collect();
-    assert_eq!(answered, properties, "{name}: answer vs schema properties");
-    assert_eq!(answered, required, "{name}: answer vs schema required");
-}
 
 fn form(file_name: &str, bytes: Vec<u8>) -> reqwest::multipart::Form {
     reqwest::multipart::Form::new().part(

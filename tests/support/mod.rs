@@ -290,3 +290,30 @@ pub fn posenet_fixtures() -> &'static Path {
         dir
     })
 }
+
+/// Checks that `value`'s keys are exactly the properties (all required) of the named schema in
+/// `openapi.yaml`.
+pub fn assert_matches_schema(value: &serde_json::Value, name: &str) {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi.yaml"))
+        .expect("openapi.yaml");
+    let spec: serde_yaml::Value = serde_yaml::from_str(&text).expect("YAML");
+    let schema = &spec["components"]["schemas"][name];
+    let strings = |v: &serde_yaml::Value| -> std::collections::BTreeSet<String> {
+        v.as_sequence()
+            .expect("a list")
+            .iter()
+            .map(|k| k.as_str().expect("string").to_owned())
+            .collect()
+    };
+    let required = strings(&schema["required"]);
+    let properties: std::collections::BTreeSet<String> = schema["properties"]
+        .as_mapping()
+        .expect("properties")
+        .keys()
+        .map(|k| k.as_str().expect("string").to_owned())
+        .collect();
+    let answered: std::collections::BTreeSet<String> =
+        value.as_object().expect("object").keys().cloned().collect();
+    assert_eq!(answered, properties, "{name}: answer vs schema properties");
+    assert_eq!(answered, required, "{name}: answer vs schema required");
+}
