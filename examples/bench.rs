@@ -1,0 +1,229 @@
+//! Benchmarks that report numbers (not tests): keyframe import throughput and per-stage
+//! localize latency, on seeded synthetic ground truth, or import throughput on a real dataset.
+//!
+//! ```text
+//! cargo run --release --example bench -- synthetic [--frames 60] [--queries 30] [--threads 2]
+//! cargo run --release --example bench -- import DATASET_DIR [--threads 2] [--repeat 3]
+//! ```
+//! Prints one JSON object; medians over repeats (the machines are noisy).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use bimloc::geometry::{Intrinsics, Point3};
+use bimloc::keyframes::import::{self, ImportOptions};
+use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
+use bimloc::store;
+use bimloc::synthetic::{BoxRoom, Rng, ring_keyframes, write_dataset};
+use serde_json::json;
+
+fn arg(args: &[String], name: &str, default: usize) -> usize {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn percentile(values: &mut [f64], p: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    let rank = ((values.len() - 1) as f64 * p).round() as usize;
+    values[rank]
+}
+
+/// Imports `dataset` into a fresh database `repeat` times; keyframes per second of each run.
+async fn import_rates(
+    dataset: &Path,
+    threads: usize,
+    repeat: usize,
+) -> anyhow::Result<(Vec<f64>, u64, u64)> {
+    let mut rates = Vec::new();
+    let (mut frames, mut median_features) = (0, 0);
+    for _ in 0..repeat {
+        let dir = tempfile::tempdir()?;
+        let pool = store::open(&dir.path().join("bench.db")).await?;
+        store::projects::create(
+            &pool,
+            &store::projects::NewProject {
+                id: "bench",
+                name: "bench",
+                description: "",
+            },
+        )
+        .await?;
+        let options = ImportOptions {
+            threads,
+            ..Default::default()
+        };
+        let started = Instant::now();
+        let prepared = import::prepare(dataset, dir.path(), &options)
+            .map_err(|e| anyhow::anyhow!(e.message))?;
+        let summary = import::run(&pool, "bench", prepared, &options, Arc::new(|_, _, _| {}))
+            .await
+            .map_err(|e| anyhow::anyhow!(e.message))?;
+        rates.push(summary.keyframes as f64 / started.elapsed().as_secs_f64());
+        frames = summary.keyframes;
+        median_features = summary.features_median;
+        pool.close().await;
+    }
+    Ok((rates, frames, median_features))
+}
+
+async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let frames = arg(args, "--frames", 60);
+    let queries = arg(args, "--queries", 30);
+    let threads = arg(args, "--threads", 2);
+    let work = tempfile::tempdir()?;
+    let room = BoxRoom::standard(5);
+    let (w, h) = (640u32, 480u32);
+    let k = Intrinsics {
+        fx: 520.0,
+        fy: 520.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let positions = frames.div_ceil(6).max(1);
+    let keyframes: Vec<_> = ring_keyframes(&room, positions, 6, k)
+        .into_iter()
+        .take(frames)
+        .collect();
+    let data = work.path().join("set");
+    write_dataset(&data, &room, &keyframes, w, h, "keyframes")?;
+    let (mut rates, imported, median_features) = import_rates(&data, threads, 3).await?;
+
+    // Localize 640x480 photos (another focal length) with priors 0.5 m / 10 deg off.
+    let pool = store::open(&work.path().join("bimloc.db")).await?;
+    store::projects::create(
+        &pool,
+        &store::projects::NewProject {
+            id: "box",
+            name: "box",
+            description: "",
+        },
+    )
+    .await?;
+    let options = ImportOptions {
+        threads,
+        ..Default::default()
+    };
+    let prepared =
+        import::prepare(&data, work.path(), &options).map_err(|e| anyhow::anyhow!(e.message))?;
+    import::run(&pool, "box", prepared, &options, Arc::new(|_, _, _| {}))
+        .await
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let index = IndexCache::default()
+        .get(&pool, "box")
+        .await?
+        .expect("index");
+    let photo_k = Intrinsics {
+        fx: 600.0,
+        fy: 600.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let mut rng = Rng::new(77);
+    let mut stages: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
+    let (mut refined, mut errors_m, mut errors_deg) = (0, Vec::new(), Vec::new());
+    for _ in 0..queries {
+        let position = Point3::new(
+            rng.range(1.5, 4.5),
+            rng.range(1.2, 2.8),
+            rng.range(1.3, 1.8),
+        );
+        let truth = BoxRoom::look(
+            position,
+            rng.range(0.0, std::f64::consts::TAU),
+            rng.range(-0.2, 0.2),
+            0.0,
+        );
+        let rendered = room.render(&truth, &photo_k, w, h, 2);
+        let mut jpeg = Vec::new();
+        image::RgbImage::from_raw(w, h, rendered.rgb)
+            .expect("size")
+            .write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(
+                &mut jpeg, 90,
+            ))?;
+        let prior = bimloc::geometry::WorldFromCamera::new(
+            truth.position() + nalgebra::Vector3::new(0.3, -0.3, 0.2),
+            nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.05, -0.12) * truth.orientation(),
+        );
+        let request = Request {
+            image: &jpeg,
+            intrinsics: Some(photo_k),
+            prior: Some(prior),
+            options: Options::default(),
+            max_pixels: 80_000_000,
+            model_sha256: None,
+        };
+        let (answer, _) =
+            localize::localize(Some(&index), &request, None, &LocalizeConfig::default())?;
+        let t = answer.timings_ms;
+        for (name, v) in [
+            ("decode", t.decode),
+            ("features", t.features),
+            ("matching", t.matching),
+            ("pnp", t.pnp),
+            ("total", t.total),
+        ] {
+            stages.entry(name).or_default().push(v);
+        }
+        if answer.refined {
+            refined += 1;
+            let p = answer.pose.position;
+            let o = answer.pose.orientation;
+            let estimate = bimloc::geometry::WorldFromCamera::new(
+                Point3::new(p.x, p.y, p.z),
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    o.qw, o.qx, o.qy, o.qz,
+                )),
+            );
+            errors_m.push(estimate.distance_to(&truth));
+            errors_deg.push(estimate.angle_to_deg(&truth));
+        }
+    }
+    let latency: serde_json::Map<String, serde_json::Value> = stages
+        .iter_mut()
+        .map(|(k, v)| {
+            (
+                k.to_string(),
+                json!({"p50": percentile(v, 0.5), "p95": percentile(v, 0.95)}),
+            )
+        })
+        .collect();
+    Ok(json!({
+        "benchmark": "synthetic",
+        "keyframes": {"count": imported, "size": [w, h], "median_features": median_features, "threads": threads,
+                       "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}},
+        "localize": {"queries": queries, "photo_size": [w, h], "refined": refined,
+                     "median_error_m": percentile(&mut errors_m, 0.5), "median_error_deg": percentile(&mut errors_deg, 0.5),
+                     "latency_ms": latency},
+    }))
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let report = match args.first().map(String::as_str) {
+        Some("synthetic") => synthetic(&args).await?,
+        Some("import") => {
+            let dataset = PathBuf::from(
+                args.get(1)
+                    .ok_or_else(|| anyhow::anyhow!("import DATASET_DIR"))?,
+            );
+            let threads = arg(&args, "--threads", 2);
+            let (mut rates, frames, median_features) =
+                import_rates(&dataset, threads, arg(&args, "--repeat", 3)).await?;
+            json!({"benchmark": "import", "dataset": dataset, "keyframes": frames, "median_features": median_features,
+                   "threads": threads, "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}})
+        }
+        _ => anyhow::bail!(
+            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N]"
+        ),
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
