@@ -51,12 +51,8 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
     seed = preset.seed if args.seed is None else args.seed
     if args.seed is not None:
         changed["seed"] = args.seed
-    query_camera = preset.query_camera
-    if changed.get("width") and query_camera is None:
-        query_camera = None  # queries follow the keyframe camera
-    return dataclasses.replace(
-        preset, camera=cam, viewpoints=vp, queries=q, seed=seed, query_camera=query_camera
-    ), changed
+    # queries follow the keyframe camera unless the preset gives them their own
+    return dataclasses.replace(preset, camera=cam, viewpoints=vp, queries=q, seed=seed), changed
 
 
 def build_parser() -> argparse.ArgumentParser:

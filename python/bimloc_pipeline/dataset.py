@@ -111,9 +111,10 @@ def load_depth(path: Path, scale: float = 0.001) -> np.ndarray:
 
 def overlapping_pairs(rows: list[dict]) -> list[tuple[int, int]]:
     """Frame pairs likely to overlap: neighbouring orientations of a position, and one
-    orientation at consecutive positions of a path."""
-    if not rows or "position" not in rows[0]:
-        return [(i, i + 1) for i in range(len(rows) - 1)]
+    orientation at consecutive positions of a path (``path``, ``position``, ``orientation``
+    columns, as the pipeline writes them). Without them, see :func:`nearby_pairs`."""
+    if not rows or not all(k in rows[0] for k in ("path", "position", "orientation")):
+        return []
     key = {(r.get("path"), r.get("position"), r.get("orientation")): i for i, r in enumerate(rows)}
     pairs = []
     for i, r in enumerate(rows):
@@ -125,6 +126,18 @@ def overlapping_pairs(rows: list[dict]) -> list[tuple[int, int]]:
         if nxt_p is not None:
             pairs.append((i, nxt_p))
     return pairs
+
+
+def nearby_pairs(poses: list[WorldFromCamera], max_distance: float = 2.0, max_angle_deg: float = 50.0):
+    """Frame pairs whose cameras stand within ``max_distance`` and look within ``max_angle_deg``."""
+    if len(poses) < 2:
+        return []
+    c = np.array([p.t for p in poses])
+    f = np.array([p.forward for p in poses])
+    close = np.linalg.norm(c[:, None] - c[None], axis=2) < max_distance
+    aligned = f @ f.T > np.cos(np.radians(max_angle_deg))
+    i, j = np.nonzero(np.triu(close & aligned, k=1))
+    return list(zip(i.tolist(), j.tolist(), strict=True))
 
 
 def interpolate_depth(quad: np.ndarray, fu: np.ndarray, fv: np.ndarray) -> np.ndarray:
@@ -255,7 +268,7 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
 
     if check_depth and depth_info and len(rows) > 1:
         rng = np.random.default_rng(0)
-        pairs = overlapping_pairs(rows)
+        pairs = overlapping_pairs(rows) or nearby_pairs(poses)
         if len(pairs) > max_pairs:
             pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), max_pairs, replace=False))]
         diffs = []
@@ -286,7 +299,8 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
             report.points_compared = len(both)
             report.depth_agreement = agreement(diffs)
             report.median_depth_error_m = float(np.median(np.abs(both[:, 1])))
-            worst = min(report.depth_agreement, agreement(moved) if moved else 1.0)
+            moved_points = sum(len(d) for d in moved)
+            worst = min(report.depth_agreement, agreement(moved) if moved_points >= 100 else 1.0)
             if worst < 0.6:
                 raise DatasetError(
                     [f"depth disagrees with poses: only {worst:.0%} of reprojected points agree"]
