@@ -4,7 +4,6 @@
 
 mod support;
 
-use std::path::Path;
 use std::process::Command;
 
 use bimloc::posenet::{self, ModelCache, PoseNet};
@@ -12,10 +11,6 @@ use sha2::{Digest, Sha256};
 use support::{
     TestServer, assert_matches_schema, expect_error, expect_json, posenet_fixtures as fixtures,
 };
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
 
 fn model(name: &str) -> Vec<u8> {
     std::fs::read(fixtures().join(name)).unwrap_or_else(|e| panic!("{name}: {e}"))
@@ -293,8 +288,6 @@ fn a_missing_runtime_is_a_clear_start_up_error() {
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
 }
-
-/// `value` has exactly the properties of `openapi.yaml`'s schema `name`, all of them required.
 
 fn form(file_name: &str, bytes: Vec<u8>) -> reqwest::multipart::Form {
     reqwest::multipart::Form::new().part(

@@ -6,6 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::keyframes::FeatureConfig;
 use crate::store::{self, Pool, keyframes::IndexedKeyframe, keyframes::Space};
+use crate::vision::{self, PackedDescriptor};
 
 /// A project's keyframes with their features and its spaces.
 #[derive(Debug)]
@@ -16,6 +17,35 @@ pub struct ProjectIndex {
     /// The features' extraction settings (the photo gets the same ORB settings).
     pub feature_config: FeatureConfig,
     pub spaces: Vec<Space>,
+    /// Each keyframe's descriptors packed for the matcher, by keyframe id.
+    packed: HashMap<i64, Vec<PackedDescriptor>>,
+}
+
+impl ProjectIndex {
+    /// An index over `keyframes` (packs their descriptors).
+    pub fn new(
+        set_id: String,
+        keyframes: Vec<IndexedKeyframe>,
+        feature_config: FeatureConfig,
+        spaces: Vec<Space>,
+    ) -> Self {
+        let packed = keyframes
+            .iter()
+            .map(|kf| (kf.id, vision::pack(&kf.features.descriptors)))
+            .collect();
+        Self {
+            set_id,
+            keyframes,
+            feature_config,
+            spaces,
+            packed,
+        }
+    }
+
+    /// The packed descriptors of keyframe `id`.
+    pub fn packed(&self, id: i64) -> Option<&[PackedDescriptor]> {
+        self.packed.get(&id).map(Vec::as_slice)
+    }
 }
 
 /// Per-project indexes, shared by the handlers (cheap to clone).
@@ -63,12 +93,7 @@ impl IndexCache {
             ms = started.elapsed().as_millis() as u64,
             "keyframe index loaded"
         );
-        let index = Arc::new(ProjectIndex {
-            set_id,
-            keyframes,
-            feature_config,
-            spaces,
-        });
+        let index = Arc::new(ProjectIndex::new(set_id, keyframes, feature_config, spaces));
         self.inner
             .lock()
             .expect("index cache lock")

@@ -45,13 +45,13 @@ pub struct LocalizeConfig {
 impl Default for LocalizeConfig {
     fn default() -> Self {
         Self {
-            top_k: 8,
+            top_k: 6,
             degrees_per_metre: 30.0,
             max_view_angle_deg: 100.0,
             matching: MatchConfig::default(),
             pnp: PnpConfig::default(),
             resample_photo: true,
-            max_features: 3000,
+            max_features: 2000,
             min_matches: 20,
         }
     }
@@ -299,24 +299,28 @@ pub fn refine(
     let features_ms = ms(started);
 
     let started = Instant::now();
+    let photo_packed = vision::pack(&features.descriptors);
+    let per_keyframe: Vec<Vec<vision::Match>> = {
+        use rayon::prelude::*;
+        candidates
+            .par_iter()
+            .map(|kf| match index.packed(kf.id) {
+                Some(train) => vision::match_packed(&photo_packed, train, &config.matching),
+                None => vision::match_descriptors(
+                    &features.descriptors,
+                    &kf.features.descriptors,
+                    &config.matching,
+                ),
+            })
+            .collect()
+    };
     let mut points_in_world: Vec<Point3<f64>> = Vec::new();
     let mut uv_in_image: Vec<Point2<f64>> = Vec::new();
     // For each correspondence: (keyframe position in `candidates`, photo keypoint, keyframe keypoint).
     let mut origin: Vec<(usize, usize, usize)> = Vec::new();
     let mut uses: Vec<KeyframeUse> = Vec::new();
-    for (k, kf) in candidates.iter().enumerate() {
-        let matches = match vision::match_descriptors(
-            &features.descriptors,
-            &kf.features.descriptors,
-            &config.matching,
-        ) {
-            Ok(m) => m,
-            Err(e) => {
-                tracing::warn!(keyframe = kf.id, error = %e, "matching failed");
-                Vec::new()
-            }
-        };
-        for m in &matches {
+    for (k, (kf, matches)) in candidates.iter().zip(&per_keyframe).enumerate() {
+        for m in matches {
             let [u, v] = features.keypoints[m.query].uv_in_image;
             uv_in_image.push(Point2::new(u as f64, v as f64));
             points_in_world.push(kf.features.points_in_world[m.train]);
