@@ -79,3 +79,14 @@ def test_poses_in_blender_camera_axes_are_caught(copy):
     (copy / "poses.csv").write_text("\n".join(out) + "\n")
     with pytest.raises(DatasetError, match="depth disagrees with poses"):
         validate(copy)
+
+
+def test_nearby_pairs_need_close_cameras_looking_alike():
+    from bimloc_pipeline.dataset import nearby_pairs
+    from bimloc_pipeline.frames import WorldFromCamera, rotation_from_yaw_pitch
+
+    def pose(x, yaw_deg):
+        return WorldFromCamera(rotation_from_yaw_pitch(np.radians(yaw_deg), 0.0), np.array([x, 0.0, 1.6]))
+
+    poses = [pose(0, 0), pose(1, 30), pose(1.5, 120), pose(5, 0)]
+    assert nearby_pairs(poses) == [(0, 1)]
