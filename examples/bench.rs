@@ -4,7 +4,11 @@
 //! ```text
 //! cargo run --release --example bench -- synthetic [--frames 60] [--queries 30] [--threads 2]
 //! cargo run --release --example bench -- import DATASET_DIR [--threads 2] [--repeat 3]
+//! cargo run --release --example bench -- queries KEYFRAMES_DIR QUERIES_DIR [--prior-m 1] [--prior-deg 20]
 //! ```
+//! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
+//! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
+//! turned by up to `--prior-deg` degrees (seeded), and reports errors, recalls and failures.
 //! Prints one JSON object; medians over repeats (the machines are noisy).
 
 use std::path::{Path, PathBuf};
@@ -204,11 +208,127 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
     }))
 }
 
+/// A random unit vector.
+fn direction(rng: &mut Rng) -> nalgebra::Vector3<f64> {
+    loop {
+        let v = nalgebra::Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        );
+        let n = v.norm();
+        if n > 0.1 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let keyframes = PathBuf::from(
+        args.get(1)
+            .ok_or_else(|| anyhow::anyhow!("queries KEYFRAMES_DIR QUERIES_DIR"))?,
+    );
+    let query_dir = PathBuf::from(
+        args.get(2)
+            .ok_or_else(|| anyhow::anyhow!("queries KEYFRAMES_DIR QUERIES_DIR"))?,
+    );
+    let prior_m = arg(args, "--prior-m", 1) as f64;
+    let prior_deg = arg(args, "--prior-deg", 20) as f64;
+    let work = tempfile::tempdir()?;
+    let pool = store::open(&work.path().join("bimloc.db")).await?;
+    store::projects::create(
+        &pool,
+        &store::projects::NewProject {
+            id: "q",
+            name: "q",
+            description: "",
+        },
+    )
+    .await?;
+    let options = ImportOptions {
+        threads: arg(args, "--threads", 2),
+        ..Default::default()
+    };
+    let started = Instant::now();
+    let prepared = import::prepare(&keyframes, work.path(), &options)
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let summary = import::run(&pool, "q", prepared, &options, Arc::new(|_, _, _| {}))
+        .await
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let import_s = started.elapsed().as_secs_f64();
+    let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    let mut rng = Rng::new(7);
+    let (mut errors_m, mut errors_deg, mut totals) = (Vec::new(), Vec::new(), Vec::new());
+    let mut reasons: std::collections::BTreeMap<String, usize> = Default::default();
+    let mut recall = [0usize; 3]; // (5 cm, 5 deg), (25 cm, 2 deg), (1 m, 10 deg)
+    let stride = arg(args, "--stride", 1).max(1);
+    for frame in set.frames.iter().step_by(stride) {
+        let truth = frame.world_from_camera;
+        let axis = nalgebra::Unit::new_normalize(direction(&mut rng));
+        let turn = nalgebra::UnitQuaternion::from_axis_angle(
+            &axis,
+            rng.range(0.0, prior_deg).to_radians(),
+        );
+        let prior = bimloc::geometry::WorldFromCamera::new(
+            truth.position() + direction(&mut rng) * rng.range(0.0, prior_m),
+            turn * truth.orientation(),
+        );
+        let image = std::fs::read(&frame.rgb)?;
+        let request = Request {
+            image: &image,
+            intrinsics: Some(frame.intrinsics),
+            prior: Some(prior),
+            options: Options::default(),
+            max_pixels: 80_000_000,
+            model_sha256: None,
+        };
+        let (answer, _) =
+            localize::localize(Some(&index), &request, None, &LocalizeConfig::default())?;
+        totals.push(answer.timings_ms.total);
+        let p = answer.pose.position;
+        let o = answer.pose.orientation;
+        let estimate = bimloc::geometry::WorldFromCamera::new(
+            Point3::new(p.x, p.y, p.z),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                o.qw, o.qx, o.qy, o.qz,
+            )),
+        );
+        let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
+        *reasons
+            .entry(answer.reason.unwrap_or("refined").to_string())
+            .or_default() += 1;
+        for (slot, (m, deg)) in [(0.05, 5.0), (0.25, 2.0), (1.0, 10.0)]
+            .into_iter()
+            .enumerate()
+        {
+            if answer.refined && dt <= m && dr <= deg {
+                recall[slot] += 1;
+            }
+        }
+        errors_m.push(dt);
+        errors_deg.push(dr);
+    }
+    let n = set.frames.len().div_ceil(stride).max(1) as f64;
+    Ok(json!({
+        "benchmark": "queries",
+        "keyframes": {"dataset": keyframes, "count": summary.keyframes, "median_features": summary.features_median,
+                       "import_seconds": import_s, "import_keyframes_per_s": summary.keyframes as f64 / import_s},
+        "queries": {"dataset": query_dir, "count": n as usize, "prior": {"max_m": prior_m, "max_deg": prior_deg}},
+        "outcomes": reasons,
+        "median_error_m": percentile(&mut errors_m.clone(), 0.5),
+        "median_error_deg": percentile(&mut errors_deg.clone(), 0.5),
+        "recall": {"5cm_5deg": recall[0] as f64 / n, "25cm_2deg": recall[1] as f64 / n, "1m_10deg": recall[2] as f64 / n},
+        "latency_ms_p50": percentile(&mut totals, 0.5),
+    }))
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let report = match args.first().map(String::as_str) {
         Some("synthetic") => synthetic(&args).await?,
+        Some("queries") => queries(&args).await?,
         Some("import") => {
             let dataset = PathBuf::from(
                 args.get(1)
@@ -221,7 +341,7 @@ async fn main() -> anyhow::Result<()> {
                    "threads": threads, "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}})
         }
         _ => anyhow::bail!(
-            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N]"
+            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D]"
         ),
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
