@@ -323,12 +323,108 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
     }))
 }
 
+/// Where matching fails on a query set: per query, with the truth as the prior, how many
+/// photo features, matches and matches consistent with the true pose (within 3 px) there are.
+async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let keyframes = PathBuf::from(
+        args.get(1)
+            .ok_or_else(|| anyhow::anyhow!("diagnose KEYFRAMES QUERIES"))?,
+    );
+    let query_dir = PathBuf::from(
+        args.get(2)
+            .ok_or_else(|| anyhow::anyhow!("diagnose KEYFRAMES QUERIES"))?,
+    );
+    let work = tempfile::tempdir()?;
+    let pool = store::open(&work.path().join("bimloc.db")).await?;
+    store::projects::create(
+        &pool,
+        &store::projects::NewProject {
+            id: "q",
+            name: "q",
+            description: "",
+        },
+    )
+    .await?;
+    let options = ImportOptions::default();
+    let prepared = import::prepare(&keyframes, work.path(), &options)
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    import::run(&pool, "q", prepared, &options, Arc::new(|_, _, _| {}))
+        .await
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    let config = LocalizeConfig::default();
+    let mut rows = Vec::new();
+    for frame in &set.frames {
+        let rgb = bimloc::keyframes::read_rgb(&frame.rgb).map_err(|e| anyhow::anyhow!(e))?;
+        let mut orb = index.feature_config.orb;
+        orb.max_features = config.max_features;
+        let features = bimloc::vision::extract_orb(&bimloc::vision::to_gray(&rgb), &orb)?;
+        let packed = bimloc::vision::pack(&features.descriptors);
+        let camera_from_world = frame.world_from_camera.inverse();
+        let mut per_keyframe = Vec::new();
+        for kf in localize::shortlist(
+            &index.keyframes,
+            &frame.world_from_camera,
+            &config,
+            config.top_k,
+        ) {
+            let matches = bimloc::vision::match_packed(
+                &packed,
+                index.packed(kf.id).unwrap_or(&[]),
+                &config.matching,
+            );
+            let consistent = matches
+                .iter()
+                .filter(|m| {
+                    let [u, v] = features.keypoints[m.query].uv_in_image;
+                    frame
+                        .intrinsics
+                        .project(
+                            &camera_from_world
+                                .point_in_camera(&kf.features.points_in_world[m.train]),
+                        )
+                        .is_some_and(|uv| {
+                            ((uv.x - u as f64).powi(2) + (uv.y - v as f64).powi(2)).sqrt() < 3.0
+                        })
+                })
+                .count();
+            // How many of the keyframe's 3D points the query camera sees at all.
+            let visible = kf
+                .features
+                .points_in_world
+                .iter()
+                .filter(|p| {
+                    frame
+                        .intrinsics
+                        .project(&camera_from_world.point_in_camera(p))
+                        .is_some_and(|uv| {
+                            uv.x >= 0.0
+                                && uv.y >= 0.0
+                                && uv.x < frame.width as f64
+                                && uv.y < frame.height as f64
+                        })
+                })
+                .count();
+            per_keyframe.push(json!({"keyframe": kf.name, "features": kf.features.len(), "visible_in_query": visible,
+                                     "matches": matches.len(), "consistent": consistent,
+                                     "distance_m": kf.world_from_camera.distance_to(&frame.world_from_camera),
+                                     "angle_deg": kf.world_from_camera.angle_to_deg(&frame.world_from_camera)}));
+        }
+        rows.push(
+            json!({"query": frame.name, "features": features.len(), "keyframes": per_keyframe}),
+        );
+    }
+    Ok(json!({"benchmark": "diagnose", "queries": rows}))
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let report = match args.first().map(String::as_str) {
         Some("synthetic") => synthetic(&args).await?,
         Some("queries") => queries(&args).await?,
+        Some("diagnose") => diagnose(&args).await?,
         Some("import") => {
             let dataset = PathBuf::from(
                 args.get(1)
