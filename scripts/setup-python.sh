@@ -2,7 +2,9 @@
 # Idempotent set-up of the offline pipeline's Python environment (python/.venv).
 #
 # Creates python/.venv with `python3 -m venv` (Python 3.11: bpy 5.0.1 exists for no other), then
-# installs python/ in editable mode with its exact pins and the dev extras (pytest, ruff) from PyPI.
+# installs python/ in editable mode with its exact pins and the dev and train extras (pytest, ruff;
+# torch, torchvision, onnx, onnxruntime, matplotlib) from PyPI. torch brings ~3 GB of CUDA wheels
+# (pip caches them). BIMLOC_NO_TRAIN=1 leaves the train extra out (its tests then skip).
 # A stamp in the venv holds the hash of pyproject.toml: when it matches, nothing is done, so running
 # this on every `make test` costs milliseconds. Delete python/.venv (or change pyproject.toml) to
 # force a reinstall. Nothing is cached outside the repository except pip's own cache.
@@ -16,7 +18,9 @@ PYTHON="${BIMLOC_PYTHON:-python3}"
 
 say() { printf '[setup-python] %s\n' "$*"; }
 
-want="$(sha256sum "$py_dir/pyproject.toml" | cut -d' ' -f1)"
+extras="dev,train"
+[ "${BIMLOC_NO_TRAIN:-0}" = "1" ] && extras="dev"
+want="$(sha256sum "$py_dir/pyproject.toml" | cut -d' ' -f1) $extras"
 if [ -x "$venv/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
    && [ -x "$venv/bin/bimloc-pipeline" ]; then
   say "python/.venv up to date"
@@ -35,14 +39,17 @@ if [ ! -x "$venv/bin/python" ]; then
   "$PYTHON" -m venv "$venv"
 fi
 
-say "installing bimloc-pipeline and its pinned dependencies (bpy is a ~370 MB wheel; first run takes minutes)"
+say "installing bimloc-pipeline[$extras] and its pinned dependencies (bpy ~370 MB, torch + CUDA ~3 GB; first run takes minutes)"
 "$venv/bin/python" -m pip install -q --upgrade "pip==25.2"
-"$venv/bin/python" -m pip install -q -e "$py_dir[dev]"
+"$venv/bin/python" -m pip install -q -e "$py_dir[$extras]"
 
 # Smoke test: the heavy modules import, and bpy writes its files inside the project.
 export BLENDER_USER_RESOURCES="$py_dir/.venv/blender-user"
 export XDG_CACHE_HOME="$py_dir/.venv/cache"
 "$venv/bin/python" -c 'import bpy, ifcopenshell, numpy, shapely; print("bpy", bpy.app.version_string, "ifcopenshell", ifcopenshell.version, "numpy", numpy.__version__)'
+if [ "$extras" = "dev,train" ]; then
+  "$venv/bin/python" -c 'import torch, torchvision.models, onnx, onnxruntime, bpy; print("torch", torch.__version__, "onnx", onnx.__version__, "onnxruntime", onnxruntime.__version__)'
+fi
 
 echo "$want" > "$stamp"
 say "ready: $venv/bin/bimloc-pipeline"

@@ -6,10 +6,13 @@
     bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
+    bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
+    bimloc-pipeline evaluate   MODEL.onnx|CKPT.pt DATASET --out DIR  -> DIR/evaluation.json + plots
+    bimloc-pipeline export     CHECKPOINT.pt --out FILE.onnx    -> FILE.onnx + FILE.model-card.json
 
 ``DIR`` (default ``out/<model-stem>-<preset>``) is itself a keyframe dataset (format v1), and
-``DIR/queries`` the matching query dataset. Later issues add ``train``, ``evaluate`` and
-``export`` here; if they need another environment (torch), they run it behind this one CLI.
+``DIR/queries`` the matching query dataset. ``train``/``evaluate``/``export`` (PoseNet, torch)
+live in the same environment: torch runs with bpy's numpy 1.26.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from .presets import PRESETS, CameraConfig, Preset, get_preset
 log = logging.getLogger("bimloc_pipeline")
 
 STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
+POSENET_STAGES = ("train", "evaluate", "export")
 
 
 def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, dict]:
@@ -74,7 +78,74 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--max-positions", type=int, dest="max_positions", help="keep the first N positions")
         p.add_argument("--queries", type=int, help="override the number of query views")
         p.add_argument("-v", "--verbose", action="store_true")
+    add_posenet_parsers(sub)
     return parser
+
+
+def add_posenet_parsers(sub) -> None:
+    # posenet_model.TRAIN_PRESETS and BACKBONES, named here so that parsing never imports torch
+    train_names = ("tiny", "cpu", "paper")
+    backbones = ("googlenet", "mobilenet_v3_small", "mobilenet_v3_large", "resnet18")
+    p = sub.add_parser("train", help="train PoseNet on a keyframe dataset, export ONNX, evaluate")
+    p.add_argument("dataset", type=Path, help="a keyframe dataset directory (format v1)")
+    p.add_argument("--preset", default="cpu", choices=train_names, help="training preset")
+    p.add_argument("--out", type=Path, help="output directory (default out/models/<dataset>-<preset>)")
+    p.add_argument("--init-weights", type=Path, dest="init_weights", help="local backbone weights (.pth)")
+    p.add_argument("--backbone", choices=backbones)
+    p.add_argument("--size", type=int, dest="input_size", help="network input size (square)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--max-steps", type=int, dest="max_steps")
+    p.add_argument("--batch-size", type=int, dest="batch_size")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--loss", choices=("beta", "learned"))
+    p.add_argument("--beta", type=float, help="quaternion weight for positions in metres (default: scaled)")
+    p.add_argument("--no-semantic", action="store_false", dest="semantic", default=None)
+    p.add_argument("--no-augment", action="store_false", dest="augment", default=None)
+    p.add_argument("--split-seed", type=int, dest="split_seed")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--threads", type=int, help="torch threads (default: 1 when the CPU is busy)")
+    p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--restart", action="store_true", help="ignore checkpoint-last.pt in --out")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser("evaluate", help="evaluate a PoseNet model on a test split or query set")
+    p.add_argument("model", type=Path, help="an ONNX model (onnxruntime) or a .pt checkpoint")
+    p.add_argument("dataset", type=Path, help="keyframe dataset (its test split) or query dataset")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--split", choices=("train", "val", "test", "all"))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser("export", help="export a training checkpoint to ONNX (posenet-v1)")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    p.add_argument(
+        "--evaluate-on", type=Path, dest="evaluate_on", help="dataset whose test split to evaluate"
+    )
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def run_posenet(args: argparse.Namespace) -> dict:
+    if args.stage == "train":
+        from .posenet_model import get_train_preset
+        from .train import train
+
+        keys = ("backbone", "input_size", "epochs", "max_steps", "batch_size", "lr", "loss", "beta",
+                "semantic", "augment", "split_seed", "seed")  # fmt: skip
+        preset = get_train_preset(args.preset, **{k: getattr(args, k) for k in keys})
+        out = args.out or Path("out/models") / f"{args.dataset.name}-{preset.name}"
+        rep = train(args.dataset, preset, out, args.init_weights, args.threads, args.restart, args.device)
+        rep.pop("history")
+        return rep
+    if args.stage == "evaluate":
+        from .evaluate import evaluate
+
+        rep = evaluate(args.model, args.dataset, args.out, args.split, args.threads)
+        rep.pop("frames")
+        return rep
+    from .export import export_checkpoint
+
+    card = export_checkpoint(args.checkpoint, args.out, args.evaluate_on)
+    card["training"].pop("history")
+    return card
 
 
 def run_stage(
@@ -132,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if args.stage in POSENET_STAGES:
+        print(json.dumps(run_posenet(args), indent=1, ensure_ascii=False))
+        return 0
     if not args.model.is_file():
         print(f"error: {args.model} is not a file", file=sys.stderr)
         return 2

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 import pytest
+
+# torchvision segfaults when first imported after bpy has rendered (Cycles' libraries): load it
+# first. Without the train extra the PoseNet tests skip.
+with contextlib.suppress(ImportError):
+    import torchvision.models  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
 

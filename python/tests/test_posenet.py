@@ -1,0 +1,121 @@
+"""PoseNet on the FZK-Haus ``tiny`` dataset: training lowers the loss, the export passes a
+non-vacuous parity check and satisfies contract posenet-v1, evaluation writes its report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+from bimloc_pipeline.export import ParityError, parity_check, parity_inputs, to_onnx  # noqa: E402
+from bimloc_pipeline.posenet_model import ExportedPoseNet, PoseNet, get_train_preset  # noqa: E402
+from bimloc_pipeline.train import train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_run(fzk_tiny, tmp_path_factory):
+    dataset, _ = fzk_tiny
+    out = tmp_path_factory.mktemp("posenet") / "tiny"
+    report = train(dataset, get_train_preset("tiny"), out, threads=1, progress=False)
+    return dataset, out, report
+
+
+def test_training_lowers_the_loss(tiny_run):
+    _, out, report = tiny_run
+    losses = [h["loss"] for h in report["history"]]
+    assert len(losses) == get_train_preset("tiny").epochs
+    assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3]), losses
+    assert (out / "checkpoint-last.pt").exists() and (out / "checkpoint-best.pt").exists()
+    assert len(list((out / "checkpoints").glob("epoch-*.pt"))) == 3
+    assert report["samples"]["train"] == 2 * report["samples"]["train_rgb"]  # rgb + semantic
+
+
+def test_resume_continues_after_the_last_epoch(tiny_run, tmp_path):
+    dataset, out, report = tiny_run
+    copy = tmp_path / "resume"
+    shutil.copytree(out, copy)
+    again = train(dataset, get_train_preset("tiny"), copy, threads=1, progress=False, export=False)
+    assert again["epochs_run"] == report["epochs_run"] and again["steps"] == report["steps"]
+    longer = train(
+        dataset, get_train_preset("tiny", epochs=22), copy, threads=1, progress=False, export=False
+    )
+    assert longer["epochs_run"] == 22  # another preset: starts over, whole
+
+
+def test_export_satisfies_the_contract(tiny_run):
+    _, out, report = tiny_run
+    path = out / report["export"]["onnx"]
+    m = onnx.load(str(path))
+    assert m.ir_version == 8
+    assert [o.version for o in m.opset_import if o.domain in ("", "ai.onnx")] == [17]
+    meta = {p.key: p.value for p in m.metadata_props}
+    assert meta["bimloc.contract"] == "posenet-v1"
+    assert meta["bimloc.input_size"] == "64x64"
+    assert json.loads(meta["bimloc.mean"]) == [0.485, 0.456, 0.406]
+    assert json.loads(meta["bimloc.std"]) == [0.229, 0.224, 0.225]
+    assert meta["bimloc.preset"] == report["tag"] == "posenet-tiny-mobilenet_v3_small-64-bauto"
+    assert meta["bimloc.dataset_sha256"] == report["dataset_sha256"] and len(report["dataset_sha256"]) == 64
+    (inp,) = m.graph.input
+    assert inp.name == "image" and inp.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    dims = [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim]
+    assert dims == ["N", 3, 64, 64]
+    outs = {
+        o.name: [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim] for o in m.graph.output
+    }
+    assert outs == {"position": ["N", 3], "orientation": ["N", 4]}
+    # onnxruntime loads it; world metres (near the building) and unit quaternions out, batch 1 and 5
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    centre = np.array(report["position_normalisation"]["centre"])
+    for n in (1, 5):
+        x = np.random.default_rng(n).normal(size=(n, 3, 64, 64)).astype(np.float32)
+        pos, q = sess.run(["position", "orientation"], {"image": x})
+        assert pos.shape == (n, 3) and q.shape == (n, 4)
+        assert np.all(np.linalg.norm(pos - centre, axis=1) < 30.0)
+        np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+        assert np.all(q[:, 0] >= 0)
+    parity = report["export"]["parity"]
+    assert parity["output_spread"] > 1e-3
+    assert parity["max_abs_diff_position_m"] <= 1e-4 and parity["max_abs_diff_orientation"] <= 1e-4
+    card = json.loads((out / (path.stem + ".model-card.json")).read_text())
+    assert (
+        card["model"]["contract"] == "posenet-v1" and card["metrics"]["test_split_onnxruntime"]["count"] > 0
+    )
+
+
+def test_parity_refuses_a_vacuous_model(tmp_path):
+    """An untrained network in eval mode outputs its head biases whatever the input."""
+    net = PoseNet("mobilenet_v3_small", 16, 0.0)
+    model = ExportedPoseNet(net, [0.0, 0.0, 0.0], 1.0).eval()
+    path = to_onnx(model, tmp_path / "m.onnx", 32, {"bimloc.contract": "posenet-v1"})
+    with pytest.raises(ParityError, match="vacuous"):
+        parity_check(model, path, parity_inputs(32, None))
+
+
+def test_evaluate_onnx_on_test_split_and_queries(tiny_run, tmp_path):
+    from bimloc_pipeline.cli import main
+
+    dataset, out, report = tiny_run
+    model = out / report["export"]["onnx"]
+    assert main(["evaluate", str(model), str(dataset / "queries"), "--out", str(tmp_path / "q")]) == 0
+    rep = json.loads((tmp_path / "q" / "evaluation.json").read_text())
+    assert rep["split"] == "all" and rep["metrics"]["count"] == 2 and rep["runtime"] == "onnxruntime"
+    for key in ("median_translation_m", "mean_translation_m", "median_rotation_deg", "mean_rotation_deg"):
+        assert np.isfinite(rep["metrics"][key])
+    assert (tmp_path / "q" / "errors-cdf.png").stat().st_size > 1000
+    assert (tmp_path / "q" / "plan.png").stat().st_size > 1000
+    # the checkpoint through torch gives the ONNX model's numbers on the test split
+    assert (
+        main(["evaluate", str(out / "checkpoint-best.pt"), str(dataset), "--out", str(tmp_path / "t")]) == 0
+    )
+    t = json.loads((tmp_path / "t" / "evaluation.json").read_text())
+    o = json.loads((out / "eval-test" / "evaluation.json").read_text())
+    assert t["split"] == "test" and t["metrics"]["count"] == o["metrics"]["count"]
+    assert t["metrics"]["median_translation_m"] == pytest.approx(
+        o["metrics"]["median_translation_m"], abs=1e-3
+    )
