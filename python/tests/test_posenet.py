@@ -119,3 +119,75 @@ def test_evaluate_onnx_on_test_split_and_queries(tiny_run, tmp_path):
     assert t["metrics"]["median_translation_m"] == pytest.approx(
         o["metrics"]["median_translation_m"], abs=1e-3
     )
+
+
+def _service_binary():
+    import os
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    for p in (os.environ.get("BIMLOC_BIN"), repo / "target/release/bimloc", repo / "target/debug/bimloc"):
+        if p and Path(p).is_file():
+            lib = os.environ.get("ORT_DYLIB_PATH") or str(repo / ".ort/lib/libonnxruntime.so")
+            if Path(lib).exists():
+                return Path(p), lib
+    return None
+
+
+def test_the_service_accepts_the_model(tiny_run, tmp_path):
+    """``PUT /v1/projects/{p}/model`` on a real ``bimloc serve``, when the Rust build is there."""
+    import os
+    import socket
+    import subprocess
+    import time
+    import urllib.request
+    import uuid
+
+    found = _service_binary()
+    if found is None:
+        pytest.skip("no bimloc binary (cargo build) or ONNX Runtime library (.ort/lib) here")
+    binary, lib = found
+    _, out, report = tiny_run
+    model = (out / report["export"]["onnx"]).read_bytes()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "ORT_DYLIB_PATH": lib}
+    cmd = [str(binary), "serve", "--db", str(tmp_path / "t.db"), "--bind", f"127.0.0.1:{port}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    base = f"http://127.0.0.1:{port}/v1/projects"
+    try:
+        for _ in range(100):
+            try:
+                urllib.request.urlopen(base, timeout=1)
+                break
+            except OSError:
+                if proc.poll() is not None:
+                    pytest.fail(f"bimloc serve exited: {proc.stderr.read().decode()[-2000:]}")
+                time.sleep(0.1)
+        req = urllib.request.Request(
+            base, data=b'{"name":"tiny"}', headers={"content-type": "application/json"}
+        )
+        urllib.request.urlopen(req, timeout=10)
+        boundary = uuid.uuid4().hex
+        body = (
+            (
+                f'--{boundary}\r\nContent-Disposition: form-data; name="model"; filename="m.onnx"\r\n'
+                "Content-Type: application/octet-stream\r\n\r\n"
+            ).encode()
+            + model
+            + f"\r\n--{boundary}--\r\n".encode()
+        )
+        req = urllib.request.Request(
+            f"{base}/tiny/model",
+            data=body,
+            method="PUT",
+            headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+        )
+        answer = json.loads(urllib.request.urlopen(req, timeout=30).read())
+        assert answer["contract"] == "posenet-v1"
+        assert (answer["input_width"], answer["input_height"]) == (64, 64)
+        assert answer["metadata"]["bimloc.preset"] == report["tag"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
