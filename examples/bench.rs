@@ -12,14 +12,13 @@
 //! Prints one JSON object; medians over repeats (the machines are noisy).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use bimloc::geometry::{Intrinsics, Point3};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
 use bimloc::store;
-use bimloc::synthetic::{BoxRoom, Rng, ring_keyframes, write_dataset};
+use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
 use serde_json::json;
 
 fn arg(args: &[String], name: &str, default: usize) -> usize {
@@ -39,6 +38,33 @@ fn percentile(values: &mut [f64], p: f64) -> f64 {
     values[rank]
 }
 
+/// A fresh database in `dir` with project `id`, and `dataset` imported into it.
+async fn imported(
+    dir: &Path,
+    id: &str,
+    dataset: &Path,
+    threads: usize,
+) -> anyhow::Result<(store::Pool, import::ImportSummary)> {
+    let pool = store::open(&dir.join("bench.db")).await?;
+    store::projects::create(
+        &pool,
+        &store::projects::NewProject {
+            id,
+            name: id,
+            description: "",
+        },
+    )
+    .await?;
+    let options = ImportOptions {
+        threads,
+        ..Default::default()
+    };
+    let summary = import::import_path(&pool, id, dataset, dir, &options)
+        .await
+        .map_err(|e| anyhow::anyhow!(e.message))?;
+    Ok((pool, summary))
+}
+
 /// Imports `dataset` into a fresh database `repeat` times; keyframes per second of each run.
 async fn import_rates(
     dataset: &Path,
@@ -49,26 +75,8 @@ async fn import_rates(
     let (mut frames, mut median_features) = (0, 0);
     for _ in 0..repeat {
         let dir = tempfile::tempdir()?;
-        let pool = store::open(&dir.path().join("bench.db")).await?;
-        store::projects::create(
-            &pool,
-            &store::projects::NewProject {
-                id: "bench",
-                name: "bench",
-                description: "",
-            },
-        )
-        .await?;
-        let options = ImportOptions {
-            threads,
-            ..Default::default()
-        };
         let started = Instant::now();
-        let prepared = import::prepare(dataset, dir.path(), &options)
-            .map_err(|e| anyhow::anyhow!(e.message))?;
-        let summary = import::run(&pool, "bench", prepared, &options, Arc::new(|_, _, _| {}))
-            .await
-            .map_err(|e| anyhow::anyhow!(e.message))?;
+        let (pool, summary) = imported(dir.path(), "bench", dataset, threads).await?;
         rates.push(summary.keyframes as f64 / started.elapsed().as_secs_f64());
         frames = summary.keyframes;
         median_features = summary.features_median;
@@ -97,28 +105,10 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
         .collect();
     let data = work.path().join("set");
     write_dataset(&data, &room, &keyframes, w, h, "keyframes")?;
-    let (mut rates, imported, median_features) = import_rates(&data, threads, 3).await?;
+    let (mut rates, imported_count, median_features) = import_rates(&data, threads, 3).await?;
 
     // Localize 640x480 photos (another focal length) with priors 0.5 m / 10 deg off.
-    let pool = store::open(&work.path().join("bimloc.db")).await?;
-    store::projects::create(
-        &pool,
-        &store::projects::NewProject {
-            id: "box",
-            name: "box",
-            description: "",
-        },
-    )
-    .await?;
-    let options = ImportOptions {
-        threads,
-        ..Default::default()
-    };
-    let prepared =
-        import::prepare(&data, work.path(), &options).map_err(|e| anyhow::anyhow!(e.message))?;
-    import::run(&pool, "box", prepared, &options, Arc::new(|_, _, _| {}))
-        .await
-        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let (pool, _) = imported(work.path(), "box", &data, threads).await?;
     let index = IndexCache::default()
         .get(&pool, "box")
         .await?
@@ -177,14 +167,7 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
         }
         if answer.refined {
             refined += 1;
-            let p = answer.pose.position;
-            let o = answer.pose.orientation;
-            let estimate = bimloc::geometry::WorldFromCamera::new(
-                Point3::new(p.x, p.y, p.z),
-                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                    o.qw, o.qx, o.qy, o.qz,
-                )),
-            );
+            let estimate = answer.pose.to_pose();
             errors_m.push(estimate.distance_to(&truth));
             errors_deg.push(estimate.angle_to_deg(&truth));
         }
@@ -200,27 +183,12 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
         .collect();
     Ok(json!({
         "benchmark": "synthetic",
-        "keyframes": {"count": imported, "size": [w, h], "median_features": median_features, "threads": threads,
+        "keyframes": {"count": imported_count, "size": [w, h], "median_features": median_features, "threads": threads,
                        "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}},
         "localize": {"queries": queries, "photo_size": [w, h], "refined": refined,
                      "median_error_m": percentile(&mut errors_m, 0.5), "median_error_deg": percentile(&mut errors_deg, 0.5),
                      "latency_ms": latency},
     }))
-}
-
-/// A random unit vector.
-fn direction(rng: &mut Rng) -> nalgebra::Vector3<f64> {
-    loop {
-        let v = nalgebra::Vector3::new(
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        );
-        let n = v.norm();
-        if n > 0.1 && n <= 1.0 {
-            return v / n;
-        }
-    }
 }
 
 async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
@@ -235,26 +203,8 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let prior_m = arg(args, "--prior-m", 1) as f64;
     let prior_deg = arg(args, "--prior-deg", 20) as f64;
     let work = tempfile::tempdir()?;
-    let pool = store::open(&work.path().join("bimloc.db")).await?;
-    store::projects::create(
-        &pool,
-        &store::projects::NewProject {
-            id: "q",
-            name: "q",
-            description: "",
-        },
-    )
-    .await?;
-    let options = ImportOptions {
-        threads: arg(args, "--threads", 2),
-        ..Default::default()
-    };
     let started = Instant::now();
-    let prepared = import::prepare(&keyframes, work.path(), &options)
-        .map_err(|e| anyhow::anyhow!(e.message))?;
-    let summary = import::run(&pool, "q", prepared, &options, Arc::new(|_, _, _| {}))
-        .await
-        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let (pool, summary) = imported(work.path(), "q", &keyframes, arg(args, "--threads", 2)).await?;
     let import_s = started.elapsed().as_secs_f64();
     let index = IndexCache::default().get(&pool, "q").await?.expect("index");
     let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
@@ -265,15 +215,7 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let stride = arg(args, "--stride", 1).max(1);
     for frame in set.frames.iter().step_by(stride) {
         let truth = frame.world_from_camera;
-        let axis = nalgebra::Unit::new_normalize(direction(&mut rng));
-        let turn = nalgebra::UnitQuaternion::from_axis_angle(
-            &axis,
-            rng.range(0.0, prior_deg).to_radians(),
-        );
-        let prior = bimloc::geometry::WorldFromCamera::new(
-            truth.position() + direction(&mut rng) * rng.range(0.0, prior_m),
-            turn * truth.orientation(),
-        );
+        let prior = perturb(&truth, &mut rng, prior_m, prior_deg);
         let image = std::fs::read(&frame.rgb)?;
         let request = Request {
             image: &image,
@@ -286,14 +228,7 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
         let (answer, _) =
             localize::localize(Some(&index), &request, None, &LocalizeConfig::default())?;
         totals.push(answer.timings_ms.total);
-        let p = answer.pose.position;
-        let o = answer.pose.orientation;
-        let estimate = bimloc::geometry::WorldFromCamera::new(
-            Point3::new(p.x, p.y, p.z),
-            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                o.qw, o.qx, o.qy, o.qz,
-            )),
-        );
+        let estimate = answer.pose.to_pose();
         let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
         *reasons
             .entry(answer.reason.unwrap_or("refined").to_string())
@@ -335,22 +270,7 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
             .ok_or_else(|| anyhow::anyhow!("diagnose KEYFRAMES QUERIES"))?,
     );
     let work = tempfile::tempdir()?;
-    let pool = store::open(&work.path().join("bimloc.db")).await?;
-    store::projects::create(
-        &pool,
-        &store::projects::NewProject {
-            id: "q",
-            name: "q",
-            description: "",
-        },
-    )
-    .await?;
-    let options = ImportOptions::default();
-    let prepared = import::prepare(&keyframes, work.path(), &options)
-        .map_err(|e| anyhow::anyhow!(e.message))?;
-    import::run(&pool, "q", prepared, &options, Arc::new(|_, _, _| {}))
-        .await
-        .map_err(|e| anyhow::anyhow!(e.message))?;
+    let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
     let index = IndexCache::default().get(&pool, "q").await?.expect("index");
     let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
     let config = LocalizeConfig::default();

@@ -50,6 +50,35 @@ impl Rng {
     }
 }
 
+/// A uniformly random unit vector.
+pub fn random_direction(rng: &mut Rng) -> Vector3<f64> {
+    loop {
+        let v = Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        );
+        let n = v.norm();
+        if n > 0.1 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+/// `truth` moved by up to `metres` in a random direction and turned by up to `degrees` about a
+/// random axis: a prior as an app's last fix would give it.
+pub fn perturb(
+    truth: &WorldFromCamera,
+    rng: &mut Rng,
+    metres: f64,
+    degrees: f64,
+) -> WorldFromCamera {
+    let offset = random_direction(rng) * rng.range(0.0, metres);
+    let axis = nalgebra::Unit::new_normalize(random_direction(rng));
+    let turn = UnitQuaternion::from_axis_angle(&axis, rng.range(0.0, degrees).to_radians());
+    WorldFromCamera::new(truth.position() + offset, turn * truth.orientation())
+}
+
 /// One face's texture: a grey raster over the face's (s, t) coordinates in metres.
 struct FaceTexture {
     texels_s: usize,

@@ -3,36 +3,11 @@
 //! pitch, roll, and other intrinsics and resolution), with a prior perturbed by up to 1 m and
 //! 20 degrees. At least 95 % of the queries must refine to within 5 cm and 1 degree.
 
-use std::sync::Arc;
-
-use bimloc::geometry::{Intrinsics, Point3, UnitQuaternion, Vector3, WorldFromCamera};
+use bimloc::geometry::{Intrinsics, Point3};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
 use bimloc::store;
-use bimloc::synthetic::{BoxRoom, Rng, ring_keyframes, write_dataset};
-
-/// A random unit vector.
-fn direction(rng: &mut Rng) -> Vector3<f64> {
-    loop {
-        let v = Vector3::new(
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        );
-        let n = v.norm();
-        if n > 0.1 && n <= 1.0 {
-            return v / n;
-        }
-    }
-}
-
-/// `truth` moved by up to `metres` and turned by up to `degrees`.
-fn perturb(truth: &WorldFromCamera, rng: &mut Rng, metres: f64, degrees: f64) -> WorldFromCamera {
-    let offset = direction(rng) * rng.range(0.0, metres);
-    let axis = nalgebra::Unit::new_normalize(direction(rng));
-    let turn = UnitQuaternion::from_axis_angle(&axis, rng.range(0.0, degrees).to_radians());
-    WorldFromCamera::new(truth.position() + offset, turn * truth.orientation())
-}
+use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn refined_poses_are_within_5_cm_and_1_degree() {
@@ -65,11 +40,15 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
     )
     .await
     .unwrap();
-    let options = ImportOptions::default();
-    let prepared = import::prepare(&dir.path().join("set"), dir.path(), &options).unwrap();
-    import::run(&pool, "box", prepared, &options, Arc::new(|_, _, _| {}))
-        .await
-        .unwrap();
+    import::import_path(
+        &pool,
+        "box",
+        &dir.path().join("set"),
+        dir.path(),
+        &ImportOptions::default(),
+    )
+    .await
+    .unwrap();
     let index = IndexCache::default()
         .get(&pool, "box")
         .await
@@ -117,12 +96,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
         };
         let (answer, _) =
             localize::localize(Some(&index), &request, None, &LocalizeConfig::default()).unwrap();
-        let p = answer.pose.position;
-        let o = answer.pose.orientation;
-        let estimate = WorldFromCamera::new(
-            Point3::new(p.x, p.y, p.z),
-            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(o.qw, o.qx, o.qy, o.qz)),
-        );
+        let estimate = answer.pose.to_pose();
         let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
         timings.push(answer.timings_ms.total);
         errors.push((q, answer.refined, answer.reason, answer.inliers, dt, dr));

@@ -368,3 +368,24 @@ pub async fn spawn_job(
     });
     Ok(job)
 }
+
+/// [`prepare`] and [`run`] in one call, without progress reporting: for tools, benchmarks and
+/// tests that import a dataset on disk into an existing project.
+pub async fn import_path(
+    pool: &Pool,
+    project_id: &str,
+    source: &Path,
+    work_dir: &Path,
+    options: &ImportOptions,
+) -> Result<ImportSummary, ImportError> {
+    let (source, work_dir, prepare_options) = (
+        source.to_path_buf(),
+        work_dir.to_path_buf(),
+        options.clone(),
+    );
+    let prepared =
+        tokio::task::spawn_blocking(move || prepare(&source, &work_dir, &prepare_options))
+            .await
+            .map_err(|e| ImportError::server(format!("preparing the import panicked: {e}")))??;
+    run(pool, project_id, prepared, options, Arc::new(|_, _, _| {})).await
+}

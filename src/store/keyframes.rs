@@ -221,6 +221,15 @@ pub struct PositionJson {
 }
 
 impl PoseJson {
+    /// The pose these numbers describe (the quaternion normalised).
+    pub fn to_pose(&self) -> WorldFromCamera {
+        let q = &self.orientation;
+        WorldFromCamera::new(
+            Point3::new(self.position.x, self.position.y, self.position.z),
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.qw, q.qx, q.qy, q.qz)),
+        )
+    }
+
     pub fn from_pose(pose: &WorldFromCamera) -> Self {
         let p = pose.position();
         Self {
