@@ -191,3 +191,18 @@ def test_the_service_accepts_the_model(tiny_run, tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_init_weights_from_a_local_torchvision_file(tmp_path):
+    """A torchvision state dict (ImageNet layout, classifier included) loads into the backbone."""
+    import torchvision.models as tvm
+
+    src = tvm.mobilenet_v3_small(weights=None)
+    torch.save(src.state_dict(), tmp_path / "mnv3.pth")
+    from bimloc_pipeline.posenet_model import load_init_weights
+
+    net = PoseNet("mobilenet_v3_small", 32, 0.0)
+    info = load_init_weights(net, tmp_path / "mnv3.pth")
+    assert info["tensors_loaded"] == info["tensors_in_backbone"] > 100
+    w = net.backbone.features[0][0].weight
+    assert torch.equal(w, src.features[0][0].weight)
