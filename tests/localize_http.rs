@@ -449,3 +449,57 @@ async fn without_a_prior_the_model_gives_the_coarse_pose() {
     );
     assert!(coarse.angle_to_deg(&expected) < 1e-3);
 }
+
+/// A phone photo: stored sideways with EXIF orientation 6 and its 35 mm equivalent focal length
+/// in EXIF, sent without intrinsics. The answer is the pose of the upright camera.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn exif_orientation_and_focal_length_of_a_phone_photo() {
+    let server = TestServer::start().await;
+    let room = BoxRoom::standard(24);
+    project_with_keyframes(&server, &room).await;
+    // 30 mm equivalent on a 640x480 image: f = 30 / 43.2666 * 800 px.
+    let f = 30.0 / 43.266_615 * 800.0;
+    let k = Intrinsics {
+        fx: f,
+        fy: f,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let truth = BoxRoom::look(Point3::new(3.3, 2.1, 1.55), 2.5, -0.1, 0.02);
+    let rendered = room.render(&truth, &k, 640, 480, 2);
+    let upright = image::RgbImage::from_raw(640, 480, rendered.rgb).unwrap();
+    let stored = image::imageops::rotate270(&upright);
+    let mut jpeg = Vec::new();
+    let mut encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 92);
+    image::ImageEncoder::set_exif_metadata(&mut encoder, bimloc::localize::photo::exif_with(6, 30))
+        .unwrap();
+    stored.write_with_encoder(encoder).unwrap();
+    let prior = bimloc::synthetic::perturb(&truth, &mut bimloc::synthetic::Rng::new(3), 0.5, 10.0);
+    let admin = server.admin_token.clone();
+    let answer = expect_json(
+        localize(
+            &server,
+            jpeg,
+            &[("prior", pose_json(&prior).to_string())],
+            Some(&admin),
+        )
+        .await,
+        200,
+    )
+    .await;
+    assert_eq!(answer["intrinsics"]["source"], "exif");
+    assert_eq!(answer["image_size"], json!([640, 480]));
+    assert!((answer["intrinsics"]["fx"].as_f64().unwrap() - f).abs() < 1e-6);
+    assert_eq!(answer["refined"], true, "{answer}");
+    let estimate = pose_of(&answer["pose"]);
+    assert!(
+        estimate.distance_to(&truth) < 0.05,
+        "{} m",
+        estimate.distance_to(&truth)
+    );
+    assert!(
+        estimate.angle_to_deg(&truth) < 1.0,
+        "{} deg",
+        estimate.angle_to_deg(&truth)
+    );
+}

@@ -204,9 +204,64 @@ fn focal_length_35mm(raw_exif: &[u8]) -> Option<f64> {
     (value > 0.0).then_some(value)
 }
 
+/// Minimal EXIF (little-endian TIFF) with an orientation and a 35 mm equivalent focal length,
+/// for tests and examples that need photos as phones write them.
+pub fn exif_with(orientation: u16, focal_35mm: u16) -> Vec<u8> {
+    let mut t = Vec::new();
+    t.extend_from_slice(b"II*\0");
+    t.extend_from_slice(&8u32.to_le_bytes());
+    let entry = |t: &mut Vec<u8>, tag: u16, kind: u16, value: u32| {
+        t.extend_from_slice(&tag.to_le_bytes());
+        t.extend_from_slice(&kind.to_le_bytes());
+        t.extend_from_slice(&1u32.to_le_bytes());
+        t.extend_from_slice(&value.to_le_bytes());
+    };
+    // IFD0 at 8: two entries, then the next-IFD offset; the Exif IFD follows at 8 + 2 + 24 + 4.
+    t.extend_from_slice(&2u16.to_le_bytes());
+    entry(&mut t, 0x0112, 3, orientation as u32);
+    entry(&mut t, 0x8769, 4, 38);
+    t.extend_from_slice(&0u32.to_le_bytes());
+    t.extend_from_slice(&1u16.to_le_bytes());
+    entry(&mut t, 0xA405, 3, focal_35mm as u32);
+    t.extend_from_slice(&0u32.to_le_bytes());
+    t
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exif_orientation_and_focal_length_are_honoured() {
+        // Upright 80x60: left half red, right half blue. Stored sideways (rotated 90 degrees
+        // counter-clockwise), with EXIF orientation 6 ("rotate 90 clockwise to view").
+        let upright = image::RgbImage::from_fn(80, 60, |x, _| {
+            if x < 40 {
+                image::Rgb([220, 20, 20])
+            } else {
+                image::Rgb([20, 20, 220])
+            }
+        });
+        let stored = image::imageops::rotate270(&upright);
+        let mut jpeg = Vec::new();
+        let mut encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95);
+        image::ImageEncoder::set_exif_metadata(&mut encoder, exif_with(6, 30)).unwrap();
+        stored.write_with_encoder(encoder).unwrap();
+        let photo = decode(&jpeg, None, 1 << 26).unwrap();
+        assert_eq!(photo.rgb.dimensions(), (80, 60));
+        assert!(
+            photo.rgb.get_pixel(5, 30)[0] > 150,
+            "left is red after rotation"
+        );
+        assert!(
+            photo.rgb.get_pixel(75, 30)[2] > 150,
+            "right is blue after rotation"
+        );
+        assert_eq!(photo.intrinsics_source, IntrinsicsSource::Exif);
+        let expected = 30.0 / FULL_FRAME_DIAGONAL_MM * 100.0; // diagonal of 80x60 is 100 px
+        assert!((photo.intrinsics.fx - expected).abs() < 1e-9);
+        assert_eq!((photo.intrinsics.cx, photo.intrinsics.cy), (39.5, 29.5));
+    }
 
     fn png(w: u32, h: u32) -> Vec<u8> {
         let mut bytes = Vec::new();
