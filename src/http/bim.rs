@@ -5,11 +5,10 @@ use axum::body::Body;
 use axum::extract::{Path, State};
 use axum::http::{HeaderValue, Method, header};
 use axum::response::{IntoResponse, Response};
-use sha2::{Digest, Sha256};
 
 use super::auth::Access;
 use super::error::{ApiError, ApiResult};
-use super::extract::ApiMultipart;
+use super::extract::{ApiMultipart, UploadedFile};
 use super::routes::{BodyKind, Route};
 use super::state::AppState;
 use crate::ifc;
@@ -44,28 +43,17 @@ async fn put(
     mut form: ApiMultipart,
 ) -> ApiResult<Json<BimSummary>> {
     let max = form.limit().min(MAX_STORED_BYTES);
-    let mut upload = None;
-    while let Some(mut field) = form.next_field().await? {
-        if field.name() != Some("ifc") {
-            continue; // other fields are ignored (drained by the next next_field)
-        }
-        let file_name = field.file_name().unwrap_or("model.ifc").to_owned();
-        let mut content = Vec::new();
-        let mut hasher = Sha256::new();
-        while let Some(chunk) = field.chunk().await? {
-            if content.len() + chunk.len() > max {
-                return Err(ApiError::PayloadTooLarge { limit: max });
-            }
-            hasher.update(&chunk);
-            content.extend_from_slice(&chunk);
-        }
-        upload = Some((file_name, content, hex::encode(hasher.finalize())));
-    }
+    let upload = form.file_field("ifc", "model.ifc", max).await?;
     // Checked after reading the body, so that the client reads the answer (not a reset).
     if !projects::exists(&state.pool, &project).await? {
         return Err(ApiError::project_not_found(&project));
     }
-    let Some((file_name, content, sha256)) = upload else {
+    let Some(UploadedFile {
+        file_name,
+        content,
+        sha256,
+    }) = upload
+    else {
         return Err(ApiError::invalid(
             "missing_field",
             "the multipart form has no `ifc` field",

@@ -111,6 +111,39 @@ impl ApiMultipart {
     }
 
     /// The body limit of this route, bytes.
+    /// Reads the whole form, keeping the file field `name` (at most `max` bytes) with its file
+    /// name (`default_name` when it has none) and SHA-256; other fields are drained. `None`
+    /// when the form has no such field.
+    pub async fn file_field(
+        &mut self,
+        name: &str,
+        default_name: &str,
+        max: usize,
+    ) -> Result<Option<UploadedFile>, ApiError> {
+        let mut upload = None;
+        while let Some(mut field) = self.next_field().await? {
+            if field.name() != Some(name) {
+                continue; // drained by the next next_field
+            }
+            let file_name = field.file_name().unwrap_or(default_name).to_owned();
+            let mut content = Vec::new();
+            let mut hasher = <sha2::Sha256 as sha2::Digest>::new();
+            while let Some(chunk) = field.chunk().await? {
+                if content.len() + chunk.len() > max {
+                    return Err(ApiError::PayloadTooLarge { limit: max });
+                }
+                sha2::Digest::update(&mut hasher, &chunk);
+                content.extend_from_slice(&chunk);
+            }
+            upload = Some(UploadedFile {
+                file_name,
+                content,
+                sha256: hex::encode(sha2::Digest::finalize(hasher)),
+            });
+        }
+        Ok(upload)
+    }
+
     pub fn limit(&self) -> usize {
         self.limit
     }
@@ -178,6 +211,15 @@ pub fn multipart_error(err: MultipartError, limit: usize) -> ApiError {
             format!("malformed multipart body: {}", err.body_text()),
         )
     }
+}
+
+/// A file read from a multipart form by [`ApiMultipart::file_field`].
+#[derive(Debug)]
+pub struct UploadedFile {
+    pub file_name: String,
+    pub content: Vec<u8>,
+    /// Lower-case hex SHA-256 of `content`.
+    pub sha256: String,
 }
 
 /// Query parameters. Rejection: 400 `invalid_query`.

@@ -3,11 +3,10 @@
 use axum::Json;
 use axum::extract::State;
 use axum::http::Method;
-use sha2::{Digest, Sha256};
 
 use super::auth::Access;
 use super::error::{ApiError, ApiResult};
-use super::extract::{ApiMultipart, ApiPath};
+use super::extract::{ApiMultipart, ApiPath, UploadedFile};
 use super::routes::{BodyKind, Route};
 use super::state::AppState;
 use crate::posenet::ContractError;
@@ -58,28 +57,17 @@ async fn put(
     mut form: ApiMultipart,
 ) -> ApiResult<Json<Model>> {
     let max = form.limit().min(MAX_STORED_BYTES);
-    let mut upload = None;
-    while let Some(mut field) = form.next_field().await? {
-        if field.name() != Some("model") {
-            continue; // other fields are ignored (drained by the next next_field)
-        }
-        let file_name = field.file_name().unwrap_or("model.onnx").to_owned();
-        let mut content = Vec::new();
-        let mut hasher = Sha256::new();
-        while let Some(chunk) = field.chunk().await? {
-            if content.len() + chunk.len() > max {
-                return Err(ApiError::PayloadTooLarge { limit: max });
-            }
-            hasher.update(&chunk);
-            content.extend_from_slice(&chunk);
-        }
-        upload = Some((file_name, content, hex::encode(hasher.finalize())));
-    }
+    let upload = form.file_field("model", "model.onnx", max).await?;
     // Checked after reading the body, so that the client reads the answer (not a reset).
     if !projects::exists(&state.pool, &project).await? {
         return Err(ApiError::project_not_found(&project));
     }
-    let Some((file_name, content, sha256)) = upload else {
+    let Some(UploadedFile {
+        file_name,
+        content,
+        sha256,
+    }) = upload
+    else {
         return Err(ApiError::invalid(
             "missing_field",
             "the multipart form has no `model` field",
