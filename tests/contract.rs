@@ -89,10 +89,10 @@ fn spec_and_route_table_agree() {
             route.method, route.path, route.access
         );
     }
-    // Every undocumented route is the Swagger UI's.
+    // Every undocumented route is a page's: the Swagger UI's or the viewer's.
     for route in table.iter().filter(|r| !r.in_spec) {
         assert!(
-            route.path.starts_with("/docs"),
+            route.path.starts_with("/docs") || route.path.starts_with("/viewer"),
             "{} {} is not documented",
             route.method,
             route.path
@@ -215,6 +215,55 @@ async fn generated_python_client_drives_the_service() {
         s.admin_token.clone(),
         s.client_token.clone(),
     );
+    // A small keyframe set and a photo of the same synthetic room, with a prior 0.3 m off.
+    let room = bimloc::synthetic::BoxRoom::standard(31);
+    let k = bimloc::geometry::Intrinsics {
+        fx: 260.0,
+        fy: 260.0,
+        cx: 159.5,
+        cy: 119.5,
+    };
+    let set = out_dir.path().join("set");
+    bimloc::synthetic::write_dataset(
+        &set,
+        &room,
+        &bimloc::synthetic::ring_keyframes(&room, 6, 4, k),
+        320,
+        240,
+        "keyframes",
+    )
+    .unwrap();
+    let spaces = serde_json::json!({"spaces": [{"number": "R1", "name": "Box", "storey": "EG", "elevation": 0.0,
+        "z_min": 0.0, "z_max": 3.0, "footprint": [[0, 0], [6, 0], [6, 4], [0, 4]]}]});
+    std::fs::write(set.join("spaces.json"), spaces.to_string()).unwrap();
+    let archive = out_dir.path().join("set.tar.gz");
+    {
+        let gz = flate2::write::GzEncoder::new(
+            std::fs::File::create(&archive).unwrap(),
+            flate2::Compression::fast(),
+        );
+        let mut tar = tar::Builder::new(gz);
+        tar.append_dir_all("set", &set).unwrap();
+        tar.into_inner().unwrap().finish().unwrap();
+    }
+    let truth = bimloc::synthetic::BoxRoom::look(
+        bimloc::geometry::Point3::new(2.8, 2.2, 1.5),
+        1.0,
+        0.0,
+        0.0,
+    );
+    let photo = out_dir.path().join("photo.png");
+    let rendered = room.render(&truth, &k, 320, 240, 2);
+    image::RgbImage::from_raw(320, 240, rendered.rgb)
+        .unwrap()
+        .save(&photo)
+        .unwrap();
+    let p = truth.position();
+    let q = truth.orientation();
+    let prior = serde_json::json!({"position": {"x": p.x + 0.2, "y": p.y - 0.2, "z": p.z + 0.1},
+        "orientation": {"qw": q.w, "qx": q.i, "qy": q.j, "qz": q.k}})
+    .to_string();
+
     let script = root().join("tests/python/drive_client.py");
     let out_path = out_dir.path().to_owned();
     let run = tokio::task::spawn_blocking(move || {
@@ -222,6 +271,9 @@ async fn generated_python_client_drives_the_service() {
             .arg(script)
             .args([&base, &admin, &client])
             .arg(ifc)
+            .arg(archive)
+            .arg(photo)
+            .arg(prior)
             .env("PYTHONPATH", out_path)
             .output()
             .expect("run python")
@@ -243,6 +295,11 @@ async fn generated_python_client_drives_the_service() {
         "forbidden 403 forbidden",
         "bim IFC4 True house.ifc",
         "download 200 True",
+        "import succeeded 24 24",
+        "keyframes 24 None",
+        "spaces R1",
+        "localize True prior world_from_camera R1 True",
+        "history 1 True",
         "job 404 job_not_found",
         "deleted 204",
         "missing 404 project_not_found",

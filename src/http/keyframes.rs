@@ -120,7 +120,7 @@ async fn import_archive(
             }
             Some("force") => {
                 let text = field.text(64).await?;
-                force = match text.trim() {
+                force = match text.trim().to_ascii_lowercase().as_str() {
                     "true" | "1" | "yes" => true,
                     "false" | "0" | "no" | "" => false,
                     other => {

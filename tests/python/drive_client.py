@@ -1,21 +1,33 @@
 """Drives a running bimloc with the client openapi-python-client generated from openapi.yaml.
 
-Usage: python drive_client.py BASE_URL ADMIN_TOKEN CLIENT_TOKEN IFC_PATH
+Usage: python drive_client.py BASE_URL ADMIN_TOKEN CLIENT_TOKEN IFC_PATH ARCHIVE PHOTO PRIOR_JSON
 (the generated package `bimloc_client` must be importable). Prints one line per check, which
 tests/contract.rs asserts on; any exception fails the run.
 """
 
+import json
 import sys
+import time
 
 from bimloc_client import AuthenticatedClient, Client
 from bimloc_client.api.bim import get_bim, put_bim
 from bimloc_client.api.jobs import get_job
+from bimloc_client.api.keyframes import import_keyframes, list_keyframes, list_spaces
+from bimloc_client.api.localize import list_localizations, localize
 from bimloc_client.api.projects import create_project, delete_project, get_project, list_projects
 from bimloc_client.api.system import healthz
-from bimloc_client.models import Error, Project, ProjectCreate, ProjectList, PutBimBody
+from bimloc_client.models import (
+    Error,
+    ImportKeyframesBody,
+    LocalizeBody,
+    Project,
+    ProjectCreate,
+    ProjectList,
+    PutBimBody,
+)
 from bimloc_client.types import File
 
-base, admin_token, client_token, ifc_path = sys.argv[1:5]
+base, admin_token, client_token, ifc_path, archive_path, photo_path, prior_json = sys.argv[1:8]
 admin = AuthenticatedClient(base_url=base, token=admin_token, raise_on_unexpected_status=True)
 reader = AuthenticatedClient(base_url=base, token=client_token, raise_on_unexpected_status=True)
 anonymous = Client(base_url=base, raise_on_unexpected_status=True)
@@ -51,6 +63,36 @@ bim = put_bim.sync(
 print("bim", bim.schema, bim.size_bytes == len(ifc), bim.file_name)
 download = get_bim.sync_detailed(project=created.id, client=reader)
 print("download", download.status_code.value, download.content == ifc)
+
+with open(archive_path, "rb") as f:
+    job = import_keyframes.sync(
+        project=created.id,
+        client=admin,
+        body=ImportKeyframesBody(archive=File(payload=f.read(), file_name="set.tar.gz")),
+    )
+assert not isinstance(job, Error), job.error
+for _ in range(600):
+    job = get_job.sync(job=job.id, client=reader)
+    if job.status.value in ("succeeded", "failed"):
+        break
+    time.sleep(0.1)
+print("import", job.status.value, job.progress.done, job.progress.total)
+page = list_keyframes.sync(project=created.id, client=reader, limit=1000)
+print("keyframes", len(page.keyframes), page.next_cursor)
+print("spaces", ",".join(s.number for s in list_spaces.sync(project=created.id, client=reader).spaces))
+with open(photo_path, "rb") as f:
+    answer = localize.sync(
+        project=created.id,
+        client=reader,
+        body=LocalizeBody(
+            image=File(payload=f.read(), file_name="photo.png", mime_type="image/png"),
+            prior=prior_json,
+            options=json.dumps({"store": True}),
+        ),
+    )
+print("localize", answer.refined, answer.coarse_source.value, answer.frame.value, answer.space.number, answer.stored)
+history = list_localizations.sync(project=created.id, client=reader)
+print("history", len(history.localizations), history.localizations[0].id == answer.id)
 
 missing_job = get_job.sync_detailed(job="nope", client=reader)
 print("job", missing_job.status_code.value, missing_job.parsed.error.code)
