@@ -23,7 +23,8 @@ info:
     **Auth.** Bearer tokens (`Authorization: Bearer TOKEN`). When any token is configured:
     every `GET` under `/v1` needs a client or an admin token, `localize` needs a client or an
     admin token, and every other write needs an admin token; `/healthz`, `/readyz`, `/metrics`,
-    `/openapi.yaml` and `/docs` are public. With no token configured the service is open (and
+    `/openapi.yaml`, `/docs` and the viewer's page `/viewer` are public (the viewer asks for a
+    token and sends it with its API calls). With no token configured the service is open (and
     serves on loopback only, unless started with `--insecure-open`).
 
     **Limits.** JSON bodies: `--max-json-bytes` (1 MiB). Uploads (keyframe archive, IFC, ONNX):

@@ -3,7 +3,8 @@
 #
 # Installs only what is missing, from the package registries alone:
 #   - Debian packages: OpenCV 4.6 (-dev), clang/libclang (opencv crate bindings), pkg-config,
-#     SQLite (-dev, linked by sqlx), Python venv support;
+#     SQLite (-dev, linked by sqlx), Python venv support, Chromium and ChromeDriver (the viewer's
+#     browser test, tests/viewer.rs);
 #   - the ONNX Runtime shared library, taken from the `onnxruntime` wheel on PyPI into .ort/lib
 #     (ignored by git); the service finds it through ORT_DYLIB_PATH (the Makefile sets it);
 #   - the offline pipeline's Python environment (scripts/setup-python.sh), into python/.venv.
@@ -17,6 +18,7 @@ ORT_VERSION="${BIMLOC_ORT_VERSION:-1.31.1}"
 APT_PACKAGES=(
   build-essential pkg-config clang libclang-dev libopencv-dev libsqlite3-dev
   python3 python3-venv python3-pip unzip curl ca-certificates
+  chromium chromium-driver
 )
 
 say() { printf '[setup] %s\n' "$*"; }

@@ -2,7 +2,7 @@
 //!
 //! | access    | routes                                         | token needed (when any is configured) |
 //! |-----------|------------------------------------------------|---------------------------------------|
-//! | `Public`  | /healthz, /readyz, /metrics, /openapi.yaml, /docs | none                               |
+//! | `Public`  | /healthz, /readyz, /metrics, /openapi.yaml, /docs, /viewer | none                      |
 //! | `Read`    | every GET under /v1                            | client or admin                       |
 //! | `Localize`| POST /v1/projects/{project}/localize           | client or admin                       |
 //! | `Admin`   | every other write                              | admin                                 |

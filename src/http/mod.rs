@@ -19,6 +19,7 @@ pub mod projects;
 pub mod routes;
 pub mod state;
 pub mod system;
+pub mod viewer;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

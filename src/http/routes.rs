@@ -27,7 +27,8 @@ pub struct Route {
     pub path: &'static str,
     pub access: Access,
     pub body: BodyKind,
-    /// Whether `openapi.yaml` documents it (false only for the Swagger UI's own pages).
+    /// Whether `openapi.yaml` documents it (false only for the Swagger UI's and the viewer's
+    /// own pages).
     pub in_spec: bool,
     pub(crate) handler: MethodRouter<AppState>,
 }
@@ -73,5 +74,6 @@ pub fn table() -> Vec<Route> {
     routes.extend(super::keyframes::routes());
     routes.extend(super::model::routes());
     routes.extend(super::localize::routes());
+    routes.extend(super::viewer::routes());
     routes
 }
