@@ -9,7 +9,8 @@
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
 //! turned by up to `--prior-deg` degrees (seeded), and reports errors, recalls and failures.
-//! Prints one JSON object; medians over repeats (the machines are noisy).
+//! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_CLAHE=3`
+//! imports (and so localizes) with CLAHE before ORB (`OrbConfig::clahe_clip`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -55,10 +56,14 @@ async fn imported(
         },
     )
     .await?;
-    let options = ImportOptions {
+    let mut options = ImportOptions {
         threads,
         ..Default::default()
     };
+    options.features.orb.clahe_clip = std::env::var("BENCH_CLAHE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
     let summary = import::import_path(&pool, id, dataset, dir, &options)
         .await
         .map_err(|e| anyhow::anyhow!(e.message))?;

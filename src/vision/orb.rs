@@ -61,6 +61,10 @@ pub struct OrbConfig {
     /// Grid over which keypoints are spread: columns x rows.
     pub grid_cols: u32,
     pub grid_rows: u32,
+    /// Contrast-limited adaptive histogram equalisation (CLAHE, 8x8 tiles) before ORB, with this
+    /// clip limit; 0 turns it off. Evens out lighting between renders and photos.
+    #[serde(default)]
+    pub clahe_clip: f32,
 }
 
 impl Default for OrbConfig {
@@ -73,6 +77,7 @@ impl Default for OrbConfig {
             patch_size: 19,
             grid_cols: 8,
             grid_rows: 6,
+            clahe_clip: 0.0,
         }
     }
 }
@@ -80,8 +85,13 @@ impl Default for OrbConfig {
 impl OrbConfig {
     /// A name that encodes the settings, e.g. `orb-n2000-s1.2-l8-f7-p19-g8x6`.
     pub fn name(&self) -> String {
+        let clahe = if self.clahe_clip > 0.0 {
+            format!("-c{}", self.clahe_clip)
+        } else {
+            String::new()
+        };
         format!(
-            "orb-n{}-s{}-l{}-f{}-p{}-g{}x{}",
+            "orb-n{}-s{}-l{}-f{}-p{}-g{}x{}{clahe}",
             self.max_features,
             self.scale_factor,
             self.levels,
@@ -99,8 +109,16 @@ pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Featur
     if width < 2 * config.patch_size as u32 || height < 2 * config.patch_size as u32 {
         return Ok(Features::default());
     }
-    let image =
-        Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
+    let raw = Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
+    let image = if config.clahe_clip > 0.0 {
+        let mut clahe =
+            opencv::imgproc::create_clahe(config.clahe_clip as f64, opencv::core::Size::new(8, 8))?;
+        let mut equalized = Mat::default();
+        opencv::imgproc::CLAHETrait::apply(&mut clahe, &raw, &mut equalized)?;
+        equalized
+    } else {
+        raw.try_clone()?
+    };
     // Over-detect, then keep the strongest keypoints of each grid cell.
     let mut orb = ORB::create(
         (config.max_features * 3) as i32,
