@@ -7,6 +7,8 @@ BIMLOC_DB ?= ./bimloc.db
 export BIMLOC_BIND BIMLOC_DB
 CARGO ?= cargo
 PYTEST := python/.venv/bin/python -m pytest
+# The service binary `cargo test` builds; the pipeline's tests upload their exported model to it.
+export BIMLOC_BIN ?= $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)/debug/bimloc
 
 .PHONY: setup build run test test-rust test-python lint fmt
 
