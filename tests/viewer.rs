@@ -338,6 +338,28 @@ async fn scenario(
         .await?;
     ensure!(count(client, "#plan g.kf").await? == KEYFRAMES);
 
+    // A keyframe opens with its image, and may give the starting pose.
+    client
+        .find(Locator::Css("#plan g.kf:last-of-type circle.kf-dot"))
+        .await?
+        .click()
+        .await?;
+    wait_until(
+        client,
+        "(document.querySelector('#detail-body img.kf-image') || {}).naturalWidth === 320",
+        "the keyframe's image",
+        15,
+    )
+    .await?;
+    ensure!(
+        client
+            .find(Locator::Css("#prior-keyframe"))
+            .await?
+            .is_enabled()
+            .await?,
+        "the selected keyframe as the starting pose"
+    );
+
     // Upload a photo with its intrinsics and a starting pose typed in (as a pick would).
     client
         .find(Locator::Css("#photo-input"))
@@ -481,10 +503,6 @@ async fn the_viewer_shows_the_plan_and_localizes_a_photo_from_the_page() {
     let driver = Driver::start().await;
     let profile = tempfile::tempdir().unwrap();
     let client = driver.session(profile.path()).await;
-    client
-        .set_window_size(1440, 900)
-        .await
-        .expect("window size");
     let result = scenario(&client, &server, &photo, &k).await;
 
     let dir = artifacts_dir();
@@ -504,4 +522,48 @@ async fn the_viewer_shows_the_plan_and_localizes_a_photo_from_the_page() {
     if let Err(err) = result {
         panic!("{err:#} (screenshot: {})", shot.display());
     }
+}
+
+/// The page's own files: public (no token) even on a server with tokens, with their content
+/// types, a CSP that allows only the service itself, and the API's 404 for anything else.
+#[tokio::test]
+async fn the_viewer_files_are_public_with_their_types_and_a_self_only_csp() {
+    let server = TestServer::start().await;
+    for (path, content_type) in [
+        ("/viewer", "text/html; charset=utf-8"),
+        ("/viewer/index.html", "text/html; charset=utf-8"),
+        ("/viewer/viewer.css", "text/css; charset=utf-8"),
+        ("/viewer/viewer.js", "text/javascript; charset=utf-8"),
+        ("/viewer/icon.svg", "image/svg+xml"),
+    ] {
+        let res = server.client.get(server.url(path)).send().await.unwrap();
+        assert_eq!(res.status(), 200, "{path}");
+        assert_eq!(res.headers()["content-type"], content_type, "{path}");
+        assert_eq!(res.headers()["x-content-type-options"], "nosniff");
+        let csp = res.headers()["content-security-policy"].to_str().unwrap();
+        assert!(csp.starts_with("default-src 'self'"), "{csp}");
+        assert!(csp.contains("img-src 'self' blob: data:"), "{csp}");
+        assert!(!csp.contains("unsafe"), "{csp}");
+        assert!(!res.bytes().await.unwrap().is_empty());
+    }
+    // Nothing in the page reaches outside the service.
+    for file in ["index.html", "viewer.css", "viewer.js"] {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("viewer")
+                .join(file),
+        )
+        .unwrap();
+        assert!(
+            !text.contains("https://"),
+            "{file} names an outside address"
+        );
+    }
+    let res = server
+        .client
+        .get(server.url("/viewer/nope.js"))
+        .send()
+        .await
+        .unwrap();
+    support::expect_error(res, 404, "route_not_found").await;
 }
