@@ -247,6 +247,7 @@
     return [cx / (3 * a), cy / (3 * a), Math.abs(a / 2)];
   }
 
+  const count = (n, word) => `${n} ${word}${n === 1 ? '' : 's'}`;
   const deg = (rad) => ((rad * 180) / Math.PI + 360) % 360;
 
   // ---------------------------------------------------------------- storeys
@@ -369,7 +370,7 @@
         const c = p.counts;
         const button = itemButton(
           p.name,
-          `${c.spaces} rooms · ${c.keyframes} keyframes · ${c.localizations} photos`,
+          `${count(c.spaces, 'room')} · ${count(c.keyframes, 'keyframe')} · ${count(c.localizations, 'photo')}`,
           null,
           state.project && state.project.id === p.id,
         );
@@ -450,8 +451,8 @@
         const kfs = state.keyframes.filter((k) => storeyOfKeyframe(k) === s.name).length;
         const photos = state.localizations.filter((l) => storeyOfLocalization(l) === s.name).length;
         const sub = s.synthetic
-          ? `${kfs} keyframes · ${photos} photos`
-          : `${s.spaces.length} rooms · ${kfs} keyframes · ${photos} photos`;
+          ? `${count(kfs, 'keyframe')} · ${count(photos, 'photo')}`
+          : `${count(s.spaces.length, 'room')} · ${count(kfs, 'keyframe')} · ${count(photos, 'photo')}`;
         const side = s.synthetic ? '' : `${s.elevation >= 0 ? '+' : ''}${s.elevation.toFixed(2)} m`;
         const button = itemButton(s.synthetic ? 'Whole project' : s.name, sub, side, s.name === state.storey);
         button.dataset.storey = s.name;
@@ -671,8 +672,8 @@
     strong.textContent = st.synthetic ? state.project.name : `${st.name}`;
     const sub = document.createElement('span');
     sub.textContent = st.synthetic
-      ? `${kfCount} keyframes · ${locCount} photos (the project has no rooms)`
-      : `Elevation ${st.elevation.toFixed(2)} m · ${st.spaces.length} rooms · ${kfCount} keyframes · ${locCount} photos`;
+      ? `${count(kfCount, 'keyframe')} · ${count(locCount, 'photo')} (the project has no rooms)`
+      : `Elevation ${st.elevation.toFixed(2)} m · ${count(st.spaces.length, 'room')} · ${count(kfCount, 'keyframe')} · ${count(locCount, 'photo')}`;
     title.append(strong, sub);
     title.hidden = false;
     $('plan-tools').hidden = false;
