@@ -249,7 +249,7 @@ fn thumbnail_jpeg(rgb: &image::RgbImage) -> Option<Vec<u8>> {
 
 #[derive(Debug, Deserialize)]
 struct ListQuery {
-    /// 1..=500, default 50.
+    /// 1..=1000, default 100.
     limit: Option<i64>,
     /// The `next_cursor` of the previous page.
     cursor: Option<String>,
@@ -280,11 +280,11 @@ async fn list(
     if !projects::exists(&state.pool, &project).await? {
         return Err(ApiError::project_not_found(&project));
     }
-    let limit = query.limit.unwrap_or(50);
-    if !(1..=500).contains(&limit) {
+    let limit = query.limit.unwrap_or(100);
+    if !(1..=1000).contains(&limit) {
         return Err(ApiError::invalid(
             "invalid_query",
-            "limit must be between 1 and 500",
+            "limit must be between 1 and 1000",
         ));
     }
     let cursor = query.cursor.filter(|c| !c.is_empty());
