@@ -187,7 +187,10 @@ def quats_for_crops(q: np.ndarray, boxes: np.ndarray, intr: dict) -> np.ndarray:
 class Augmenter:
     """Crops, colour jitter, blur and noise on a batch of uint8 images held as a torch tensor."""
 
-    def __init__(self, size: int, intr: dict, crop_scale=(0.8, 1.0), augment: bool = True, seed: int = 0):
+    def __init__(
+        self, size: int, intr: dict, crop_scale=(0.8, 1.0), augment: bool = True, seed: int = 0, strength=1.0
+    ):
+        self.strength = strength
         self.size = size
         self.intr = intr
         self.crop_scale = crop_scale
@@ -221,7 +224,11 @@ class Augmenter:
         b = x.shape[0]
         r = self.rng
 
-        def per(lo, hi, shape=(b, 1, 1, 1)):
+        k = self.strength
+
+        def per(lo, hi, shape=(b, 1, 1, 1)):  # a range around 1 (or from 0) narrowed by strength
+            mid = 1.0 if lo < 1.0 < hi else lo
+            lo, hi = mid + k * (lo - mid), mid + k * (hi - mid)
             return torch.tensor(r.uniform(lo, hi, shape), dtype=x.dtype, device=x.device)
 
         x = x * per(0.6, 1.4)  # brightness
@@ -230,7 +237,7 @@ class Augmenter:
         g = x.mean(dim=1, keepdim=True)
         x = (x - g) * per(0.5, 1.5) + g  # saturation
         x = x * per(0.85, 1.15, (b, 3, 1, 1))  # white balance
-        blur = r.uniform(0, 1, b) < 0.4
+        blur = r.uniform(0, 1, b) < 0.4 * k
         if blur.any():
             from torchvision.transforms.v2.functional import gaussian_blur
 

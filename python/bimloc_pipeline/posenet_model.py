@@ -51,6 +51,10 @@ class TrainPreset:
     semantic: bool = True
     """Also train on the semantic renders (colour-coded by class) as extra samples."""
     augment: bool = True
+    augment_strength: float = 1.0
+    """Scales the photometric ranges (brightness and contrast 1±0.4, saturation 1±0.5, white
+    balance 1±0.15, noise σ up to 0.04, blur on 40 % of samples). Strong colour jitter hides the
+    per-room tints that a network trained from scratch leans on first."""
     crop_scale: tuple[float, float] = (0.8, 1.0)
     """Random crops keep this fraction of the width and height; the quaternion label is turned
     towards the crop centre (see ``posenet_data``)."""
@@ -84,9 +88,14 @@ TRAIN_PRESETS: dict[str, TrainPreset] = {
             backbone="mobilenet_v3_small",
             input_size=128,
             fc_units=1024,
-            epochs=16,
+            epochs=14,
             batch_size=32,
-            lr=1e-3,
+            lr=2e-3,
+            # from scratch, beta_per_scale 10 and the learned loss left the positions at their mean
+            # for 16 epochs, and full-strength colour jitter stalled learning too (python/README.md)
+            beta_per_scale=1.0,
+            augment_strength=0.3,
+            crop_scale=(0.9, 1.0),
         ),
         # the paper: GoogLeNet at 224, FC 2048, long; for a machine with a GPU
         TrainPreset(

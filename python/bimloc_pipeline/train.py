@@ -149,7 +149,14 @@ def train(
     if dev.type == "cuda":
         images = images.to(dev)
     pos_n = (train_fr.positions - centre) / scale
-    aug = Augmenter(preset.input_size, train_fr.intrinsics, preset.crop_scale, preset.augment, preset.seed)
+    aug = Augmenter(
+        preset.input_size,
+        train_fr.intrinsics,
+        preset.crop_scale,
+        preset.augment,
+        preset.seed,
+        preset.augment_strength,
+    )
     aug_eval = Augmenter(preset.input_size, train_fr.intrinsics, augment=False)
 
     start_epoch, step, history, best = 0, 0, [], None
