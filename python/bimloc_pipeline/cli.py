@@ -101,6 +101,7 @@ def add_posenet_parsers(sub) -> None:
     p.add_argument("--beta", type=float, help="quaternion weight for positions in metres (default: scaled)")
     p.add_argument("--no-semantic", action="store_false", dest="semantic", default=None)
     p.add_argument("--no-augment", action="store_false", dest="augment", default=None)
+    p.add_argument("--augment-strength", type=float, dest="augment_strength", help="0..1, photometric")
     p.add_argument("--split-seed", type=int, dest="split_seed")
     p.add_argument("--seed", type=int)
     p.add_argument("--threads", type=int, help="torch threads (default: 1 when the CPU is busy)")
@@ -129,7 +130,7 @@ def run_posenet(args: argparse.Namespace) -> dict:
         from .train import train
 
         keys = ("backbone", "input_size", "epochs", "max_steps", "batch_size", "lr", "loss", "beta",
-                "semantic", "augment", "split_seed", "seed")  # fmt: skip
+                "semantic", "augment", "augment_strength", "split_seed", "seed")  # fmt: skip
         preset = get_train_preset(args.preset, **{k: getattr(args, k) for k in keys})
         out = args.out or Path("out/models") / f"{args.dataset.name}-{preset.name}"
         rep = train(args.dataset, preset, out, args.init_weights, args.threads, args.restart, args.device)
