@@ -36,16 +36,8 @@ fn dataset(dir: &Path, seed: u64, positions: usize) -> Vec<SyntheticFrame> {
     frames
 }
 
-/// `dir` as a .tar.gz whose root holds one folder `set/`.
 fn tar_gz(dir: &Path) -> Vec<u8> {
-    let mut bytes = Vec::new();
-    {
-        let gz = flate2::write::GzEncoder::new(&mut bytes, flate2::Compression::fast());
-        let mut tar = tar::Builder::new(gz);
-        tar.append_dir_all("set", dir).unwrap();
-        tar.into_inner().unwrap().finish().unwrap();
-    }
-    bytes
+    support::tar_gz_dir(dir)
 }
 
 fn zip_of(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, ensure};
 use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
-use bimloc::synthetic::{BoxRoom, ring_keyframes, write_dataset};
+use bimloc::synthetic::BoxRoom;
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{Value, json};
 use support::{TestServer, expect_json};
@@ -121,61 +121,13 @@ impl Drop for Driver {
 async fn projects(server: &TestServer, room: &BoxRoom) {
     server.create_project("box").await;
     server.create_project("empty").await;
-    let work = tempfile::tempdir().unwrap();
-    let dir = work.path().join("set");
-    let k = Intrinsics {
-        fx: 260.0,
-        fy: 260.0,
-        cx: 159.5,
-        cy: 119.5,
-    };
-    write_dataset(
-        &dir,
-        room,
-        &ring_keyframes(room, 8, 6, k),
-        320,
-        240,
-        "keyframes",
-    )
-    .unwrap();
     let spaces = json!({"spaces": [
         {"number": "R1", "name": "Office", "storey": "EG", "elevation": 0.0,
          "z_min": 0.0, "z_max": 3.0, "footprint": [[0, 0], [3, 0], [3, 4], [0, 4]]},
         {"number": "R2", "name": "Meeting room", "storey": "EG", "elevation": 0.0,
          "z_min": 0.0, "z_max": 3.0, "footprint": [[3, 0], [6, 0], [6, 4], [3, 4]]},
     ]});
-    std::fs::write(dir.join("spaces.json"), spaces.to_string()).unwrap();
-    let mut archive = Vec::new();
-    {
-        let gz = flate2::write::GzEncoder::new(&mut archive, flate2::Compression::fast());
-        let mut tar = tar::Builder::new(gz);
-        tar.append_dir_all("set", &dir).unwrap();
-        tar.into_inner().unwrap().finish().unwrap();
-    }
-    let form = reqwest::multipart::Form::new().part(
-        "archive",
-        reqwest::multipart::Part::bytes(archive).file_name("set.tar.gz"),
-    );
-    let res = server
-        .admin(server.client.post(server.url("/v1/projects/box/keyframes")))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    let job = expect_json(res, 202).await;
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let job = server
-            .get_json(&format!("/v1/jobs/{}", job["id"].as_str().unwrap()), 200)
-            .await;
-        match job["status"].as_str() {
-            Some("succeeded") => break,
-            Some("failed") => panic!("import failed: {job}"),
-            _ => {}
-        }
-        assert!(Instant::now() < deadline, "import took over 120 s");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    support::import_box_room(server, "box", room, &spaces).await;
 }
 
 fn png(rgb: &image::RgbImage) -> Vec<u8> {

@@ -317,3 +317,65 @@ pub fn assert_matches_schema(value: &serde_json::Value, name: &str) {
     assert_eq!(answered, properties, "{name}: answer vs schema properties");
     assert_eq!(answered, required, "{name}: answer vs schema required");
 }
+
+/// `dir` as a .tar.gz whose root holds one folder `set/`.
+pub fn tar_gz_dir(dir: &Path) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    {
+        let gz = flate2::write::GzEncoder::new(&mut bytes, flate2::Compression::fast());
+        let mut tar = tar::Builder::new(gz);
+        tar.append_dir_all("set", dir).expect("tar the dataset");
+        tar.into_inner().expect("gzip").finish().expect("gzip");
+    }
+    bytes
+}
+
+/// Imports the standard synthetic keyframe set of `room` (8 positions x 6 directions, 320x240,
+/// fx 260) with `spaces` as its spaces.json into the existing project `project`, over HTTP, and
+/// waits for the job to succeed.
+pub async fn import_box_room(
+    server: &TestServer,
+    project: &str,
+    room: &bimloc::synthetic::BoxRoom,
+    spaces: &serde_json::Value,
+) {
+    let work = tempfile::tempdir().expect("temp dir");
+    let dir = work.path().join("set");
+    let k = bimloc::geometry::Intrinsics {
+        fx: 260.0,
+        fy: 260.0,
+        cx: 159.5,
+        cy: 119.5,
+    };
+    let frames = bimloc::synthetic::ring_keyframes(room, 8, 6, k);
+    bimloc::synthetic::write_dataset(&dir, room, &frames, 320, 240, "keyframes").expect("dataset");
+    std::fs::write(dir.join("spaces.json"), spaces.to_string()).expect("spaces.json");
+    let form = reqwest::multipart::Form::new().part(
+        "archive",
+        reqwest::multipart::Part::bytes(tar_gz_dir(&dir)).file_name("set.tar.gz"),
+    );
+    let url = server.url(&format!("/v1/projects/{project}/keyframes"));
+    let res = server
+        .admin(server.client.post(url))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
+    let job = expect_json(res, 202).await;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let job = server
+            .get_json(
+                &format!("/v1/jobs/{}", job["id"].as_str().expect("id")),
+                200,
+            )
+            .await;
+        match job["status"].as_str() {
+            Some("succeeded") => return,
+            Some("failed") => panic!("import failed: {job}"),
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "import took over 120 s");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
