@@ -19,9 +19,10 @@ setup:
 build: setup
 	$(CARGO) build --release --locked --bin bimloc
 
-## Build and run the service.
+## Build and run the service, with the demo project (demo/) imported on first start.
+DEMO_DIR ?= demo
 run: build
-	$(CARGO) run --release --locked --bin bimloc -- serve
+	$(CARGO) run --release --locked --bin bimloc -- serve --demo-dir $(DEMO_DIR)
 
 ## Run every test: the Rust crate (real HTTP, SQLite, OpenCV, ONNX Runtime) and the Python pipeline.
 test: setup test-rust test-python

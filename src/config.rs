@@ -130,6 +130,11 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
 
+    /// A demo directory (`keyframes/`, optional `model.onnx`) imported at start-up as the
+    /// project `demo` when that project does not exist yet. `make run` passes `demo/`.
+    #[arg(long, env = "BIMLOC_DEMO_DIR")]
+    pub demo_dir: Option<PathBuf>,
+
     /// Most bytes a keyframe archive may expand to when unpacked (zip-bomb guard).
     #[arg(long, env = "BIMLOC_MAX_ARCHIVE_EXPANDED_BYTES", default_value_t = 8 << 30)]
     pub max_archive_expanded_bytes: u64,
@@ -174,6 +179,7 @@ impl Config {
             upload_timeout_secs: 3600,
             shutdown_grace_secs: 30,
             cors_origins: Vec::new(),
+            demo_dir: None,
             max_archive_expanded_bytes: 8 << 30,
             work_dir: None,
             import_threads: None,

@@ -8,6 +8,7 @@
 
 pub mod cli;
 pub mod config;
+pub mod demo;
 pub mod geometry;
 pub mod http;
 pub mod ifc;
@@ -60,6 +61,9 @@ where
             staging_sets = recovered.staging_sets,
             "recovered from an unclean stop"
         );
+    }
+    if let Some(dir) = &config.demo_dir {
+        demo::seed(&pool, dir, &config).await;
     }
     let grace = Duration::from_secs(config.shutdown_grace_secs);
     tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Rebuilds demo/ (the project `make run` imports on first start) from the FZK-Haus IFC file:
+# renders the pipeline's `demo` preset (640x480 keyframes, photoreal query renders), then keeps
+# it small enough to commit: RGB as JPEG (quality 92), depth and semantic images as rendered.
+#   bash scripts/build-demo.sh [IFC]   (default ../shared/data/bim/AC20-FZK-Haus.ifc)
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+ifc="${1:-../shared/data/bim/AC20-FZK-Haus.ifc}"
+bash scripts/setup-python.sh
+work="out/demo-build"
+python/.venv/bin/bimloc-pipeline all "$ifc" --preset demo --out "$work"
+rm -rf demo.new
+python/.venv/bin/python - "$work" demo.new <<'PY'
+import json, shutil, sys
+from pathlib import Path
+from PIL import Image
+
+src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+
+def compact(src: Path, dst: Path) -> None:
+    (dst / "rgb").mkdir(parents=True)
+    for name in ("manifest.json", "poses.csv", "spaces.json"):
+        if (src / name).exists():
+            shutil.copy(src / name, dst / name)
+    for folder in ("depth", "semantic"):
+        if (src / folder).is_dir():
+            shutil.copytree(src / folder, dst / folder)
+    for png in sorted((src / "rgb").glob("*.png")):
+        Image.open(png).convert("RGB").save(dst / "rgb" / (png.stem + ".jpg"), quality=92)
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest.setdefault("source", {})["demo"] = "RGB re-encoded as JPEG q92 by scripts/build-demo.sh"
+    (dst / "manifest.json").write_text(json.dumps(manifest, indent=1))
+
+compact(src, dst / "keyframes")
+compact(src / "queries", dst / "queries")
+PY
+rm -rf demo/keyframes demo/queries
+mkdir -p demo
+mv demo.new/keyframes demo/keyframes
+mv demo.new/queries demo/queries
+rmdir demo.new
+du -sh demo

@@ -1,0 +1,77 @@
+//! The demo project: a directory imported at start-up as the project `demo` when it is missing.
+//!
+//! Layout: `keyframes/` (a dataset in format v1), optionally `model.onnx` (posenet-v1) and
+//! `queries/` (example photos with true poses, not imported). `scripts/build-demo.sh` rebuilds
+//! it from the IFC file. Seeding never stops the service: a failure is logged, and the
+//! half-made project is removed so that the next start tries again.
+
+use std::path::Path;
+
+use sha2::Digest;
+
+use crate::config::Config;
+use crate::keyframes::import;
+use crate::store::{self, Pool};
+
+/// The demo project's id.
+pub const PROJECT: &str = "demo";
+
+/// Imports `dir` as the project `demo` unless it exists already.
+pub async fn seed(pool: &Pool, dir: &Path, config: &Config) {
+    match seed_inner(pool, dir, config).await {
+        Ok(true) => tracing::info!(dir = %dir.display(), "demo project imported"),
+        Ok(false) => {}
+        Err(e) => {
+            tracing::error!(dir = %dir.display(), error = %e, "demo project not imported");
+            if let Err(cleanup) = store::projects::delete(pool, PROJECT).await {
+                tracing::error!(error = %cleanup, "could not remove the half-made demo project");
+            }
+        }
+    }
+}
+
+async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<bool> {
+    let keyframes = dir.join("keyframes");
+    if !keyframes.is_dir() {
+        tracing::warn!(dir = %dir.display(), "no keyframes/ in the demo directory: no demo project");
+        return Ok(false);
+    }
+    if store::projects::exists(pool, PROJECT).await? {
+        return Ok(false);
+    }
+    let new = store::projects::NewProject {
+        id: PROJECT,
+        name: "Demo: FZK-Haus",
+        description: "KIT's FZK-Haus, rendered by bimloc-pipeline (preset demo); see demo/",
+    };
+    store::projects::create(pool, &new).await?;
+    let options = config.import_options(false);
+    let summary = import::import_path(pool, PROJECT, &keyframes, &config.work_dir(), &options)
+        .await
+        .map_err(|e| anyhow::anyhow!("{} ({})", e.message, e.code))?;
+    tracing::info!(
+        keyframes = summary.keyframes,
+        seconds = summary.seconds,
+        "demo keyframes imported"
+    );
+    let model = dir.join("model.onnx");
+    if model.is_file() {
+        let onnx = std::fs::read(&model)?;
+        let bytes = onnx.clone();
+        let info = tokio::task::spawn_blocking(move || crate::posenet::inspect(&bytes)).await??;
+        let sha256 = hex::encode(sha2::Sha256::digest(&onnx));
+        let new = store::models::NewModel {
+            file_name: "model.onnx",
+            sha256: &sha256,
+            contract: &info.contract,
+            input_width: info.input_width,
+            input_height: info.input_height,
+            mean: info.mean,
+            std: info.std,
+            properties: &info.metadata,
+            onnx: &onnx,
+        };
+        store::models::put(pool, PROJECT, &new).await?;
+    }
+    Ok(true)
+}

@@ -1,0 +1,37 @@
+//! The committed demo (`demo/`): imported on first start as the project `demo`, not again after.
+
+mod support;
+
+use std::path::Path;
+
+use support::TestServer;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_is_imported_once_on_first_start() {
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("demo");
+    let server = TestServer::start_with(|c| c.demo_dir = Some(demo.clone())).await;
+    let project = server.get_json("/v1/projects/demo", 200).await;
+    assert_eq!(project["counts"]["keyframes"], 114, "{project}");
+    assert_eq!(project["counts"]["spaces"], 7);
+    let spaces = server.get_json("/v1/projects/demo/spaces", 200).await;
+    let numbers: Vec<&str> = spaces["spaces"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["number"].as_str().unwrap())
+        .collect();
+    assert_eq!(numbers.len(), 7, "{numbers:?}");
+    let page = server
+        .get_json("/v1/projects/demo/keyframes?limit=1", 200)
+        .await;
+    assert!(
+        page["keyframes"][0]["feature_count"].as_i64().unwrap() > 300,
+        "{page}"
+    );
+    let before = project["updated_at"].clone();
+    // A restart on the same database keeps the project as it is.
+    let server = server.restart().await;
+    let project = server.get_json("/v1/projects/demo", 200).await;
+    assert_eq!(project["updated_at"], before);
+    assert_eq!(project["counts"]["keyframes"], 114);
+}
