@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rebuilds demo/ (the project `make run` imports on first start) from the FZK-Haus IFC file:
-# renders the pipeline's `demo` preset (640x480 keyframes, photoreal query renders), then keeps
-# it small enough to commit: RGB as JPEG (quality 92), depth and semantic images as rendered.
+# renders the pipeline's `demo` preset (640x480 keyframes, photoreal query renders), keeps it
+# small enough to commit (RGB as JPEG quality 92, depth and semantic images as rendered), and
+# trains the demo's PoseNet model.
 #   bash scripts/build-demo.sh [IFC]   (default ../shared/data/bim/AC20-FZK-Haus.ifc)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -40,4 +41,8 @@ mkdir -p demo
 mv demo.new/keyframes demo/keyframes
 mv demo.new/queries demo/queries
 rmdir demo.new
+# The coarse stage: PoseNet (preset cpu, MobileNetV3-small at 128 px, 30 epochs; about 2 min).
+python/.venv/bin/bimloc-pipeline train demo/keyframes --preset cpu --epochs 30 --out out/models/demo-cpu
+cp out/models/demo-cpu/posenet-cpu-*.onnx demo/model.onnx
+cp out/models/demo-cpu/posenet-cpu-*.model-card.json demo/model-card.json
 du -sh demo

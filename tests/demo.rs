@@ -28,6 +28,27 @@ async fn the_demo_is_imported_once_on_first_start() {
         page["keyframes"][0]["feature_count"].as_i64().unwrap() > 300,
         "{page}"
     );
+    assert_eq!(project["model"]["contract"], "posenet-v1", "{project}");
+    // Without a prior the demo's PoseNet gives the coarse pose of an example query.
+    let photo = std::fs::read(demo.join("queries/rgb/q00000_2.jpg")).unwrap();
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(photo).file_name("q.png"),
+        )
+        .text(
+            "intrinsics",
+            r#"{"fx": 554.256258, "fy": 554.256258, "cx": 319.5, "cy": 239.5}"#,
+        );
+    let res = server
+        .admin(server.client.post(server.url("/v1/projects/demo/localize")))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let answer = support::expect_json(res, 200).await;
+    assert_eq!(answer["coarse_source"], "posenet", "{answer}");
+    assert_eq!(answer["model_sha256"], project["model"]["sha256"]);
     let before = project["updated_at"].clone();
     // A restart on the same database keeps the project as it is.
     let server = server.restart().await;
