@@ -42,23 +42,19 @@ async fn put(
     Path(project): Path<String>,
     mut form: ApiMultipart,
 ) -> ApiResult<Json<BimSummary>> {
-    let max = form.limit().min(MAX_STORED_BYTES);
-    let upload = form.file_field("ifc", "model.ifc", max).await?;
-    // Checked after reading the body, so that the client reads the answer (not a reset).
-    if !projects::exists(&state.pool, &project).await? {
-        return Err(ApiError::project_not_found(&project));
-    }
-    let Some(UploadedFile {
+    let UploadedFile {
         file_name,
         content,
         sha256,
-    }) = upload
-    else {
-        return Err(ApiError::invalid(
-            "missing_field",
-            "the multipart form has no `ifc` field",
-        ));
-    };
+    } = super::projects::read_upload(
+        &state,
+        &project,
+        &mut form,
+        "ifc",
+        "model.ifc",
+        MAX_STORED_BYTES,
+    )
+    .await?;
     let header = ifc::read_header(&content).map_err(|e| ApiError::UnsupportedMediaType {
         code: "not_ifc",
         message: format!("{file_name:?} is not an IFC file: {e}"),

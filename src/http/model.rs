@@ -56,23 +56,19 @@ async fn put(
     ApiPath(project): ApiPath<String>,
     mut form: ApiMultipart,
 ) -> ApiResult<Json<Model>> {
-    let max = form.limit().min(MAX_STORED_BYTES);
-    let upload = form.file_field("model", "model.onnx", max).await?;
-    // Checked after reading the body, so that the client reads the answer (not a reset).
-    if !projects::exists(&state.pool, &project).await? {
-        return Err(ApiError::project_not_found(&project));
-    }
-    let Some(UploadedFile {
+    let UploadedFile {
         file_name,
         content,
         sha256,
-    }) = upload
-    else {
-        return Err(ApiError::invalid(
-            "missing_field",
-            "the multipart form has no `model` field",
-        ));
-    };
+    } = super::projects::read_upload(
+        &state,
+        &project,
+        &mut form,
+        "model",
+        "model.onnx",
+        MAX_STORED_BYTES,
+    )
+    .await?;
     // Loading the model checks its contract and leaves it warm in the cache for localize.
     let models_cache = state.models.clone();
     let key = sha256.clone();

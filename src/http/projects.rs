@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::auth::Access;
 use super::error::{ApiError, ApiResult};
-use super::extract::ApiJson;
+use super::extract::{ApiJson, ApiMultipart, UploadedFile};
 use super::routes::{BodyKind, Route};
 use super::state::AppState;
 use crate::store::projects::{self, NewProject, Project};
@@ -177,6 +177,31 @@ async fn delete(State(state): State<AppState>, Path(id): Path<String>) -> ApiRes
     } else {
         Err(ApiError::project_not_found(&id))
     }
+}
+
+/// Reads the file field `field` of an upload to `project` (at most `max` bytes): the whole body
+/// first, so that the client reads the answer and not a reset; then 404 `project_not_found`,
+/// then 400 `missing_field`.
+pub(super) async fn read_upload(
+    state: &AppState,
+    project: &str,
+    form: &mut ApiMultipart,
+    field: &str,
+    default_name: &str,
+    max: usize,
+) -> ApiResult<UploadedFile> {
+    let upload = form
+        .file_field(field, default_name, max.min(form.limit()))
+        .await?;
+    if !projects::exists(&state.pool, project).await? {
+        return Err(ApiError::project_not_found(project));
+    }
+    upload.ok_or_else(|| {
+        ApiError::invalid(
+            "missing_field",
+            format!("the multipart form has no `{field}` field"),
+        )
+    })
 }
 
 #[cfg(test)]
