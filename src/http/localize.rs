@@ -262,8 +262,7 @@ struct LocalizationPage {
     next_cursor: Option<String>,
 }
 
-fn without_matches(l: localizations::Localization) -> serde_json::Value {
-    let mut l = l.result;
+fn without_matches(mut l: serde_json::Value) -> serde_json::Value {
     if let Some(obj) = l.as_object_mut() {
         for detail in ["matches", "image_width", "image_height", "thumbnail_scale"] {
             obj.remove(detail);
@@ -292,7 +291,13 @@ async fn list(
         localizations::list(&state.pool, &project, cursor.as_deref(), limit + 1).await?;
     let more = items.len() as i64 > limit;
     items.truncate(limit as usize);
-    let next_cursor = more.then(|| items.last().map(|l| l.id.clone())).flatten();
+    let next_cursor = more
+        .then(|| {
+            items
+                .last()
+                .and_then(|l| l["id"].as_str().map(str::to_owned))
+        })
+        .flatten();
     Ok(Json(LocalizationPage {
         localizations: items.into_iter().map(without_matches).collect(),
         next_cursor,
@@ -316,7 +321,7 @@ async fn get(
     }
     localizations::get(&state.pool, &project, &id)
         .await?
-        .map(|l| Json(l.result))
+        .map(Json)
         .ok_or_else(|| not_found(&id))
 }
 

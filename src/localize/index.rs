@@ -105,12 +105,4 @@ impl IndexCache {
         let map = self.inner.lock().expect("index cache lock");
         map.get(project_id).filter(|i| i.set_id == set_id).cloned()
     }
-
-    /// Forgets a project (after it is deleted).
-    pub fn forget(&self, project_id: &str) {
-        self.inner
-            .lock()
-            .expect("index cache lock")
-            .remove(project_id);
-    }
 }

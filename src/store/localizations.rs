@@ -1,6 +1,5 @@
 //! The localization history of a project.
 
-use serde::Serialize;
 use sqlx::Row;
 
 use super::{Pool, now};
@@ -33,24 +32,9 @@ pub async fn insert(
     Ok(())
 }
 
-/// A stored localization: when, and the answer as it was given (plus `inlier_matches`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Localization {
-    pub id: String,
-    pub created_at: String,
-    pub refined: bool,
-    pub result: serde_json::Value,
-    pub has_thumbnail: bool,
-}
-
-fn from_row(row: &sqlx::sqlite::SqliteRow) -> Localization {
-    Localization {
-        id: row.get("id"),
-        created_at: row.get("created_at"),
-        refined: row.get::<i64, _>("refined") != 0,
-        result: serde_json::from_str(row.get::<&str, _>("result")).unwrap_or_default(),
-        has_thumbnail: row.get::<i64, _>("has_thumbnail") != 0,
-    }
+/// A stored answer, as it was given plus its match details (`matches`, `image_width`, ...).
+fn from_row(row: &sqlx::sqlite::SqliteRow) -> serde_json::Value {
+    serde_json::from_str(row.get::<&str, _>("result")).unwrap_or_default()
 }
 
 /// The newest localizations first: at most `limit`, older than the `before` id's time when given.
@@ -59,9 +43,9 @@ pub async fn list(
     project_id: &str,
     before: Option<&str>,
     limit: i64,
-) -> Result<Vec<Localization>, sqlx::Error> {
+) -> Result<Vec<serde_json::Value>, sqlx::Error> {
     let rows = sqlx::query(
-        "select id, created_at, refined, result, thumbnail is not null as has_thumbnail from localization
+        "select result from localization
          where project_id = ?1
            and (?2 is null or (created_at, id) < (select created_at, id from localization where id = ?2))
          order by created_at desc, id desc limit ?3",
@@ -79,9 +63,9 @@ pub async fn get(
     pool: &Pool,
     project_id: &str,
     id: &str,
-) -> Result<Option<Localization>, sqlx::Error> {
+) -> Result<Option<serde_json::Value>, sqlx::Error> {
     let row = sqlx::query(
-        "select id, created_at, refined, result, thumbnail is not null as has_thumbnail from localization
+        "select result from localization
          where project_id = ? and id = ?",
     )
     .bind(project_id)

@@ -369,7 +369,6 @@ mod tests {
                     rng.range(-3.0, 3.0),
                 ),
             );
-            let camera_from_world = truth.inverse();
             let mut world = Vec::new();
             let mut uv = Vec::new();
             while world.len() < 200 {
@@ -392,7 +391,6 @@ mod tests {
             let estimate = solution.camera_from_world.inverse();
             let dt = estimate.distance_to(&truth);
             let dr = estimate.angle_to_deg(&truth);
-            let _ = camera_from_world;
             if dt < 0.01 && dr < 0.1 && solution.inliers.len() >= 130 {
                 good += 1;
             }
