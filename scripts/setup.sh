@@ -4,9 +4,10 @@
 # Installs only what is missing, from the package registries alone:
 #   - Debian packages: OpenCV 4.6 (-dev), clang/libclang (opencv crate bindings), pkg-config,
 #     SQLite (-dev, linked by sqlx), Python venv support, Chromium and ChromeDriver (the viewer's
-#     browser test, tests/viewer.rs);
+#     browser test, tests/viewer.rs), wrk (the load generator of bench/latency);
 #   - the ONNX Runtime shared library, taken from the `onnxruntime` wheel on PyPI into .ort/lib
 #     (ignored by git); the service finds it through ORT_DYLIB_PATH (the Makefile sets it);
+#   - the benchmarks' Python environment (bench/requirements.txt), into .venv-bench;
 #   - the offline pipeline's Python environment (scripts/setup-python.sh), into python/.venv.
 # Uses sudo when not run as root. Safe to run any number of times.
 set -euo pipefail
@@ -18,7 +19,7 @@ ORT_VERSION="${BIMLOC_ORT_VERSION:-1.31.1}"
 APT_PACKAGES=(
   build-essential pkg-config clang libclang-dev libopencv-dev libsqlite3-dev
   python3 python3-venv python3-pip unzip curl ca-certificates
-  chromium chromium-driver
+  chromium chromium-driver wrk
 )
 
 say() { printf '[setup] %s\n' "$*"; }
@@ -70,6 +71,20 @@ if [ ! -x "$tools_venv/bin/python" ] || [ "$(cat "$tools_venv/.bimloc-stamp" 2>/
   "$tools_venv/bin/python" -m pip install -q --upgrade pip
   "$tools_venv/bin/python" -m pip install -q -r "$tools_req"
   echo "$tools_want" > "$tools_venv/.bimloc-stamp"
+fi
+
+# --- The benchmarks' environment (bench/: the Python twin, PnP solvers, smoke tests) ----------
+# .venv-bench (ignored by git), pinned in bench/requirements.txt (wrk, the load generator, is a
+# Debian package above).
+bench_venv="$root/.venv-bench"
+bench_req="$root/bench/requirements.txt"
+bench_want="$(sha256sum "$bench_req" | cut -d' ' -f1)"
+if [ ! -x "$bench_venv/bin/python" ] || [ "$(cat "$bench_venv/.bimloc-stamp" 2>/dev/null)" != "$bench_want" ]; then
+  say "creating $bench_venv (pinned in bench/requirements.txt)"
+  python3 -m venv "$bench_venv"
+  "$bench_venv/bin/python" -m pip install -q --upgrade pip
+  "$bench_venv/bin/python" -m pip install -q -r "$bench_req"
+  echo "$bench_want" > "$bench_venv/.bimloc-stamp"
 fi
 
 # --- The offline pipeline's Python environment ----------------------------------------------------
