@@ -1,0 +1,867 @@
+"""One photo's way, as the Rust service goes it (src/localize, src/vision, src/posenet), in
+Python: decode -> coarse pose (PoseNet or the client's prior) -> shortlist of keyframes near it
+-> ORB on the photo -> Hamming matches against each keyframe -> LO-RANSAC PnP on the pooled
+2D-3D correspondences -> the answer.
+
+Every parameter is the Rust default (`LocalizeConfig::default()`), and the keyframes, their
+features, the ORB settings they were extracted with, the rooms and the PoseNet model all come
+from the Rust service's SQLite database. Where the Rust code makes a choice that changes numbers
+(the grey conversion, the resampling filter, the RANSAC sampler, tie-breaking in matching), this
+module makes the same choice; README.md lists what still differs.
+
+Frames as in src/geometry: poses are `world_from_camera` (camera centre and the rotation taking
+camera vectors to the world), OpenCV camera axes (+x right, +y down, +z forward), quaternions
+(qw, qx, qy, qz); PnP solves `camera_from_world`, and [`world_from_camera`] is the one place that
+inverts it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import struct
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+# LocalizeConfig::default() (src/localize/mod.rs), MatchConfig / PnpConfig::default()
+# (src/vision/matching.rs, src/vision/pnp.rs).
+TOP_K = 6
+DEGREES_PER_METRE = 30.0
+MAX_VIEW_ANGLE_DEG = 100.0
+RESAMPLE_PHOTO = True
+MAX_FEATURES = 2000
+MIN_MATCHES = 20
+RATIO = np.float32(0.8)
+MAX_DISTANCE = np.float32(64.0)
+MUTUAL = True
+PNP_ITERATIONS = 10_000
+PNP_THRESHOLD_PX = float(np.float32(2.0))
+PNP_CONFIDENCE = 0.9999
+PNP_MIN_INLIERS = 15
+PNP_REFINE = True
+LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+# src/localize/photo.rs
+DEFAULT_FOCAL_FACTOR = 1.2
+FULL_FRAME_DIAGONAL_MM = 43.266_615
+MAX_PHOTO_PIXELS = 80_000_000  # src/http/localize.rs
+
+
+# --- geometry -------------------------------------------------------------------------------
+
+
+def quat_to_matrix(q):
+    """The rotation matrix of quaternion (qw, qx, qy, qz), normalised first."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(r):
+    """(qw, qx, qy, qz) of a rotation matrix, by nalgebra's `from_rotation_matrix` (so that the
+    signs of the answer's quaternions agree with the Rust service's)."""
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0.0:
+        d = math.sqrt(tr + 1.0) * 2.0
+        q = (0.25 * d, (r[2, 1] - r[1, 2]) / d, (r[0, 2] - r[2, 0]) / d, (r[1, 0] - r[0, 1]) / d)
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        d = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2.0
+        q = ((r[2, 1] - r[1, 2]) / d, 0.25 * d, (r[0, 1] + r[1, 0]) / d, (r[0, 2] + r[2, 0]) / d)
+    elif r[1, 1] > r[2, 2]:
+        d = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2.0
+        q = ((r[0, 2] - r[2, 0]) / d, (r[0, 1] + r[1, 0]) / d, 0.25 * d, (r[1, 2] + r[2, 1]) / d)
+    else:
+        d = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2.0
+        q = ((r[1, 0] - r[0, 1]) / d, (r[0, 2] + r[2, 0]) / d, (r[1, 2] + r[2, 1]) / d, 0.25 * d)
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def angle_between_deg(a, b):
+    """Angle of the rotation between unit quaternions (rows of `a`) and `b`, degrees."""
+    dot = np.minimum(np.abs(np.asarray(a) @ np.asarray(b)), 1.0)
+    return np.degrees(2.0 * np.arccos(dot))
+
+
+@dataclass
+class Pose:
+    """`world_from_camera`: camera centre in the world and unit quaternion (qw, qx, qy, qz)."""
+
+    position: np.ndarray
+    orientation: np.ndarray
+
+    def rotation(self):
+        return quat_to_matrix(self.orientation)
+
+    def forward(self):
+        """The optical axis (+z) in the world."""
+        return self.rotation()[:, 2]
+
+    def json(self):
+        p, q = self.position, self.orientation
+        return {
+            "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+            "orientation": {"qw": float(q[0]), "qx": float(q[1]), "qy": float(q[2]), "qz": float(q[3])},
+        }
+
+
+def world_from_camera(r_cfw, t_cfw):
+    """The camera's pose from PnP's `camera_from_world` (point_in_camera = R p + t): the one
+    place that inverts it. Centre = -R^T t; the orientation is the conjugate of R's quaternion,
+    as nalgebra's `Isometry3::inverse` gives it."""
+    qw, qx, qy, qz = matrix_to_quat(r_cfw)
+    position = -r_cfw.T @ t_cfw
+    return Pose(position, np.array([qw, -qx, -qy, -qz]))
+
+
+@dataclass
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def scaled(self, s):
+        """The same camera for an image resampled by `s`, pixel centres kept (OpenCV convention)."""
+        return Intrinsics(self.fx * s, self.fy * s, (self.cx + 0.5) * s - 0.5, (self.cy + 0.5) * s - 0.5)
+
+    def matrix(self):
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+# --- errors ---------------------------------------------------------------------------------
+
+
+class LocalizeError(Exception):
+    """A refusal with the Rust service's status and stable code."""
+
+    def __init__(self, status, code, message):
+        super().__init__(message)
+        self.status, self.code, self.message = status, code, message
+
+
+# --- the database ---------------------------------------------------------------------------
+
+
+@dataclass
+class Keyframe:
+    id: int
+    name: str
+    pose: Pose
+    intrinsics: Intrinsics
+    uv: np.ndarray  # n x 2 f32, keyframe pixels
+    descriptors: np.ndarray  # n x 32 u8
+    points_in_world: np.ndarray  # n x 3 f64
+
+
+@dataclass
+class ProjectIndex:
+    """A project's active keyframe set, its ORB settings and its rooms (src/localize/index.rs)."""
+
+    set_id: str
+    keyframes: list
+    orb: dict
+    spaces: list
+    positions: np.ndarray = field(init=False)
+    orientations: np.ndarray = field(init=False)
+    forwards: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        self.positions = np.array([k.pose.position for k in self.keyframes]).reshape(-1, 3)
+        self.orientations = np.array([k.pose.orientation for k in self.keyframes]).reshape(-1, 4)
+        self.forwards = np.array([k.pose.forward() for k in self.keyframes]).reshape(-1, 3)
+
+
+def connect(db_path):
+    conn = sqlite3.connect(db_path, check_same_thread=False)
+    conn.execute("pragma foreign_keys = on")
+    return conn
+
+
+def project_exists(conn, project):
+    return conn.execute("select 1 from project where id = ?", (project,)).fetchone() is not None
+
+
+def active_set_id(conn, project):
+    row = conn.execute(
+        "select id from keyframe_set where project_id = ? and state = 'active'", (project,)
+    ).fetchone()
+    return row[0] if row else None
+
+
+def load_index(conn, set_id, project):
+    """The keyframes of set `set_id` with their features (store::keyframes::load_features)."""
+    (feature_config,) = conn.execute(
+        "select feature_config from keyframe_set where id = ?", (set_id,)
+    ).fetchone()
+    orb = json.loads(feature_config)["orb"]
+    rows = conn.execute(
+        """select k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.fx, k.fy, k.cx, k.cy,
+                  f.feature_count, f.uv_in_image, f.descriptors, f.points_in_world
+           from keyframe k join keyframe_feature f on f.keyframe_id = k.id
+           where k.set_id = ? order by k.id""",
+        (set_id,),
+    ).fetchall()
+    keyframes = []
+    for (kid, name, x, y, z, qw, qx, qy, qz, fx, fy, cx, cy, n, uv, desc, pts) in rows:
+        q = np.array([qw, qx, qy, qz])
+        keyframes.append(
+            Keyframe(
+                id=kid,
+                name=name,
+                pose=Pose(np.array([x, y, z]), q / np.linalg.norm(q)),
+                intrinsics=Intrinsics(fx, fy, cx, cy),
+                uv=np.frombuffer(uv, dtype="<f4").reshape(n, 2),
+                descriptors=np.frombuffer(desc, dtype=np.uint8).reshape(n, 32),
+                points_in_world=np.frombuffer(pts, dtype="<f8").reshape(n, 3),
+            )
+        )
+    spaces = [
+        {
+            "number": number,
+            "name": sname,
+            "storey": storey,
+            "z_min": z_min,
+            "z_max": z_max,
+            "footprint": json.loads(footprint) or [],
+        }
+        for (number, sname, storey, z_min, z_max, footprint) in conn.execute(
+            """select number, name, storey, z_min, z_max, footprint from space
+               where project_id = ? order by elevation, storey, number""",
+            (project,),
+        )
+    ]
+    return ProjectIndex(set_id, keyframes, orb, spaces)
+
+
+def model_sha256(conn, project):
+    row = conn.execute("select sha256 from model where project_id = ?", (project,)).fetchone()
+    return row[0] if row else None
+
+
+# --- PoseNet (src/posenet) ------------------------------------------------------------------
+
+
+class PoseNet:
+    """One onnxruntime session for a posenet-v1 model, with the Rust service's thread settings:
+    1 intra-op thread (`--onnx-threads` default), 1 inter-op thread, no spinning."""
+
+    def __init__(self, onnx, width, height, mean, std):
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(onnx, options, providers=["CPUExecutionProvider"])
+        self.width, self.height = width, height
+        std = np.asarray(std, dtype=np.float32)
+        mean = np.asarray(mean, dtype=np.float32)
+        self.scale = (np.float32(1.0) / (np.float32(255.0) * std)).astype(np.float32)
+        self.offset = (mean / std).astype(np.float32)
+
+    @classmethod
+    def from_db(cls, conn, project):
+        row = conn.execute(
+            "select input_width, input_height, metadata, onnx from model where project_id = ?",
+            (project,),
+        ).fetchone()
+        width, height, metadata, onnx = row
+        meta = json.loads(metadata)
+        return cls(onnx, width, height, meta["mean"], meta["std"])
+
+    def predict(self, rgb):
+        """The coarse pose of an upright RGB photo: triangle-filter resize to the input size,
+        `(v / 255 - mean) / std`, run, quaternion unit-normalised (PoseNet::predict)."""
+        if rgb.shape[1] != self.width or rgb.shape[0] != self.height:
+            rgb = resize_triangle(rgb, self.width, self.height)
+        chw = rgb.astype(np.float32) * self.scale - self.offset  # h x w x 3
+        tensor = np.ascontiguousarray(chw.transpose(2, 0, 1)[None])
+        position, orientation = self.session.run(["position", "orientation"], {"image": tensor})
+        p = position[0].astype(np.float64)
+        q = orientation[0].astype(np.float64)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))) or np.linalg.norm(q) < 1e-6:
+            raise LocalizeError(500, "internal", "the PoseNet model's output is unusable")
+        return Pose(p, q / np.linalg.norm(q))
+
+
+# --- the photo (src/localize/photo.rs) ------------------------------------------------------
+
+
+def _tiff_tags(tiff):
+    """Orientation (0x0112) and FocalLengthIn35mmFilm (0xA405) from EXIF's TIFF structure."""
+    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
+        return None, None
+    e = "<" if tiff[:2] == b"II" else ">"
+
+    def ifd(offset):
+        out = {}
+        if offset + 2 > len(tiff):
+            return out
+        (count,) = struct.unpack_from(e + "H", tiff, offset)
+        for i in range(count):
+            at = offset + 2 + 12 * i
+            if at + 12 > len(tiff):
+                break
+            tag, kind, n = struct.unpack_from(e + "HHI", tiff, at)
+            if n != 1:
+                continue
+            if kind == 3:  # SHORT
+                out[tag] = struct.unpack_from(e + "H", tiff, at + 8)[0]
+            elif kind == 4:  # LONG
+                out[tag] = struct.unpack_from(e + "I", tiff, at + 8)[0]
+            elif kind == 1:  # BYTE
+                out[tag] = tiff[at + 8]
+        return out
+
+    (first,) = struct.unpack_from(e + "I", tiff, 4)
+    ifd0 = ifd(first)
+    exif = ifd(ifd0[0x8769]) if 0x8769 in ifd0 else {}
+    return ifd0.get(0x0112), exif.get(0xA405)
+
+
+def _header(data, fmt):
+    """(width, height, raw EXIF) read from the file's header, or None."""
+    exif = None
+    if fmt == "png":
+        if len(data) < 24:
+            return None
+        width, height = struct.unpack_from(">II", data, 16)
+        at = 8
+        while at + 8 <= len(data):
+            (length,) = struct.unpack_from(">I", data, at)
+            kind = data[at + 4 : at + 8]
+            if kind == b"eXIf":
+                exif = data[at + 8 : at + 8 + length]
+            if kind == b"IDAT":
+                break
+            at += 12 + length
+        return width, height, exif
+    at, size = 2, None
+    while at + 4 <= len(data):
+        if data[at] != 0xFF:
+            at += 1
+            continue
+        marker = data[at + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            at += 2
+            continue
+        (length,) = struct.unpack_from(">H", data, at + 2)
+        body = data[at + 4 : at + 2 + length]
+        if marker == 0xE1 and body[:6] == b"Exif\0\0" and exif is None:
+            exif = body[6:]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and len(body) >= 5:
+            height, width = struct.unpack_from(">HH", body, 1)
+            size = (width, height)
+        if marker == 0xDA:
+            break
+        at += 2 + length
+    return (size[0], size[1], exif) if size else None
+
+
+@dataclass
+class Photo:
+    rgb: np.ndarray  # upright, h x w x 3 u8
+    intrinsics: Intrinsics
+    source: str  # request | exif | default
+
+
+def _orient(img, orientation):
+    """EXIF orientation applied as the image crate's `apply_orientation` does."""
+    rot = {6: cv2.ROTATE_90_CLOCKWISE, 3: cv2.ROTATE_180, 8: cv2.ROTATE_90_COUNTERCLOCKWISE}
+    if orientation in rot:
+        return cv2.rotate(img, rot[orientation])
+    if orientation == 2:
+        return cv2.flip(img, 1)
+    if orientation == 4:
+        return cv2.flip(img, 0)
+    if orientation in (5, 7):
+        turned = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE if orientation == 5 else cv2.ROTATE_90_COUNTERCLOCKWISE)
+        return cv2.flip(turned, 1)
+    return img
+
+
+def _orient_intrinsics(k, width, height, orientation):
+    w, h = float(width), float(height)
+    if orientation in (None, 1):
+        return k
+    if orientation == 6:
+        return Intrinsics(k.fy, k.fx, h - 1.0 - k.cy, k.cx)
+    if orientation == 3:
+        return Intrinsics(k.fx, k.fy, w - 1.0 - k.cx, h - 1.0 - k.cy)
+    if orientation == 8:
+        return Intrinsics(k.fy, k.fx, k.cy, w - 1.0 - k.cx)
+    raise LocalizeError(422, "intrinsics_invalid", "intrinsics: the photo's EXIF orientation mirrors it; send it unmirrored")
+
+
+def decode(data, given):
+    """JPEG or PNG bytes -> the upright RGB photo and its intrinsics: `given` (for the stored
+    pixel grid), else EXIF's 35 mm equivalent focal length, else 1.2 x the longer side."""
+    if not data:
+        raise LocalizeError(400, "empty_image", "the image is empty")
+    if data[:3] == b"\xff\xd8\xff":
+        fmt = "jpeg"
+    elif data[:8] == b"\x89PNG\r\n\x1a\n":
+        fmt = "png"
+    else:
+        raise LocalizeError(415, "unsupported_image_format", "the image is not a JPEG or PNG")
+    header = _header(data, fmt)
+    if header is None or header[0] == 0 or header[1] == 0:
+        raise LocalizeError(422, "image_invalid", "the image cannot be decoded")
+    width, height, exif = header
+    if width * height > MAX_PHOTO_PIXELS:
+        raise LocalizeError(413, "image_too_large", f"the image is {width}x{height} pixels, more than the limit of {MAX_PHOTO_PIXELS} pixels")
+    orientation, focal_35mm = _tiff_tags(exif) if exif else (None, None)
+    if orientation is not None and not 1 <= orientation <= 8:
+        orientation = None
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None or bgr.shape[1] != width or bgr.shape[0] != height:
+        raise LocalizeError(422, "image_invalid", "the image cannot be decoded")
+    rgb = cv2.cvtColor(_orient(bgr, orientation), cv2.COLOR_BGR2RGB)
+    up_h, up_w = rgb.shape[:2]
+    if given is not None:
+        ok_focal = all(math.isfinite(v) and v > 0 for v in (given.fx, given.fy))
+        ok_centre = (-0.5 <= given.cx < width - 0.5) and (-0.5 <= given.cy < height - 0.5)
+        if not ok_focal:
+            raise LocalizeError(422, "intrinsics_invalid", "intrinsics: focal lengths must be finite and positive")
+        if not ok_centre:
+            raise LocalizeError(422, "intrinsics_invalid", "intrinsics: principal point lies outside the image")
+        return Photo(rgb, _orient_intrinsics(given, width, height, orientation), "request")
+    if focal_35mm:
+        f = focal_35mm / FULL_FRAME_DIAGONAL_MM * math.hypot(up_w, up_h)
+        source = "exif"
+    else:
+        f = DEFAULT_FOCAL_FACTOR * max(up_w, up_h)
+        source = "default"
+    return Photo(rgb, Intrinsics(f, f, up_w / 2.0 - 0.5, up_h / 2.0 - 0.5), source)
+
+
+# --- pixels ---------------------------------------------------------------------------------
+
+
+def _triangle_weights(n_in, n_out):
+    """Per output pixel: the input indices and normalised weights of the image crate's
+    `resize(.., FilterType::Triangle)` (separable, support widened by the ratio when
+    shrinking), computed in f32 as it does."""
+    f32 = np.float32
+    ratio = f32(n_in) / f32(n_out)
+    sratio = max(ratio, f32(1.0))
+    support = f32(1.0) * sratio
+    centre = (np.arange(n_out, dtype=f32) + f32(0.5)) * ratio
+    left = np.clip(np.floor(centre - support).astype(np.int64), 0, n_in - 1)
+    right = np.clip(np.ceil(centre + support).astype(np.int64), left + 1, n_in)
+    taps = int((right - left).max())
+    index = left[:, None] + np.arange(taps)[None, :]
+    valid = index < right[:, None]
+    x = (index.astype(f32) - (centre - f32(0.5))[:, None]) / sratio
+    w = np.where(valid & (np.abs(x) < 1.0), f32(1.0) - np.abs(x), f32(0.0)).astype(f32)
+    w = (w / np.cumsum(w, axis=1, dtype=f32)[:, -1:]).astype(f32)  # summed in order, as Rust
+    return np.minimum(index, n_in - 1), w
+
+
+def resize_triangle(img, width, height):
+    """The image crate's triangle-filter resize: rows first into f32, then columns, rounded."""
+    h, w = img.shape[:2]
+    rows, wr = _triangle_weights(h, height)
+    cols, wc = _triangle_weights(w, width)
+    src = img.astype(np.float32)
+    tmp = np.zeros((height,) + src.shape[1:], np.float32)
+    for k in range(rows.shape[1]):
+        tmp += wr[:, k, None, None] * src[rows[:, k]]
+    out = np.zeros((height, width) + src.shape[2:], np.float32)
+    for k in range(cols.shape[1]):
+        out += wc[None, :, k, None] * tmp[:, cols[:, k]]
+    return np.floor(np.clip(out, 0.0, 255.0).astype(np.float64) + 0.5).astype(np.uint8)
+
+
+# The Y row of moxcms's BT.709/D65 RGB-to-XYZ matrix as f32 bits: the luma weights the image
+# crate's `into_luma8` uses for sRGB images.
+_LUMA = np.array([1046069339, 1060574716, 1033097077], np.uint32).view(np.float32)
+
+
+def to_gray(rgb):
+    """The image crate's `into_luma8`: v / 255 in f32, r kr + g kg + b kb, x 255, rounded."""
+    c = rgb.astype(np.float32) * np.float32(1.0 / 255.0)
+    luma = (c[..., 0] * _LUMA[0] + c[..., 1] * _LUMA[1]) + c[..., 2] * _LUMA[2]
+    return np.clip(np.floor((luma * np.float32(255.0)).astype(np.float64) + 0.5), 0, 255).astype(np.uint8)
+
+
+# --- ORB (src/vision/orb.rs) ----------------------------------------------------------------
+
+
+def extract_orb(gray, orb_config, max_features):
+    """ORB with the keyframes' settings: over-detect 3x, keep an equal share of the strongest
+    (Harris response) per grid cell, round-robin by rank, then describe. (uv n x 2, desc n x 32)."""
+    height, width = gray.shape
+    patch = int(orb_config["patch_size"])
+    if width < 2 * patch or height < 2 * patch:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    if orb_config.get("clahe_clip", 0.0) > 0.0:
+        gray = cv2.createCLAHE(float(orb_config["clahe_clip"]), (8, 8)).apply(gray)
+    orb = cv2.ORB_create(
+        nfeatures=max_features * 3,
+        scaleFactor=float(orb_config["scale_factor"]),
+        nlevels=int(orb_config["levels"]),
+        edgeThreshold=patch,
+        firstLevel=0,
+        WTA_K=2,
+        scoreType=cv2.ORB_HARRIS_SCORE,
+        patchSize=patch,
+        fastThreshold=int(orb_config["fast_threshold"]),
+    )
+    detected = orb.detect(gray, None)
+    if not detected:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    cols, rows = int(orb_config["grid_cols"]), int(orb_config["grid_rows"])
+    pts = cv2.KeyPoint_convert(detected).astype(np.float32).reshape(-1, 2)
+    response = np.fromiter((k.response for k in detected), np.float32, len(detected))
+    col = np.minimum((pts[:, 0] / np.float32(width) * np.float32(cols)).astype(np.int64), cols - 1)
+    row = np.minimum((pts[:, 1] / np.float32(height) * np.float32(rows)).astype(np.int64), rows - 1)
+    cell = row * cols + col
+    n = len(detected)
+    # Rank of each keypoint in its cell by response (stable), then every cell's best, every
+    # cell's second, ...: the Rust round-robin, as one sort.
+    by_cell = np.lexsort((np.arange(n), -response, cell))
+    sorted_cells = cell[by_cell]
+    starts = np.searchsorted(sorted_cells, sorted_cells, side="left")
+    rank = np.empty(n, np.int64)
+    rank[by_cell] = np.arange(n) - starts
+    kept = np.lexsort((cell, rank))[:max_features]
+    keypoints, descriptors = orb.compute(gray, [detected[i] for i in kept])
+    if descriptors is None or not keypoints:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    return cv2.KeyPoint_convert(keypoints).astype(np.float32).reshape(-1, 2), descriptors
+
+
+# --- matching (src/vision/matching.rs) ------------------------------------------------------
+
+
+def match(query, train):
+    """Hamming 2-NN with the ratio test, the 64-bit cap and the mutual check: (query idx, train
+    idx). OpenCV's brute-force Hamming (`batchDistance`, what `BFMatcher` runs) gives each query
+    its nearest two and each train descriptor its nearest query; ties go to the lower index, as
+    in the Rust matcher."""
+    if len(query) == 0 or len(train) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dist, nearest = cv2.batchDistance(query, train, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    best = dist[:, 0].astype(np.float32)
+    second = dist[:, 1].astype(np.float32)
+    ok = (best <= MAX_DISTANCE) & (best < RATIO * second)
+    q = np.nonzero(ok)[0]
+    t = nearest[q, 0].astype(np.int64)
+    if MUTUAL:
+        _, back = cv2.batchDistance(train, query, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+        mutual = back[t, 0] == q
+        q, t = q[mutual], t[mutual]
+    return q, t
+
+
+# --- PnP (src/vision/pnp.rs) ----------------------------------------------------------------
+
+
+class _Rng:
+    """synthetic::Rng (SplitMix64), so that RANSAC draws the same samples as the Rust service."""
+
+    MASK = (1 << 64) - 1
+
+    def __init__(self, seed):
+        self.state = (seed ^ 0x9E37_79B9_7F4A_7C15) & self.MASK
+
+    def next_u64(self):
+        self.state = (self.state + 0x9E37_79B9_7F4A_7C15) & self.MASK
+        z = self.state
+        z = ((z ^ (z >> 30)) * 0xBF58_476D_1CE4_E5B9) & self.MASK
+        z = ((z ^ (z >> 27)) * 0x94D0_49BB_1331_11EB) & self.MASK
+        return z ^ (z >> 31)
+
+
+def _inliers(r, t, k, points, uv, threshold):
+    p = points @ r.T + t
+    z = p[:, 2]
+    front = z > 1e-9
+    zs = np.where(front, z, 1.0)
+    du = k.fx * p[:, 0] / zs + k.cx - uv[:, 0]
+    dv = k.fy * p[:, 1] / zs + k.cy - uv[:, 1]
+    return np.nonzero(front & (du * du + dv * dv <= threshold * threshold))[0]
+
+
+def _refine_lm(rvec, tvec, points, uv, subset, kmat):
+    rvec, tvec = cv2.solvePnPRefineLM(
+        points[subset], uv[subset], kmat, None, rvec.copy(), tvec.copy(), criteria=LM_CRITERIA
+    )
+    return rvec, tvec
+
+
+def solve_pnp_lo_ransac(points_in_world, uv, k):
+    """LO-RANSAC around `solveP3P` (AP3P) with LM on each new best model's inliers, scored on
+    every point, the same sampler and adaptive stop as the Rust service (see src/vision/pnp.rs
+    for why not cv2.solvePnPRansac). (R, t) of camera_from_world, the inlier indices, the
+    median inlier reprojection error; None when there are fewer than 15 inliers."""
+    n = len(points_in_world)
+    if n < max(PNP_MIN_INLIERS, 4):
+        return None
+    centre = np.cumsum(points_in_world, axis=0)[-1] / n
+    points = points_in_world - centre
+    kmat = k.matrix()
+    rng = _Rng(0xB1A7_10C0 ^ n)
+    best = None  # (rvec, tvec, r, inliers)
+    needed = PNP_ITERATIONS
+    iterations = 0
+    while iterations < min(needed, PNP_ITERATIONS):
+        iterations += 1
+        a, b, c = (rng.next_u64() % n for _ in range(3))
+        if a == b or a == c or b == c:
+            continue
+        area = np.linalg.norm(np.cross(points[b] - points[a], points[c] - points[a]))
+        if not (area > 1e-4 and np.linalg.norm(uv[a] - uv[b]) > 2.0
+                and np.linalg.norm(uv[a] - uv[c]) > 2.0 and np.linalg.norm(uv[b] - uv[c]) > 2.0):
+            continue
+        sample = [a, b, c]
+        try:
+            count, rvecs, tvecs = cv2.solveP3P(points[sample], uv[sample], kmat, None, cv2.SOLVEPNP_AP3P)
+        except cv2.error:
+            continue
+        for i in range(min(max(count, 0), len(rvecs))):
+            rvec, tvec = rvecs[i], tvecs[i]
+            r = cv2.Rodrigues(rvec)[0]
+            inliers = _inliers(r, tvec.ravel(), k, points, uv, PNP_THRESHOLD_PX)
+            if len(inliers) < 4 or (best is not None and len(inliers) <= len(best[3])):
+                continue
+            if PNP_REFINE:
+                for _ in range(3):
+                    try:
+                        rvec2, tvec2 = _refine_lm(rvec, tvec, points, uv, inliers, kmat)
+                    except cv2.error:
+                        break
+                    r2 = cv2.Rodrigues(rvec2)[0]
+                    more = _inliers(r2, tvec2.ravel(), k, points, uv, PNP_THRESHOLD_PX)
+                    if len(more) < len(inliers):
+                        break
+                    grew = len(more) > len(inliers)
+                    rvec, tvec, r, inliers = rvec2, tvec2, r2, more
+                    if not grew:
+                        break
+            all_good = (len(inliers) / n) ** 3
+            if all_good >= 1.0 - 1e-12:
+                needed = iterations
+            else:
+                needed = max(math.ceil(math.log(1.0 - PNP_CONFIDENCE) / math.log(1.0 - all_good)), 1)
+            best = (rvec, tvec, r, inliers)
+    if best is None or len(best[3]) < PNP_MIN_INLIERS:
+        return None
+    _, tvec, r, inliers = best
+    t = tvec.ravel()
+    return r, t - r @ centre, inliers, _median_error(r, t, k, points[inliers], uv[inliers])
+
+
+def solve_pnp_opencv(points_in_world, uv, k):
+    """The variant a Python service would usually write: cv2.solvePnPRansac (AP3P, same
+    threshold, iterations and confidence), then solvePnPRefineLM on its inliers. Not the Rust
+    algorithm (see README.md); selected with BIMLOC_TWIN_PNP=opencv."""
+    n = len(points_in_world)
+    if n < max(PNP_MIN_INLIERS, 4):
+        return None
+    centre = points_in_world.mean(axis=0)
+    points = points_in_world - centre
+    kmat = k.matrix()
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        points, uv, kmat, None, iterationsCount=PNP_ITERATIONS, reprojectionError=PNP_THRESHOLD_PX,
+        confidence=PNP_CONFIDENCE, flags=cv2.SOLVEPNP_AP3P,
+    )
+    if not ok or inliers is None or len(inliers) < 4:
+        return None
+    rvec, tvec = _refine_lm(rvec, tvec, points, uv, inliers.ravel(), kmat)
+    r = cv2.Rodrigues(rvec)[0]
+    t = tvec.ravel()
+    inliers = _inliers(r, t, k, points, uv, PNP_THRESHOLD_PX)
+    if len(inliers) < PNP_MIN_INLIERS:
+        return None
+    return r, t - r @ centre, inliers, _median_error(r, t, k, points[inliers], uv[inliers])
+
+
+def _median_error(r, t, k, points, uv):
+    p = points @ r.T + t
+    z = p[:, 2]
+    err = np.where(
+        z > 1e-9,
+        np.hypot(k.fx * p[:, 0] / np.where(z > 1e-9, z, 1.0) + k.cx - uv[:, 0],
+                 k.fy * p[:, 1] / np.where(z > 1e-9, z, 1.0) + k.cy - uv[:, 1]),
+        np.inf,
+    )
+    return float(np.sort(err)[len(err) // 2])
+
+
+# --- one photo's way (src/localize/mod.rs) --------------------------------------------------
+
+
+def shortlist(index, coarse, top_k):
+    """The `top_k` keyframes by distance (m) + viewing-angle difference (deg) / 30, among those
+    looking within 100 degrees of the coarse pose's direction."""
+    cos = np.clip(index.forwards @ coarse.forward(), -1.0, 1.0)
+    visible = np.nonzero(np.degrees(np.arccos(cos)) <= MAX_VIEW_ANGLE_DEG)[0]
+    distance = np.linalg.norm(index.positions[visible] - coarse.position, axis=1)
+    angle = angle_between_deg(index.orientations[visible], coarse.orientation)
+    score = distance + angle / DEGREES_PER_METRE
+    order = np.argsort(score, kind="stable")[:top_k]
+    return [index.keyframes[i] for i in visible[order]]
+
+
+def _ms(since):
+    return (time.perf_counter() - since) * 1000.0
+
+
+def refine(index, photo, coarse, top_k, max_features, pnp):
+    """ORB + matching + PnP against the shortlist: a dict of the refinement's results."""
+    out = refine_failed(None)
+    if not index.keyframes:
+        out["reason"] = "no_keyframes"
+        return out
+    candidates = shortlist(index, coarse, max(top_k, 1))
+    if not candidates:
+        out["reason"] = "no_keyframes"
+        return out
+    started = time.perf_counter()
+    focal = sorted(kf.intrinsics.fx for kf in candidates)
+    target = focal[len(focal) // 2]
+    scale = 1.0
+    if RESAMPLE_PHOTO:
+        s = min(max(target / photo.intrinsics.fx, 0.2), 2.0)
+        if abs(s - 1.0) > 0.1:
+            scale = s
+    if scale != 1.0:
+        h, w = photo.rgb.shape[:2]
+        nw, nh = max(math.floor(w * scale + 0.5), 1), max(math.floor(h * scale + 0.5), 1)
+        scale = nw / w
+        gray = to_gray(resize_triangle(photo.rgb, nw, nh))
+        intrinsics = photo.intrinsics.scaled(scale)
+    else:
+        gray = to_gray(photo.rgb)
+        intrinsics = photo.intrinsics
+    uv_photo, desc_photo = extract_orb(gray, index.orb, max_features)
+    out["features_ms"] = _ms(started)
+
+    started = time.perf_counter()
+    points, uvs, origin = [], [], []
+    for k, kf in enumerate(candidates):
+        q, t = match(desc_photo, kf.descriptors)
+        uvs.append(uv_photo[q])
+        points.append(kf.points_in_world[t])
+        origin.append(np.full(len(q), k))
+        out["keyframes"].append({"id": kf.id, "name": kf.name, "matches": int(len(q)), "inliers": 0})
+    points_in_world = np.concatenate(points)
+    uv_in_image = np.concatenate(uvs).astype(np.float64)
+    origin = np.concatenate(origin)
+    out["matching_ms"] = _ms(started)
+    out["correspondences"] = n = len(points_in_world)
+    if n < MIN_MATCHES:
+        out["reason"] = "too_few_matches"
+        return out
+    started = time.perf_counter()
+    try:
+        solution = pnp(points_in_world, uv_in_image, intrinsics)
+    except cv2.error:
+        out["pnp_ms"] = _ms(started)
+        out["reason"] = "pnp_failed"
+        return out
+    out["pnp_ms"] = _ms(started)
+    if solution is None:
+        out["reason"] = "too_few_inliers"
+        return out
+    r, t, inliers, median_error = solution
+    for k in origin[inliers]:
+        out["keyframes"][k]["inliers"] += 1
+    out["inliers"] = int(len(inliers))
+    out["reprojection_error_px"] = median_error / scale
+    out["pose"] = world_from_camera(r, t)
+    return out
+
+
+def space_at(spaces, position):
+    """The smallest room whose footprint holds the position and whose z range (0.3 m slack) does."""
+    x, y, z = position
+
+    def contains(poly):
+        inside = False
+        for i in range(len(poly)):
+            xi, yi = poly[i]
+            xj, yj = poly[i - 1]
+            if (yi > y) != (yj > y) and x < (xj - xi) * (y - yi) / (yj - yi) + xi:
+                inside = not inside
+        return inside
+
+    def area(poly):
+        return abs(sum(poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
+                       for i in range(len(poly)))) / 2.0
+
+    found = [s for s in spaces if s["z_min"] - 0.3 <= z <= s["z_max"] + 0.3 and contains(s["footprint"])]
+    if not found:
+        return None
+    s = min(found, key=lambda s: area(s["footprint"]))
+    return {"number": s["number"], "name": s["name"], "storey": s["storey"]}
+
+
+def localize(index, image, intrinsics, prior, options, posenet, model_sha, pnp):
+    """The whole way for one photo; the answer as the Rust service's JSON (without id/stored)."""
+    total = time.perf_counter()
+    started = time.perf_counter()
+    photo = decode(image, intrinsics)
+    decode_ms = _ms(started)
+    started = time.perf_counter()
+    if prior is not None:
+        coarse, source = prior, "prior"
+    elif posenet is not None:
+        coarse, source = posenet.predict(photo.rgb), "posenet"
+    else:
+        raise LocalizeError(422, "no_coarse_pose", "the project has no PoseNet model; send a prior pose")
+    coarse_ms = _ms(started)
+    top_k = min(max(options["top_k"], 1), 64) if options.get("top_k") is not None else TOP_K
+    max_features = (min(max(options["max_features"], 100), 10_000)
+                    if options.get("max_features") is not None else MAX_FEATURES)
+    if not options.get("refine", True):
+        result = refine_failed("refine_disabled")
+    elif index is None:
+        result = refine_failed("no_keyframes")
+    else:
+        result = refine(index, photo, coarse, top_k, max_features, pnp)
+    pose = result["pose"] or coarse
+    h, w = photo.rgb.shape[:2]
+    k = photo.intrinsics
+    n = result["correspondences"]
+    return {
+        "pose": pose.json(),
+        "frame": "world_from_camera",
+        "refined": result["pose"] is not None,
+        "reason": result["reason"],
+        "coarse_pose": coarse.json(),
+        "coarse_source": source,
+        "inliers": result["inliers"],
+        "inlier_ratio": result["inliers"] / n if n else 0.0,
+        "reprojection_error_px": result["reprojection_error_px"],
+        "correspondences": n,
+        "keyframes": result["keyframes"],
+        "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "source": photo.source},
+        "image_size": [w, h],
+        "space": space_at(index.spaces, pose.position) if index is not None else None,
+        "timings_ms": {
+            "decode": decode_ms,
+            "coarse": coarse_ms,
+            "features": result["features_ms"],
+            "matching": result["matching_ms"],
+            "pnp": result["pnp_ms"],
+            "total": _ms(total),
+        },
+        "model_sha256": model_sha if source == "posenet" else None,
+    }
+
+
+def refine_failed(reason):
+    return {"pose": None, "reason": reason, "inliers": 0, "correspondences": 0,
+            "reprojection_error_px": None, "keyframes": [], "features_ms": 0.0,
+            "matching_ms": 0.0, "pnp_ms": 0.0}
