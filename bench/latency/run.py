@@ -1,0 +1,681 @@
+"""Latency and throughput of the Rust service against its Python twin, on one machine, in one run.
+
+    .venv-bench/bin/python bench/latency/run.py KEYFRAMES QUERIES MODEL.onnx --name NAME
+    .venv-bench/bin/python bench/latency/run.py out/institute-demo out/institute-demo/queries \\
+        out/models/institute-cpu/posenet-cpu-mobilenet_v3_small-128-bauto.onnx --name institute
+    .venv-bench/bin/python bench/latency/run.py --smoke          # the demo, in seconds
+
+KEYFRAMES is a keyframe dataset (docs/dataset-format.md; a directory or a .tar/.tar.gz/.zip),
+QUERIES a dataset directory of role `queries` (its photos, intrinsics and true poses), MODEL a
+posenet-v1 ONNX file. The run:
+
+1. starts `bimloc serve` (--bin; a fresh database and work dir in a temporary directory,
+   --cpu-workers = the highest concurrency measured, so that load tests queue instead of
+   answering 503 `busy`), creates a project, imports KEYFRAMES over HTTP (POST .../keyframes,
+   polling the job: keyframes/s) and uploads MODEL;
+2. copies the database (SQLite backup) and starts the Python twin (bench/python_twin, uvicorn
+   with --twin-workers worker processes, default one per core) on the copy;
+3. localizes every photo on both, without a prior, alternating between the services photo by
+   photo (--repeats times): client latency p50/p95/p99, the answers' timings_ms per stage,
+   refined/failed counts, accuracy against the true poses, and how far the two services' poses
+   are apart;
+4. runs `wrk` at each --concurrency for --duration seconds on both, alternating, cycling
+   through the photos: requests/s and latency percentiles;
+5. reads both services' peak RSS (VmHWM; the twin's summed over its worker processes),
+   and writes bench/results/latency-NAME.json and a table on stdout.
+
+--keyframe-photos N also sends N keyframe images (evenly spaced) as photos; with
+--keyframe-prior-offset M they carry a prior M metres and 10 degrees off their true pose (an
+app's last fix), so that they refine however good the PoseNet model is. --smoke uses demo/
+(3 queries, 3 keyframe photos with a 0.3 m prior), 2-second load tests and --repeats 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+TWIN_DIR = ROOT / "bench" / "python_twin"
+STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
+
+
+# --- small helpers --------------------------------------------------------------------------
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def percentiles(values):
+    """p50/p95/p99 (nearest rank on the sorted values), mean and count; None when empty."""
+    if not values:
+        return None
+    v = np.sort(np.asarray(values, dtype=float))
+    pick = lambda p: float(v[min(len(v) - 1, max(0, math.ceil(p / 100 * len(v)) - 1))])  # noqa: E731
+    return {"p50": pick(50), "p95": pick(95), "p99": pick(99), "mean": float(v.mean()),
+            "max": float(v[-1]), "n": len(v)}
+
+
+def proc_status(pid, key):
+    """A /proc/PID/status value in MiB (VmHWM, VmRSS), or None."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def descendants(pid):
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = [int(c) for t in os.listdir(f"/proc/{p}/task")
+                    for c in Path(f"/proc/{p}/task/{t}/children").read_text().split()]
+        except OSError:
+            kids = []
+        out += kids
+        todo += kids
+    return out
+
+
+def cpu_seconds(pids):
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+        except OSError:
+            pass
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def machine():
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    mem = next((int(line.split()[1]) for line in Path("/proc/meminfo").read_text().splitlines()
+                if line.startswith("MemTotal")), 0)
+    import cv2
+    import onnxruntime
+    return {
+        "nproc": os.cpu_count(),
+        "usable_cpus": len(os.sched_getaffinity(0)),
+        "cpu_model": cpu,
+        "mem_total_gib": round(mem / 2**20, 1),
+        "loadavg_at_start": list(os.getloadavg()),
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "opencv_python": cv2.__version__,
+        "onnxruntime_python": onnxruntime.__version__,
+        "numpy": np.__version__,
+    }
+
+
+# --- photos ---------------------------------------------------------------------------------
+
+
+def read_dataset(path):
+    """(manifest, rows of poses.csv) of a dataset directory."""
+    manifest = json.loads((path / "manifest.json").read_text())
+    with open(path / "poses.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return manifest, rows
+
+
+def image_of(path, name):
+    for ext in (".png", ".jpg", ".jpeg"):
+        if (path / "rgb" / (name + ext)).exists():
+            return path / "rgb" / (name + ext)
+    raise FileNotFoundError(f"{path}/rgb/{name}.(png|jpg)")
+
+
+def rotate_about(q, axis, degrees):
+    """q * rotation(axis, degrees), quaternions (w, x, y, z)."""
+    h = math.radians(degrees) / 2
+    ax = np.asarray(axis, float) / np.linalg.norm(axis)
+    w2, (x2, y2, z2) = math.cos(h), ax * math.sin(h)
+    w1, x1, y1, z1 = q
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def photos_of(path, group, limit=None, every=None, prior_offset=None):
+    """Photos of a dataset directory: name, file, intrinsics, true pose, optional prior."""
+    manifest, rows = read_dataset(path)
+    cam = manifest["camera"]
+    if every:
+        rows = [rows[(i * len(rows)) // every] for i in range(min(every, len(rows)))]
+    if limit:
+        rows = rows[:limit]
+    out = []
+    for r in rows:
+        k = {key: float(r[key]) if r.get(key) else float(cam[key]) for key in ("fx", "fy", "cx", "cy")}
+        position = np.array([float(r[c]) for c in ("x", "y", "z")])
+        q = np.array([float(r[c]) for c in ("qw", "qx", "qy", "qz")])
+        photo = {"name": r["name"], "group": group, "file": str(image_of(path, r["name"])),
+                 "intrinsics": k, "truth": {"position": position.tolist(), "orientation": (q / np.linalg.norm(q)).tolist()},
+                 "prior": None}
+        if prior_offset is not None:
+            off = position + prior_offset * np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+            qp = rotate_about(q / np.linalg.norm(q), [0.0, 1.0, 0.2], 10.0)
+            photo["prior"] = {"position": dict(zip("xyz", off.tolist())),
+                              "orientation": dict(zip(("qw", "qx", "qy", "qz"), qp.tolist()))}
+        out.append(photo)
+    return out
+
+
+def multipart(photo, boundary):
+    """The localize request's body: `image`, `intrinsics` and (when set) `prior`."""
+    data = Path(photo["file"]).read_bytes()
+    kind = "image/png" if photo["file"].endswith(".png") else "image/jpeg"
+    parts = [(f'Content-Disposition: form-data; name="image"; filename="{Path(photo["file"]).name}"\r\n'
+              f"Content-Type: {kind}\r\n\r\n").encode() + data,
+             b'Content-Disposition: form-data; name="intrinsics"\r\n\r\n' + json.dumps(photo["intrinsics"]).encode()]
+    if photo["prior"] is not None:
+        parts.append(b'Content-Disposition: form-data; name="prior"\r\n\r\n' + json.dumps(photo["prior"]).encode())
+    sep = f"--{boundary}\r\n".encode()
+    return b"".join(sep + p + b"\r\n" for p in parts) + f"--{boundary}--\r\n".encode()
+
+
+def pose_error(answer, truth):
+    """(position error m, rotation error deg) of an answer's pose."""
+    p, o = answer["pose"]["position"], answer["pose"]["orientation"]
+    q = np.array([o["qw"], o["qx"], o["qy"], o["qz"]])
+    dp = float(np.linalg.norm(np.array([p["x"], p["y"], p["z"]]) - truth["position"]))
+    dot = min(1.0, abs(float(q @ np.asarray(truth["orientation"])) / np.linalg.norm(q)))
+    return dp, math.degrees(2 * math.acos(dot))
+
+
+def pose_apart(a, b, key="pose"):
+    pa, pb = a[key]["position"], b[key]["position"]
+    qa = np.array([a[key]["orientation"][c] for c in ("qw", "qx", "qy", "qz")])
+    qb = np.array([b[key]["orientation"][c] for c in ("qw", "qx", "qy", "qz")])
+    dp = math.dist((pa["x"], pa["y"], pa["z"]), (pb["x"], pb["y"], pb["z"]))
+    return dp, math.degrees(2 * math.acos(min(1.0, abs(float(qa @ qb)))))
+
+
+# --- the services ---------------------------------------------------------------------------
+
+
+class Service:
+    def __init__(self, name, base, process, log):
+        self.name, self.base, self.process, self.log = name, base, process, log
+
+    def pids(self):
+        return [self.process.pid] + descendants(self.process.pid)
+
+    def wait_healthy(self, timeout=120.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"{self.name} exited ({self.process.returncode}); see {self.log}:\n"
+                                   + Path(self.log).read_text()[-3000:])
+            try:
+                if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+        raise RuntimeError(f"{self.name} did not answer /healthz within {timeout} s; see {self.log}")
+
+    def wait_idle(self, timeout=60.0):
+        """Until its processes stop using CPU (work left over from a load test finishes)."""
+        deadline = time.monotonic() + timeout
+        last = cpu_seconds(self.pids())
+        while time.monotonic() < deadline:
+            time.sleep(0.25)
+            now = cpu_seconds(self.pids())
+            if now - last < 0.02:
+                return
+            last = now
+
+    def stop(self):
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def start_rust(binary, tmp, cpu_workers):
+    port = free_port()
+    env = dict(os.environ)
+    env.setdefault("ORT_DYLIB_PATH", str(ROOT / ".ort" / "lib" / "libonnxruntime.so"))
+    (tmp / "work").mkdir(exist_ok=True)
+    command = [str(binary), "serve", "--bind", f"127.0.0.1:{port}", "--db", str(tmp / "bimloc.db"),
+               "--work-dir", str(tmp / "work"), "--cpu-workers", str(cpu_workers)]
+    log = tmp / "rust.log"
+    process = subprocess.Popen(command, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                               stdin=subprocess.DEVNULL)
+    service = Service("rust", f"http://127.0.0.1:{port}", process, log)
+    service.command = command
+    service.wait_healthy()
+    return service
+
+
+def start_twin(db, tmp, workers, pnp):
+    port = free_port()
+    env = dict(os.environ, BIMLOC_TWIN_DB=str(db), BIMLOC_TWIN_PNP=pnp)
+    command = [sys.executable, "-m", "uvicorn", "twin:app", "--app-dir", str(TWIN_DIR), "--host",
+               "127.0.0.1", "--port", str(port), "--workers", str(workers)]
+    log = tmp / "twin.log"
+    process = subprocess.Popen(command, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                               stdin=subprocess.DEVNULL)
+    service = Service("twin", f"http://127.0.0.1:{port}", process, log)
+    service.command = command
+    service.wait_healthy()
+    # Every worker has loaded the keyframes and the model (BIMLOC_TWIN_PRELOAD) when it says so.
+    deadline = time.monotonic() + 120
+    while Path(log).read_text().count("Application startup complete") < workers:
+        if time.monotonic() > deadline or process.poll() is not None:
+            raise RuntimeError(f"the twin's workers did not all start; see {log}")
+        time.sleep(0.1)
+    return service
+
+
+def tar_of(path, tmp):
+    if path.is_file():
+        return path
+    archive = tmp / "keyframes.tar"
+    with tarfile.open(archive, "w") as tar:
+        tar.add(path, arcname="set")
+    return archive
+
+
+def set_up_rust(rust, keyframes, model, tmp, project):
+    client = httpx.Client(base_url=rust.base, timeout=3600)
+    res = client.post("/v1/projects", json={"name": project, "id": project})
+    res.raise_for_status()
+    archive = tar_of(keyframes, tmp)
+    started = time.perf_counter()
+    with open(archive, "rb") as f:
+        res = client.post(f"/v1/projects/{project}/keyframes", files={"archive": (archive.name, f)})
+    if res.status_code != 202:
+        raise RuntimeError(f"import refused: {res.status_code} {res.text}")
+    job_id = res.json()["id"]
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] == "succeeded":
+            break
+        if job["status"] == "failed":
+            raise RuntimeError(f"import failed: {job}")
+        time.sleep(0.02)
+    wall = time.perf_counter() - started
+    result = job["result"]
+    n = int(result["keyframes"])
+    imported = {
+        "keyframes": n,
+        "archive_bytes": archive.stat().st_size,
+        "client_seconds": wall,
+        "server_seconds": result.get("seconds"),
+        "keyframes_per_s_client": n / wall,
+        "keyframes_per_s_server": n / result["seconds"] if result.get("seconds") else None,
+        "job_result": result,
+    }
+    with open(model, "rb") as f:
+        res = client.put(f"/v1/projects/{project}/model", files={"model": (Path(model).name, f)})
+    if res.status_code != 200:
+        raise RuntimeError(f"model refused: {res.status_code} {res.text}")
+    return imported, res.json()
+
+
+def copy_db(src, dst):
+    with sqlite3.connect(src) as s, sqlite3.connect(dst) as d:
+        s.backup(d)
+
+
+# --- measurements ---------------------------------------------------------------------------
+
+
+def localize(client, project, body, boundary):
+    started = time.perf_counter()
+    res = client.post(f"/v1/projects/{project}/localize", content=body,
+                      headers={"content-type": f"multipart/form-data; boundary={boundary}"})
+    ms = (time.perf_counter() - started) * 1000
+    return res.status_code, (res.json() if res.headers.get("content-type", "").startswith("application/json") else None), ms
+
+
+def sequential(services, photos, bodies, boundary, project, repeats, warmup):
+    """Every photo on every service in turn (interleaved against drifting background load)."""
+    clients = {s.name: httpx.Client(base_url=s.base, timeout=600) for s in services}
+    for s in services:
+        for i in range(warmup):
+            localize(clients[s.name], project, bodies[i % len(bodies)], boundary)
+        s.wait_idle()
+    records = []
+    for rep in range(repeats):
+        for photo, body in zip(photos, bodies):
+            rec = {"photo": photo["name"], "group": photo["group"], "repeat": rep}
+            for s in services:
+                status, answer, ms = localize(clients[s.name], project, body, boundary)
+                rec[s.name] = {"status": status, "client_ms": ms, "answer": answer}
+            records.append(rec)
+    return records
+
+
+def summarize(records, photos, name):
+    truth = {p["name"]: p["truth"] for p in photos}
+    ok = [r[name] for r in records if r[name]["status"] == 200]
+    first = [r for r in records if r["repeat"] == 0]
+    refined = [r for r in first if r[name]["status"] == 200 and r[name]["answer"]["refined"]]
+    errors = [pose_error(r[name]["answer"], truth[r["photo"]]) for r in refined]
+    reasons = {}
+    for r in first:
+        if r[name]["status"] == 200 and not r[name]["answer"]["refined"]:
+            reasons[r[name]["answer"]["reason"]] = reasons.get(r[name]["answer"]["reason"], 0) + 1
+    return {
+        "requests": len(records),
+        "http_errors": len(records) - len(ok),
+        "client_ms": percentiles([r[name]["client_ms"] for r in records]),
+        "server_ms": {st: percentiles([a["answer"]["timings_ms"][st] for a in ok]) for st in STAGES},
+        "photos": len(first),
+        "refined": len(refined),
+        "failed": len(first) - len(refined),
+        "failure_reasons": reasons,
+        "refined_position_error_m": percentiles([e[0] for e in errors]),
+        "refined_rotation_error_deg": percentiles([e[1] for e in errors]),
+    }
+
+
+def agreement(records):
+    """How far apart the two services' answers are, per photo (first repeat)."""
+    both, coarse, same_flag = [], [], 0
+    first = [r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r["twin"]["status"] == 200]
+    for r in first:
+        a, b = r["rust"]["answer"], r["twin"]["answer"]
+        same_flag += a["refined"] == b["refined"]
+        coarse.append(pose_apart(a, b, "coarse_pose"))
+        if a["refined"] and b["refined"]:
+            both.append((r["photo"],) + pose_apart(a, b) + (a["inliers"], b["inliers"]))
+    return {
+        "photos": len(first),
+        "same_refined_flag": same_flag,
+        "refined_by_both": len(both),
+        "position_apart_m": percentiles([x[1] for x in both]),
+        "rotation_apart_deg": percentiles([x[2] for x in both]),
+        "coarse_position_apart_m": percentiles([x[0] for x in coarse]),
+        "per_photo": [{"photo": x[0], "position_apart_m": x[1], "rotation_apart_deg": x[2],
+                       "inliers_rust": x[3], "inliers_twin": x[4]} for x in both],
+    }
+
+
+LUA = r"""
+local bodies = {}
+for _, path in ipairs({%(paths)s}) do
+  local f = assert(io.open(path, "rb")); bodies[#bodies + 1] = f:read("*a"); f:close()
+end
+local i = 0
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "multipart/form-data; boundary=%(boundary)s"
+request = function()
+  i = (i %% #bodies) + 1
+  return wrk.format(nil, "%(path)s", nil, bodies[i])
+end
+done = function(summary, latency, requests)
+  local e = summary.errors
+  io.write(string.format('WRK_JSON {"requests": %%d, "duration_us": %%d, "errors": {"connect": %%d, "read": %%d, "write": %%d, "status": %%d, "timeout": %%d}, "latency_us": {"min": %%f, "mean": %%f, "p50": %%f, "p95": %%f, "p99": %%f, "max": %%f}}\n',
+    summary.requests, summary.duration, e.connect, e.read, e.write, e.status, e.timeout,
+    latency.min, latency.mean, latency:percentile(50), latency:percentile(95), latency:percentile(99), latency.max))
+end
+"""
+
+
+def load_test(service, script, concurrency, duration):
+    command = ["wrk", "-t", "1", "-c", str(concurrency), "-d", f"{max(1, round(duration))}s", "--timeout", "120s",
+               "-s", str(script), service.base]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
+    out = done.stdout
+    line = next((x for x in out.splitlines() if x.startswith("WRK_JSON ")), None)
+    if line is None:
+        raise RuntimeError(f"wrk printed no summary:\n{out}")
+    r = json.loads(line[len("WRK_JSON "):])
+    seconds = r["duration_us"] / 1e6
+    ok = r["requests"] - r["errors"]["status"]
+    lat = r["latency_us"]
+    return {
+        "concurrency": concurrency,
+        "duration_s": seconds,
+        "requests": r["requests"],
+        "errors": r["errors"],
+        "requests_per_s": ok / seconds,
+        "latency_ms": {k: lat[k] / 1000 for k in ("p50", "p95", "p99", "mean", "max")},
+    }
+
+
+def cmdline(pid):
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def peak_rss(service, workers_only):
+    """VmHWM in MiB: of the process; for the twin, summed over the uvicorn worker processes
+    (spawned by multiprocessing), with the supervisor and helpers (resource tracker) apart."""
+    if not workers_only:
+        pid = service.process.pid
+        return {"peak_rss_mib": proc_status(pid, "VmHWM"), "rss_now_mib": proc_status(pid, "VmRSS")}
+    children = descendants(service.process.pid)
+    workers = [p for p in children if "spawn_main" in cmdline(p)]
+    others = [p for p in children if p not in workers]
+    hwm = lambda pids: [v for v in (proc_status(p, "VmHWM") for p in pids) if v is not None]  # noqa: E731
+    return {"peak_rss_mib": sum(hwm(workers)), "peak_rss_mib_per_worker": hwm(workers),
+            "peak_rss_mib_supervisor": proc_status(service.process.pid, "VmHWM"),
+            "peak_rss_mib_helpers": sum(hwm(others)),
+            "rss_now_mib": sum(proc_status(p, "VmRSS") or 0 for p in workers)}
+
+
+# --- the report -----------------------------------------------------------------------------
+
+
+def table(result):
+    r, t = result["services"]["rust"], result["services"]["twin"]
+    fmt = lambda x, d=1: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
+    lines = [f"# bimloc latency: {result['name']}  ({result['machine']['nproc']} cores, "
+             f"{result['machine']['cpu_model']}, load {result['machine']['loadavg_at_start'][0]:.2f} at start)",
+             f"import: {result['import']['keyframes']} keyframes, {fmt(result['import']['keyframes_per_s_server'])} keyframes/s "
+             f"(server), {fmt(result['import']['keyframes_per_s_client'])} keyframes/s (client, upload included)",
+             f"photos: {r['sequential']['photos']} x {result['config']['repeats']}; twin: {t['workers']} uvicorn workers, PnP {t['pnp']}",
+             "",
+             f"{'':26}{'rust':>12}{'twin':>12}{'rust/twin':>11}"]
+
+    def row(label, a, b, d=1):
+        ratio = f"{a / b:.3f}" if a is not None and b not in (None, 0) else "-"
+        lines.append(f"{label:26}{fmt(a, d):>12}{fmt(b, d):>12}{ratio:>11}")
+
+    for p in ("p50", "p95", "p99"):
+        row(f"client latency {p} ms", r["sequential"]["client_ms"][p], t["sequential"]["client_ms"][p])
+    for st in STAGES:
+        a, b = r["sequential"]["server_ms"][st], t["sequential"]["server_ms"][st]
+        row(f"  server {st} p50 ms", a and a["p50"], b and b["p50"])
+    row("refined (of photos)", r["sequential"]["refined"], t["sequential"]["refined"], 0)
+    row("failed", r["sequential"]["failed"], t["sequential"]["failed"], 0)
+    for a, b in zip(r["load"], t["load"]):
+        row(f"c={a['concurrency']} requests/s", a["requests_per_s"], b["requests_per_s"], 2)
+        row(f"c={a['concurrency']} latency p50 ms", a["latency_ms"]["p50"], b["latency_ms"]["p50"])
+        row(f"c={a['concurrency']} latency p99 ms", a["latency_ms"]["p99"], b["latency_ms"]["p99"])
+    row("peak RSS MiB", r["memory"]["peak_rss_mib"], t["memory"]["peak_rss_mib"])
+    ag = result["agreement"]
+    lines.append("")
+    lines.append(f"agreement: {ag['refined_by_both']} photos refined by both, same refined flag on "
+                 f"{ag['same_refined_flag']} of {ag['photos']}; poses apart median "
+                 f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
+                 f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
+                 f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m")
+    return "\n".join(lines)
+
+
+def default_binary():
+    for candidate in (os.environ.get("BIMLOC_BIN"), ROOT / "target/release/bimloc", ROOT / "target/debug/bimloc"):
+        if candidate and Path(candidate).is_file():
+            return Path(candidate)
+    raise SystemExit("no bimloc binary: build one (cargo build --release --bin bimloc) or pass --bin")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("keyframes", nargs="?", type=Path, help="keyframe dataset (directory or archive)")
+    ap.add_argument("queries", nargs="?", type=Path, help="query dataset directory (role queries)")
+    ap.add_argument("model", nargs="?", type=Path, help="posenet-v1 ONNX model")
+    ap.add_argument("--name", help="results name: bench/results/latency-NAME.json")
+    ap.add_argument("--out", type=Path, help="results file (default bench/results/latency-NAME.json)")
+    ap.add_argument("--bin", type=Path, help="bimloc binary (default $BIMLOC_BIN, target/release, target/debug)")
+    ap.add_argument("--smoke", action="store_true", help="seconds-long run on demo/")
+    ap.add_argument("--max-queries", type=int, help="use the first N query photos only")
+    ap.add_argument("--keyframe-photos", type=int, default=0, help="also send N keyframe images as photos")
+    ap.add_argument("--keyframe-prior-offset", type=float, help="send keyframe photos with a prior this many metres (and 10 deg) off")
+    ap.add_argument("--repeats", type=int, default=3, help="sequential passes over the photos")
+    ap.add_argument("--concurrency", default="1,2,4,8", help="wrk concurrency levels")
+    ap.add_argument("--duration", type=int, default=20, help="seconds per wrk run")
+    ap.add_argument("--twin-workers", type=int, default=os.cpu_count(), help="uvicorn worker processes (default: cores)")
+    ap.add_argument("--twin-pnp", default="lo-ransac", choices=("lo-ransac", "opencv"))
+    ap.add_argument("--keep", action="store_true", help="keep the temporary directory (databases, logs)")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.keyframes = args.keyframes or ROOT / "demo/keyframes"
+        args.queries = args.queries or ROOT / "demo/queries"
+        args.model = args.model or ROOT / "demo/model.onnx"
+        args.name = args.name or "smoke"
+        args.max_queries = args.max_queries or 3
+        args.keyframe_photos = args.keyframe_photos or 3
+        if args.keyframe_prior_offset is None:
+            args.keyframe_prior_offset = 0.3
+        args.repeats, args.duration = 1, 2
+    if not (args.keyframes and args.queries and args.model):
+        ap.error("give KEYFRAMES QUERIES MODEL, or --smoke")
+    args.name = args.name or args.keyframes.name
+    out = args.out or ROOT / f"bench/results/latency-{args.name}.json"
+    binary = (args.bin or default_binary()).resolve()
+    levels = [int(c) for c in args.concurrency.split(",")]
+    project = "bench"
+
+    facts = machine()
+    photos = photos_of(args.queries, "queries", limit=args.max_queries)
+    if args.keyframe_photos:
+        kf_dir = args.keyframes if args.keyframes.is_dir() else None
+        if kf_dir is None:
+            ap.error("--keyframe-photos needs KEYFRAMES as a directory")
+        photos += photos_of(kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset)
+    boundary = "bimloc-bench-" + uuid.uuid4().hex
+    bodies = [multipart(p, boundary) for p in photos]
+    tmp = Path(tempfile.mkdtemp(prefix="bimloc-latency-"))
+    services = []
+    try:
+        print(f"rust: {binary}; temporary files in {tmp}", file=sys.stderr)
+        rust = start_rust(binary, tmp, max(levels))
+        services.append(rust)
+        imported, model_info = set_up_rust(rust, args.keyframes, args.model, tmp, project)
+        rust_after_import = peak_rss(rust, False)
+        print(f"imported {imported['keyframes']} keyframes in {imported['server_seconds']:.2f} s", file=sys.stderr)
+        copy_db(tmp / "bimloc.db", tmp / "twin.db")
+        twin = start_twin(tmp / "twin.db", tmp, args.twin_workers, args.twin_pnp)
+        services.append(twin)
+
+        print(f"localizing {len(photos)} photos x {args.repeats} on both", file=sys.stderr)
+        records = sequential(services, photos, bodies, boundary, project, args.repeats,
+                             warmup=max(2, 2 * args.twin_workers))
+
+        # Load tests: photos without a prior only (the queries), cycling.
+        load_photos = [i for i, p in enumerate(photos) if p["prior"] is None] or list(range(len(photos)))
+        paths = []
+        for i in load_photos:
+            path = tmp / f"body-{i}.bin"
+            path.write_bytes(bodies[i])
+            paths.append(path)
+        script = tmp / "localize.lua"
+        script.write_text(LUA % {"paths": ", ".join(json.dumps(str(p)) for p in paths), "boundary": boundary,
+                                 "path": f"/v1/projects/{project}/localize"})
+        load = {"rust": [], "twin": []}
+        for c in levels:
+            for s in services:
+                s.wait_idle()
+                print(f"wrk {s.name} c={c} {args.duration:g} s", file=sys.stderr)
+                load[s.name].append(load_test(s, script, c, args.duration))
+        for s in services:
+            s.wait_idle()
+        memory = {"rust": dict(peak_rss(rust, False), after_import=rust_after_import),
+                  "twin": peak_rss(twin, True)}
+    finally:
+        for s in services:
+            s.stop()
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    facts["loadavg_at_end"] = list(os.getloadavg())
+    result = {
+        "name": args.name,
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": [sys.executable, *sys.argv] if argv is None else ["run.py", *argv],
+        "machine": facts,
+        "config": {
+            "keyframes": str(args.keyframes), "queries": str(args.queries), "model": str(args.model),
+            "model_sha256": model_info.get("sha256"), "photos": len(photos),
+            "keyframe_photos": args.keyframe_photos, "keyframe_prior_offset_m": args.keyframe_prior_offset,
+            "repeats": args.repeats, "concurrency": levels, "duration_s": args.duration,
+            "load_test_photos": len(load_photos), "smoke": args.smoke,
+        },
+        "import": imported,
+        "services": {
+            "rust": {"binary": str(binary), "build": "debug" if "/debug/" in str(binary) else "release",
+                     "command": rust.command, "cpu_workers": max(levels), "onnx_threads": 1,
+                     "sequential": summarize(records, photos, "rust"), "load": load["rust"],
+                     "memory": memory["rust"]},
+            "twin": {"command": twin.command, "workers": args.twin_workers, "pnp": args.twin_pnp,
+                     "onnx_threads": 1, "sequential": summarize(records, photos, "twin"),
+                     "load": load["twin"], "memory": memory["twin"]},
+        },
+        "agreement": agreement(records),
+        "photos": [{"photo": r["photo"], "group": r["group"], "repeat": r["repeat"],
+                    **{s: {"status": r[s]["status"], "client_ms": r[s]["client_ms"],
+                           **({k: r[s]["answer"].get(k) for k in ("refined", "reason", "inliers", "correspondences", "pose", "coarse_pose", "timings_ms")}
+                              if r[s]["answer"] and r[s]["status"] == 200 else {"error": r[s]["answer"]})}
+                       for s in ("rust", "twin")}} for r in records],
+    }
+    rs, ts = result["services"]["rust"], result["services"]["twin"]
+    result["memory_ratio_rust_over_twin"] = (rs["memory"]["peak_rss_mib"] / ts["memory"]["peak_rss_mib"]
+                                            if rs["memory"]["peak_rss_mib"] and ts["memory"]["peak_rss_mib"] else None)
+    result["ratios"] = {
+        "latency_p50_rust_over_twin": rs["sequential"]["client_ms"]["p50"] / ts["sequential"]["client_ms"]["p50"],
+        "throughput_rust_over_twin": {str(a["concurrency"]): (a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None)
+                                      for a, b in zip(rs["load"], ts["load"])},
+        "load_latency_p50_rust_over_twin": {str(a["concurrency"]): a["latency_ms"]["p50"] / b["latency_ms"]["p50"]
+                                            for a, b in zip(rs["load"], ts["load"])},
+        "peak_rss_rust_over_twin": result.pop("memory_ratio_rust_over_twin"),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(table(result))
+    print(f"\nwritten {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
