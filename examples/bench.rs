@@ -5,21 +5,33 @@
 //! cargo run --release --example bench -- synthetic [--frames 60] [--queries 30] [--threads 2]
 //! cargo run --release --example bench -- import DATASET_DIR [--threads 2] [--repeat 3]
 //! cargo run --release --example bench -- queries KEYFRAMES_DIR QUERIES_DIR [--prior-m 1] [--prior-deg 20]
+//! cargo run --release --example bench -- correspondences KEYFRAMES_DIR QUERIES_DIR --out FILE [--prior-m 1] [--prior-deg 20] [--repeat 5]
+//! cargo run --release --example bench -- correspondences --synthetic --out FILE [--frames 60] [--queries 20] [--variant-points 1000] [--fractions 0,30,60,80,90] [--noise-px 1] [--repeat 5]
+//! cargo run --release --example bench -- floor KEYFRAMES_DIR QUERIES_DIR [--query 0] [--model demo/model.onnx] [--repeat 50] [--out FILE]
+//! cargo run --release --example bench -- floor --synthetic [--frames 60] [--model demo/model.onnx] [--repeat 50] [--out FILE]
 //! ```
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
 //! turned by up to `--prior-deg` degrees (seeded), and reports errors, recalls and failures.
+//! `correspondences` dumps, for every query photo, the pooled 2D-3D correspondences exactly as
+//! `localize` builds them (shortlist, resampling, ORB, matching, pooling), the intrinsics after
+//! resampling, the true pose and our solver's answer and time, for `bench/pnp/compare.py` to run
+//! other PnP solvers on. `--synthetic` does the same on the seeded box room, and adds variants
+//! of each synthetic photo with known outlier fractions. `floor` times each stage alone on one
+//! photo: PoseNet (with `--model`; ORT_DYLIB_PATH), ORB, matching against the shortlist, PnP.
 //! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_CLAHE=3`
 //! imports (and so localizes) with CLAHE before ORB (`OrbConfig::clahe_clip`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use bimloc::geometry::{Intrinsics, Point3};
+use bimloc::geometry::{Intrinsics, Point2, Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
-use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
+use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Photo, ProjectIndex, Request};
 use bimloc::store;
+use bimloc::store::keyframes::IndexedKeyframe;
 use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
+use bimloc::vision;
 use serde_json::json;
 
 fn arg(args: &[String], name: &str, default: usize) -> usize {
@@ -90,44 +102,46 @@ async fn import_rates(
     Ok((rates, frames, median_features))
 }
 
-async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
-    let frames = arg(args, "--frames", 60);
-    let queries = arg(args, "--queries", 30);
-    let threads = arg(args, "--threads", 2);
-    let work = tempfile::tempdir()?;
-    let room = BoxRoom::standard(5);
-    let (w, h) = (640u32, 480u32);
-    let k = Intrinsics {
-        fx: 520.0,
-        fy: 520.0,
-        cx: 319.5,
-        cy: 239.5,
-    };
+/// Image size of the synthetic keyframes and photos.
+const SYNTHETIC_SIZE: (u32, u32) = (640, 480);
+const KEYFRAME_K: Intrinsics = Intrinsics {
+    fx: 520.0,
+    fy: 520.0,
+    cx: 319.5,
+    cy: 239.5,
+};
+/// Photos come at another focal length than the keyframes, so `localize` resamples them.
+const PHOTO_K: Intrinsics = Intrinsics {
+    fx: 600.0,
+    fy: 600.0,
+    cx: 319.5,
+    cy: 239.5,
+};
+
+/// Writes `frames` keyframes of `room` (a ring of positions, 6 views each) as a dataset in `dir`.
+fn synthetic_keyframes(room: &BoxRoom, dir: &Path, frames: usize) -> anyhow::Result<()> {
     let positions = frames.div_ceil(6).max(1);
-    let keyframes: Vec<_> = ring_keyframes(&room, positions, 6, k)
+    let keyframes: Vec<_> = ring_keyframes(room, positions, 6, KEYFRAME_K)
         .into_iter()
         .take(frames)
         .collect();
-    let data = work.path().join("set");
-    write_dataset(&data, &room, &keyframes, w, h, "keyframes")?;
-    let (mut rates, imported_count, median_features) = import_rates(&data, threads, 3).await?;
+    let (w, h) = SYNTHETIC_SIZE;
+    write_dataset(dir, room, &keyframes, w, h, "keyframes")
+}
 
-    // Localize 640x480 photos (another focal length) with priors 0.5 m / 10 deg off.
-    let (pool, _) = imported(work.path(), "box", &data, threads).await?;
-    let index = IndexCache::default()
-        .get(&pool, "box")
-        .await?
-        .expect("index");
-    let photo_k = Intrinsics {
-        fx: 600.0,
-        fy: 600.0,
-        cx: 319.5,
-        cy: 239.5,
-    };
+/// One synthetic photo: JPEG bytes, its true pose and the prior it is sent with.
+struct SyntheticQuery {
+    jpeg: Vec<u8>,
+    truth: bimloc::geometry::WorldFromCamera,
+    prior: bimloc::geometry::WorldFromCamera,
+}
+
+/// `n` seeded photos inside `room` (seed 77), with priors 0.5 m / 10 deg off.
+fn synthetic_queries(room: &BoxRoom, n: usize) -> anyhow::Result<Vec<SyntheticQuery>> {
+    let (w, h) = SYNTHETIC_SIZE;
     let mut rng = Rng::new(77);
-    let mut stages: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
-    let (mut refined, mut errors_m, mut errors_deg) = (0, Vec::new(), Vec::new());
-    for _ in 0..queries {
+    let mut out = Vec::new();
+    for _ in 0..n {
         let position = Point3::new(
             rng.range(1.5, 4.5),
             rng.range(1.2, 2.8),
@@ -139,7 +153,7 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
             rng.range(-0.2, 0.2),
             0.0,
         );
-        let rendered = room.render(&truth, &photo_k, w, h, 2);
+        let rendered = room.render(&truth, &PHOTO_K, w, h, 2);
         let mut jpeg = Vec::new();
         image::RgbImage::from_raw(w, h, rendered.rgb)
             .expect("size")
@@ -150,6 +164,32 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
             truth.position() + nalgebra::Vector3::new(0.3, -0.3, 0.2),
             nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.05, -0.12) * truth.orientation(),
         );
+        out.push(SyntheticQuery { jpeg, truth, prior });
+    }
+    Ok(out)
+}
+
+async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let frames = arg(args, "--frames", 60);
+    let queries = arg(args, "--queries", 30);
+    let threads = arg(args, "--threads", 2);
+    let work = tempfile::tempdir()?;
+    let room = BoxRoom::standard(5);
+    let (w, h) = SYNTHETIC_SIZE;
+    let data = work.path().join("set");
+    synthetic_keyframes(&room, &data, frames)?;
+    let (mut rates, imported_count, median_features) = import_rates(&data, threads, 3).await?;
+
+    // Localize 640x480 photos (another focal length) with priors 0.5 m / 10 deg off.
+    let (pool, _) = imported(work.path(), "box", &data, threads).await?;
+    let index = IndexCache::default()
+        .get(&pool, "box")
+        .await?
+        .expect("index");
+    let photo_k = PHOTO_K;
+    let mut stages: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
+    let (mut refined, mut errors_m, mut errors_deg) = (0, Vec::new(), Vec::new());
+    for SyntheticQuery { jpeg, truth, prior } in synthetic_queries(&room, queries)? {
         let request = Request {
             image: &jpeg,
             intrinsics: Some(photo_k),
@@ -343,6 +383,694 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
     Ok(json!({"benchmark": "diagnose", "queries": rows}))
 }
 
+// --- correspondences and floor: the service's own localize steps, one at a time ---------------
+
+fn arg_f64(args: &[String], name: &str, default: f64) -> f64 {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn arg_str<'a>(args: &'a [String], name: &str) -> Option<&'a str> {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .map(String::as_str)
+}
+
+fn flag(args: &[String], name: &str) -> bool {
+    args.iter().any(|a| a == name)
+}
+
+/// Runs `f` once to warm up, then `repeat` times; the wall times (ms) and the last result.
+fn timed<T>(
+    repeat: usize,
+    mut f: impl FnMut() -> anyhow::Result<T>,
+) -> anyhow::Result<(Vec<f64>, T)> {
+    let mut last = f()?;
+    let mut times = Vec::with_capacity(repeat);
+    for _ in 0..repeat.max(1) {
+        let started = Instant::now();
+        last = f()?;
+        times.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok((times, last))
+}
+
+fn stats(times: &[f64]) -> serde_json::Value {
+    let mut t = times.to_vec();
+    json!({"median_ms": percentile(&mut t, 0.5), "p10_ms": percentile(&mut t, 0.1),
+           "p90_ms": percentile(&mut t, 0.9), "runs": t.len()})
+}
+
+/// A photo ready for ORB, as `localize::refine` prepares it: the keyframes it matches against,
+/// and the grey image resampled to the keyframes' focal length, with its intrinsics.
+struct Prepared<'a> {
+    candidates: Vec<&'a IndexedKeyframe>,
+    gray: image::GrayImage,
+    intrinsics: Intrinsics,
+    scale: f64,
+}
+
+/// The keyframes `localize::refine` matches the photo against, in its order: taken from its own
+/// answer (which lists every candidate), so that the bench follows however the service picks
+/// them (shortlist by the coarse pose, or more).
+fn candidates<'a>(
+    index: &'a ProjectIndex,
+    photo: &Photo,
+    coarse: &WorldFromCamera,
+    config: &LocalizeConfig,
+) -> Vec<&'a IndexedKeyframe> {
+    localize::refine(index, photo, coarse, config)
+        .keyframes
+        .iter()
+        .filter_map(|used| index.keyframes.iter().find(|kf| kf.id == used.id))
+        .collect()
+}
+
+/// `localize::refine`'s resampling, step for step (it keeps the pooled correspondences to
+/// itself): to the median focal length of the candidates (of a one-camera keyframe set, which
+/// every set here is, that is every keyframe's).
+fn prepare<'a>(
+    photo: &Photo,
+    candidates: Vec<&'a IndexedKeyframe>,
+    config: &LocalizeConfig,
+) -> Prepared<'a> {
+    let mut focal: Vec<f64> = candidates.iter().map(|kf| kf.intrinsics.fx).collect();
+    focal.sort_by(f64::total_cmp);
+    let mut scale = 1.0;
+    if config.resample_photo && !focal.is_empty() {
+        let s = (focal[focal.len() / 2] / photo.intrinsics.fx).clamp(0.2, 2.0);
+        if (s - 1.0).abs() > 0.1 {
+            scale = s;
+        }
+    }
+    let (gray, intrinsics) = if scale != 1.0 {
+        let (w, h) = photo.rgb.dimensions();
+        let (nw, nh) = (
+            ((w as f64) * scale).round().max(1.0) as u32,
+            ((h as f64) * scale).round().max(1.0) as u32,
+        );
+        let resized =
+            image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
+        scale = nw as f64 / w as f64;
+        (vision::to_gray(&resized), photo.intrinsics.scaled(scale))
+    } else {
+        (vision::to_gray(&photo.rgb), photo.intrinsics)
+    };
+    Prepared {
+        candidates,
+        gray,
+        intrinsics,
+        scale,
+    }
+}
+
+/// The photo's ORB settings: the keyframes' own, with the service's feature budget.
+fn photo_orb(index: &ProjectIndex, config: &LocalizeConfig) -> vision::OrbConfig {
+    let mut orb = index.feature_config.orb;
+    orb.max_features = config.max_features;
+    orb
+}
+
+/// The pooled 2D-3D correspondences: every shortlisted keyframe's matches, in shortlist order.
+struct Pooled {
+    uv_in_image: Vec<Point2<f64>>,
+    points_in_world: Vec<Point3<f64>>,
+    matches_per_keyframe: Vec<usize>,
+}
+
+/// Matching and pooling as `localize::refine` does them (`parallel`: over keyframes with rayon,
+/// as the service does; else one thread).
+fn pool_matches(
+    index: &ProjectIndex,
+    candidates: &[&IndexedKeyframe],
+    features: &vision::Features,
+    config: &LocalizeConfig,
+    parallel: bool,
+) -> Pooled {
+    use rayon::prelude::*;
+    let photo_packed = vision::pack(&features.descriptors);
+    let one = |kf: &&IndexedKeyframe| match index.packed(kf.id) {
+        Some(train) => vision::match_packed(&photo_packed, train, &config.matching),
+        None => vision::match_descriptors(
+            &features.descriptors,
+            &kf.features.descriptors,
+            &config.matching,
+        ),
+    };
+    let per_keyframe: Vec<Vec<vision::Match>> = if parallel {
+        candidates.par_iter().map(one).collect()
+    } else {
+        candidates.iter().map(one).collect()
+    };
+    let mut pooled = Pooled {
+        uv_in_image: Vec::new(),
+        points_in_world: Vec::new(),
+        matches_per_keyframe: Vec::new(),
+    };
+    for (kf, matches) in candidates.iter().zip(&per_keyframe) {
+        for m in matches {
+            let [u, v] = features.keypoints[m.query].uv_in_image;
+            pooled.uv_in_image.push(Point2::new(u as f64, v as f64));
+            pooled
+                .points_in_world
+                .push(kf.features.points_in_world[m.train]);
+        }
+        pooled.matches_per_keyframe.push(matches.len());
+    }
+    pooled
+}
+
+/// A pose as a row-major 4x4 matrix.
+fn matrix4(pose: &WorldFromCamera) -> [[f64; 4]; 4] {
+    let m = pose.0.to_homogeneous();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+fn round_to(x: f64, decimals: i32) -> f64 {
+    let f = 10f64.powi(decimals);
+    (x * f).round() / f
+}
+
+/// One PnP problem of the dump.
+struct Case {
+    name: String,
+    /// Cases of one group are summarised together by compare.py.
+    group: String,
+    /// The image PnP sees (after resampling) and its intrinsics.
+    image_size: [u32; 2],
+    intrinsics: Intrinsics,
+    truth: WorldFromCamera,
+    uv_in_image: Vec<Point2<f64>>,
+    points_in_world: Vec<Point3<f64>>,
+    /// Known outliers (injected variants only).
+    is_outlier: Option<Vec<bool>>,
+    /// Where the case came from (photo, keyframes, the service's own answer).
+    meta: serde_json::Value,
+}
+
+/// How many correspondences agree with the true pose within `threshold_px`.
+fn truth_inliers(case: &Case, threshold_px: f64) -> usize {
+    vision::reprojection_errors(
+        &case.truth.inverse(),
+        &case.intrinsics,
+        &case.points_in_world,
+        &case.uv_in_image,
+    )
+    .iter()
+    .filter(|e| **e <= threshold_px)
+    .count()
+}
+
+/// The case as JSON, with our solver's answer and its median time over `repeat` runs. The
+/// coordinates are rounded first (0.1 mpx, 1 um) and our solver runs on the rounded values, so
+/// every solver sees the same numbers.
+fn case_json(
+    case: &Case,
+    config: &LocalizeConfig,
+    repeat: usize,
+) -> anyhow::Result<serde_json::Value> {
+    let uv: Vec<Point2<f64>> = case
+        .uv_in_image
+        .iter()
+        .map(|p| Point2::new(round_to(p.x, 4), round_to(p.y, 4)))
+        .collect();
+    let points: Vec<Point3<f64>> = case
+        .points_in_world
+        .iter()
+        .map(|p| Point3::new(round_to(p.x, 6), round_to(p.y, 6), round_to(p.z, 6)))
+        .collect();
+    let ours = if uv.len() < config.min_matches {
+        json!({"solved": false, "reason": "too_few_matches", "world_from_camera": null, "inliers": 0,
+               "time_ms": null, "times_ms": []})
+    } else {
+        let (times, solution) = timed(repeat, || {
+            Ok(vision::solve_pnp_ransac(
+                &points,
+                &uv,
+                &case.intrinsics,
+                &config.pnp,
+            )?)
+        })?;
+        let mut t = times.clone();
+        match solution {
+            Some(s) => {
+                let estimate = s.camera_from_world.inverse();
+                json!({"solved": true, "reason": null, "world_from_camera": matrix4(&estimate),
+                       "inliers": s.inliers.len(), "iterations": s.iterations,
+                       "median_reprojection_error_px": s.median_reprojection_error_px,
+                       "error_m": estimate.distance_to(&case.truth), "error_deg": estimate.angle_to_deg(&case.truth),
+                       "time_ms": percentile(&mut t, 0.5), "times_ms": times})
+            }
+            None => {
+                json!({"solved": false, "reason": "too_few_inliers", "world_from_camera": null, "inliers": 0,
+                       "time_ms": percentile(&mut t, 0.5), "times_ms": times})
+            }
+        }
+    };
+    let k = case.intrinsics;
+    Ok(json!({
+        "name": case.name, "group": case.group, "image_size": case.image_size,
+        "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+        "world_from_camera_truth": matrix4(&case.truth),
+        "count": uv.len(),
+        "truth_inliers": truth_inliers(case, config.pnp.reprojection_threshold_px as f64),
+        "uv_in_image": uv.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+        "point_in_world": points.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
+        "is_outlier": case.is_outlier,
+        "ours": ours,
+        "meta": case.meta,
+    }))
+}
+
+/// A localize photo's case: the service's steps up to PnP, plus the service's own answer to
+/// check that the steps are reproduced (same correspondences, same inliers).
+fn photo_case(
+    index: &ProjectIndex,
+    name: &str,
+    group: &str,
+    bytes: &[u8],
+    given: Intrinsics,
+    truth: WorldFromCamera,
+    prior: WorldFromCamera,
+    config: &LocalizeConfig,
+) -> anyhow::Result<Case> {
+    let photo = localize::photo::decode(bytes, Some(given), 80_000_000)?;
+    let prepared = prepare(&photo, candidates(index, &photo, &prior, config), config);
+    let features = vision::extract_orb(&prepared.gray, &photo_orb(index, config))?;
+    let pooled = pool_matches(index, &prepared.candidates, &features, config, true);
+    let request = Request {
+        image: bytes,
+        intrinsics: Some(given),
+        prior: Some(prior),
+        options: Options::default(),
+        max_pixels: 80_000_000,
+        model_sha256: None,
+    };
+    let (answer, _) = localize::localize(Some(index), &request, None, config)?;
+    let reproduced_inliers = if pooled.uv_in_image.len() >= config.min_matches {
+        vision::solve_pnp_ransac(
+            &pooled.points_in_world,
+            &pooled.uv_in_image,
+            &prepared.intrinsics,
+            &config.pnp,
+        )?
+        .map_or(0, |s| s.inliers.len())
+    } else {
+        0
+    };
+    let reproduces =
+        answer.correspondences == pooled.uv_in_image.len() && answer.inliers == reproduced_inliers;
+    if !reproduces {
+        eprintln!(
+            "warning: {name}: the service pooled {} correspondences with {} inliers, the bench's steps {} with {}",
+            answer.correspondences,
+            answer.inliers,
+            pooled.uv_in_image.len(),
+            reproduced_inliers
+        );
+    }
+    let keyframes: Vec<_> = prepared
+        .candidates
+        .iter()
+        .zip(&pooled.matches_per_keyframe)
+        .map(|(kf, m)| json!({"name": kf.name, "matches": m}))
+        .collect();
+    let (w, h) = prepared.gray.dimensions();
+    Ok(Case {
+        name: name.to_string(),
+        group: group.to_string(),
+        image_size: [w, h],
+        intrinsics: prepared.intrinsics,
+        truth,
+        uv_in_image: pooled.uv_in_image,
+        points_in_world: pooled.points_in_world,
+        is_outlier: None,
+        meta: json!({
+            "photo": {"size": photo.rgb.dimensions(), "intrinsics": {"fx": given.fx, "fy": given.fy, "cx": given.cx, "cy": given.cy},
+                      "resample_scale": prepared.scale, "features": features.len()},
+            "prior_world_from_camera": matrix4(&prior),
+            "keyframes": keyframes,
+            "service": {"refined": answer.refined, "reason": answer.reason, "correspondences": answer.correspondences,
+                        "inliers": answer.inliers, "reproduced": reproduces},
+        }),
+    })
+}
+
+/// Variants of a synthetic photo's case with a known outlier fraction: up to `points` of its
+/// correspondences that agree with the truth (within 1 px), reprojected exactly by the true pose
+/// plus `noise_px` Gaussian noise, then a fraction of them moved anywhere in the image.
+fn outlier_variants(
+    case: &Case,
+    fractions: &[u32],
+    points: usize,
+    noise_px: f64,
+    seed: u64,
+) -> Vec<Case> {
+    let camera_from_world = case.truth.inverse();
+    let errors = vision::reprojection_errors(
+        &camera_from_world,
+        &case.intrinsics,
+        &case.points_in_world,
+        &case.uv_in_image,
+    );
+    let mut good: Vec<Point3<f64>> = case
+        .points_in_world
+        .iter()
+        .zip(&errors)
+        .filter(|(_, e)| **e <= 1.0)
+        .map(|(p, _)| *p)
+        .collect();
+    let mut rng = Rng::new(seed);
+    shuffle(&mut good, &mut rng);
+    good.truncate(points);
+    let [w, h] = case.image_size;
+    fractions
+        .iter()
+        .map(|&percent| {
+            let mut rng = Rng::new(seed ^ (u64::from(percent) << 32));
+            let mut order: Vec<usize> = (0..good.len()).collect();
+            shuffle(&mut order, &mut rng);
+            let outliers = (good.len() as f64 * f64::from(percent) / 100.0).round() as usize;
+            let mut is_outlier = vec![false; good.len()];
+            for &i in &order[..outliers] {
+                is_outlier[i] = true;
+            }
+            let uv = good
+                .iter()
+                .zip(&is_outlier)
+                .map(|(p, &out)| {
+                    if out {
+                        Point2::new(
+                            rng.range(-0.5, w as f64 - 0.5),
+                            rng.range(-0.5, h as f64 - 0.5),
+                        )
+                    } else {
+                        let exact = case
+                            .intrinsics
+                            .project(&camera_from_world.point_in_camera(p))
+                            .expect("in front of the camera");
+                        Point2::new(
+                            exact.x + noise_px * rng.normal(),
+                            exact.y + noise_px * rng.normal(),
+                        )
+                    }
+                })
+                .collect();
+            Case {
+                name: format!("{}-out{percent}", case.name),
+                group: format!("synthetic-out{percent}"),
+                image_size: case.image_size,
+                intrinsics: case.intrinsics,
+                truth: case.truth,
+                uv_in_image: uv,
+                points_in_world: good.clone(),
+                is_outlier: Some(is_outlier),
+                meta: json!({"from": case.name, "outlier_percent": percent, "noise_px": noise_px, "seed": seed}),
+            }
+        })
+        .collect()
+}
+
+/// Fisher-Yates, seeded.
+fn shuffle<T>(items: &mut [T], rng: &mut Rng) {
+    for i in (1..items.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        items.swap(i, j);
+    }
+}
+
+/// `correspondences`: the dump compare.py reads (see the module doc).
+async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let out = PathBuf::from(
+        arg_str(args, "--out")
+            .ok_or_else(|| anyhow::anyhow!("correspondences needs --out FILE"))?,
+    );
+    let repeat = arg(args, "--repeat", 5).max(1);
+    let threads = arg(args, "--threads", 2);
+    let config = LocalizeConfig::default();
+    let work = tempfile::tempdir()?;
+    let mut cases = Vec::new();
+    let source;
+    if flag(args, "--synthetic") {
+        let frames = arg(args, "--frames", 60);
+        let queries = arg(args, "--queries", 20);
+        let points = arg(args, "--variant-points", 1000);
+        let noise_px = arg_f64(args, "--noise-px", 1.0);
+        let fractions: Vec<u32> = arg_str(args, "--fractions")
+            .unwrap_or("0,30,60,80,90")
+            .split(',')
+            .map(|f| f.trim().parse())
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("--fractions: percentages, comma-separated: {e}"))?;
+        let room = BoxRoom::standard(5);
+        let data = work.path().join("set");
+        synthetic_keyframes(&room, &data, frames)?;
+        let (pool, _) = imported(work.path(), "box", &data, threads).await?;
+        let index = IndexCache::default()
+            .get(&pool, "box")
+            .await?
+            .expect("index");
+        let mut variants = Vec::new();
+        for (i, q) in synthetic_queries(&room, queries)?.into_iter().enumerate() {
+            let case = photo_case(
+                &index,
+                &format!("synthetic-q{i:03}"),
+                "synthetic",
+                &q.jpeg,
+                PHOTO_K,
+                q.truth,
+                q.prior,
+                &config,
+            )?;
+            variants.extend(outlier_variants(
+                &case,
+                &fractions,
+                points,
+                noise_px,
+                1000 + i as u64,
+            ));
+            cases.push(case);
+        }
+        cases.extend(variants);
+        source = json!({"synthetic": {"room_seed": 5, "keyframes": frames, "queries": queries, "photo_seed": 77,
+                                      "variant_points": points, "noise_px": noise_px, "outlier_percent": fractions}});
+    } else {
+        let usage = "correspondences KEYFRAMES_DIR QUERIES_DIR --out FILE";
+        let keyframes = PathBuf::from(args.get(1).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let query_dir = PathBuf::from(args.get(2).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let prior_m = arg_f64(args, "--prior-m", 1.0);
+        let prior_deg = arg_f64(args, "--prior-deg", 20.0);
+        let group = arg_str(args, "--group").unwrap_or("queries").to_string();
+        let (pool, _) = imported(work.path(), "q", &keyframes, threads).await?;
+        let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+        let set =
+            bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+        // The same priors as the `queries` mode.
+        let mut rng = Rng::new(7);
+        for frame in set.frames.iter().step_by(arg(args, "--stride", 1).max(1)) {
+            let prior = perturb(&frame.world_from_camera, &mut rng, prior_m, prior_deg);
+            cases.push(photo_case(
+                &index,
+                &frame.name,
+                &group,
+                &std::fs::read(&frame.rgb)?,
+                frame.intrinsics,
+                frame.world_from_camera,
+                prior,
+                &config,
+            )?);
+        }
+        source = json!({"keyframes": keyframes, "queries": query_dir,
+                        "prior": {"max_m": prior_m, "max_deg": prior_deg, "seed": 7}});
+    }
+    let cases_json = cases
+        .iter()
+        .map(|c| case_json(c, &config, repeat))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut groups: std::collections::BTreeMap<String, (usize, usize, usize)> = Default::default();
+    for c in &cases_json {
+        let g = groups
+            .entry(c["group"].as_str().unwrap_or("").to_string())
+            .or_default();
+        g.0 += 1;
+        g.1 += usize::from(c["ours"]["solved"] == true);
+        g.2 += usize::from(c["meta"]["service"]["reproduced"] == false);
+    }
+    let dump = json!({
+        "format": "bimloc-pnp-correspondences", "version": 1,
+        "conventions": "uv_in_image: pixels of the image PnP sees (the photo after resampling), OpenCV convention (pixel centres at integers, origin top-left); point_in_world: metres; intrinsics: pinhole, no distortion, of that image; poses: world_from_camera as row-major 4x4 (camera axes +x right, +y down, +z forward); PnP solvers return camera_from_world, its inverse",
+        "source": source,
+        "localize_config": config,
+        "repeat": repeat,
+        "cases": cases_json,
+    });
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(&out, serde_json::to_vec(&dump)?)?;
+    Ok(json!({
+        "benchmark": "correspondences", "out": out, "cases": cases_json.len(),
+        "groups": groups.iter().map(|(k, (n, solved, mismatched))| (k.clone(), json!({"cases": n, "ours_solved": solved, "not_reproduced": mismatched}))).collect::<serde_json::Map<_, _>>(),
+    }))
+}
+
+/// `floor`: each stage of one photo's way alone, medians over `--repeat` runs.
+async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let repeat = arg(args, "--repeat", 50).max(1);
+    let threads = arg(args, "--threads", 2);
+    let config = LocalizeConfig::default();
+    let work = tempfile::tempdir()?;
+    let (pool, project, bytes, given, truth, prior, source) = if flag(args, "--synthetic") {
+        let frames = arg(args, "--frames", 60);
+        let room = BoxRoom::standard(5);
+        let data = work.path().join("set");
+        synthetic_keyframes(&room, &data, frames)?;
+        let (pool, _) = imported(work.path(), "box", &data, threads).await?;
+        let q = synthetic_queries(&room, 1)?.remove(0);
+        let source = json!({"synthetic": {"room_seed": 5, "keyframes": frames, "photo_seed": 77}});
+        (pool, "box", q.jpeg, PHOTO_K, q.truth, q.prior, source)
+    } else {
+        let usage = "floor KEYFRAMES_DIR QUERIES_DIR [--query N]";
+        let keyframes = PathBuf::from(args.get(1).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let query_dir = PathBuf::from(args.get(2).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let (pool, _) = imported(work.path(), "q", &keyframes, threads).await?;
+        let set =
+            bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+        let i = arg(args, "--query", 0);
+        let frame = set
+            .frames
+            .get(i)
+            .ok_or_else(|| anyhow::anyhow!("the query set has {} photos", set.frames.len()))?;
+        let (prior_m, prior_deg) = (
+            arg_f64(args, "--prior-m", 1.0),
+            arg_f64(args, "--prior-deg", 20.0),
+        );
+        let prior = perturb(
+            &frame.world_from_camera,
+            &mut Rng::new(7),
+            prior_m,
+            prior_deg,
+        );
+        let source = json!({"keyframes": keyframes, "queries": query_dir, "photo": frame.name,
+                            "prior": {"max_m": prior_m, "max_deg": prior_deg, "seed": 7}});
+        (
+            pool,
+            "q",
+            std::fs::read(&frame.rgb)?,
+            frame.intrinsics,
+            frame.world_from_camera,
+            prior,
+            source,
+        )
+    };
+    let index = IndexCache::default()
+        .get(&pool, project)
+        .await?
+        .expect("index");
+    let mut stages = serde_json::Map::new();
+
+    let (times, photo) = timed(repeat, || {
+        Ok(localize::photo::decode(&bytes, Some(given), 80_000_000)?)
+    })?;
+    stages.insert("decode".into(), stats(&times));
+    let mut floor_ms = 0.0;
+    if let Some(model) = arg_str(args, "--model") {
+        bimloc::posenet::init_runtime(None)?;
+        let net = bimloc::posenet::PoseNet::load(&std::fs::read(model)?, 1)?;
+        let (mut pre, mut inference) = (Vec::new(), Vec::new());
+        let (times, _) = timed(repeat, || {
+            let (pose, t) = net.predict(&photo.rgb)?;
+            pre.push(t.preprocess_ms);
+            inference.push(t.inference_ms);
+            Ok(pose)
+        })?;
+        // The warm-up run is the first of each.
+        let info = net.info();
+        stages.insert("posenet_preprocess".into(), stats(&pre[1..]));
+        stages.insert("posenet_inference".into(), stats(&inference[1..]));
+        stages.insert("posenet_predict".into(), stats(&times));
+        stages.insert(
+            "posenet_model".into(),
+            json!({"file": model, "input": [info.input_width, info.input_height], "intra_threads": 1}),
+        );
+        floor_ms += percentile(&mut times.clone(), 0.5);
+    }
+    let chosen = candidates(&index, &photo, &prior, &config);
+    let (times, prepared) = timed(repeat, || Ok(prepare(&photo, chosen.clone(), &config)))?;
+    stages.insert("resample_gray".into(), stats(&times));
+    floor_ms += percentile(&mut times.clone(), 0.5);
+    let orb = photo_orb(&index, &config);
+    let (times, features) = timed(repeat, || Ok(vision::extract_orb(&prepared.gray, &orb)?))?;
+    stages.insert("orb".into(), stats(&times));
+    floor_ms += percentile(&mut times.clone(), 0.5);
+    let (times, pooled) = timed(repeat, || {
+        Ok(pool_matches(
+            &index,
+            &prepared.candidates,
+            &features,
+            &config,
+            true,
+        ))
+    })?;
+    stages.insert("matching".into(), stats(&times));
+    floor_ms += percentile(&mut times.clone(), 0.5);
+    let (times, _) = timed(repeat, || {
+        Ok(pool_matches(
+            &index,
+            &prepared.candidates,
+            &features,
+            &config,
+            false,
+        ))
+    })?;
+    stages.insert("matching_one_thread".into(), stats(&times));
+    let (times, solution) = timed(repeat, || {
+        Ok(vision::solve_pnp_ransac(
+            &pooled.points_in_world,
+            &pooled.uv_in_image,
+            &prepared.intrinsics,
+            &config.pnp,
+        )?)
+    })?;
+    stages.insert("pnp".into(), stats(&times));
+    floor_ms += percentile(&mut times.clone(), 0.5);
+    let pnp = match &solution {
+        Some(s) => {
+            let estimate = s.camera_from_world.inverse();
+            json!({"solved": true, "inliers": s.inliers.len(), "iterations": s.iterations,
+                   "error_m": estimate.distance_to(&truth), "error_deg": estimate.angle_to_deg(&truth)})
+        }
+        None => json!({"solved": false}),
+    };
+    let name = arg_str(args, "--name").unwrap_or(if flag(args, "--synthetic") {
+        "synthetic"
+    } else {
+        "dataset"
+    });
+    let report = json!({
+        "benchmark": "floor", "name": name, "source": source, "repeat": repeat,
+        "photo": {"size": photo.rgb.dimensions(), "resampled_to": prepared.gray.dimensions(),
+                  "features": features.len(), "keyframes_matched": prepared.candidates.len(),
+                  "correspondences": pooled.uv_in_image.len(), "pnp": pnp},
+        "rayon_threads": rayon::current_num_threads(),
+        "stages_ms": stages,
+        "floor_ms": floor_ms,
+        "floor_note": "sum of the medians of posenet_predict (when --model), resample_gray, orb, matching and pnp; decode and choosing the keyframes excluded",
+    });
+    if let Some(out) = arg_str(args, "--out") {
+        let out = Path::new(out);
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        std::fs::write(out, serde_json::to_vec_pretty(&report)?)?;
+    }
+    Ok(report)
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -350,6 +1078,8 @@ async fn main() -> anyhow::Result<()> {
         Some("synthetic") => synthetic(&args).await?,
         Some("queries") => queries(&args).await?,
         Some("diagnose") => diagnose(&args).await?,
+        Some("correspondences") => correspondences(&args).await?,
+        Some("floor") => floor(&args).await?,
         Some("import") => {
             let dataset = PathBuf::from(
                 args.get(1)
@@ -362,7 +1092,7 @@ async fn main() -> anyhow::Result<()> {
                    "threads": threads, "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}})
         }
         _ => anyhow::bail!(
-            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D]"
+            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D] | bench correspondences (KEYFRAMES QUERIES | --synthetic) --out FILE | bench floor (KEYFRAMES QUERIES | --synthetic) [--model FILE] [--out FILE]"
         ),
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
