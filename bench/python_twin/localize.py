@@ -582,14 +582,20 @@ class _Rng:
         return z ^ (z >> 31)
 
 
-def _inliers(r, t, k, points, uv, threshold):
-    p = points @ r.T + t
-    z = p[:, 2]
+def _inlier_masks(rs, ts, k, points, uv, threshold):
+    """Per pose (rs: h x 3 x 3, ts: h x 3), which correspondences reproject within `threshold`
+    pixels in front of the camera: h x n booleans."""
+    p = points @ rs.transpose(0, 2, 1) + ts[:, None, :]
+    z = p[..., 2]
     front = z > 1e-9
     zs = np.where(front, z, 1.0)
-    du = k.fx * p[:, 0] / zs + k.cx - uv[:, 0]
-    dv = k.fy * p[:, 1] / zs + k.cy - uv[:, 1]
-    return np.nonzero(front & (du * du + dv * dv <= threshold * threshold))[0]
+    du = k.fx * p[..., 0] / zs + k.cx - uv[:, 0]
+    dv = k.fy * p[..., 1] / zs + k.cy - uv[:, 1]
+    return front & (du * du + dv * dv <= threshold * threshold)
+
+
+def _inliers(r, t, k, points, uv, threshold):
+    return np.nonzero(_inlier_masks(r[None], t[None], k, points, uv, threshold)[0])[0]
 
 
 def _refine_lm(rvec, tvec, points, uv, subset, kmat):
@@ -597,6 +603,18 @@ def _refine_lm(rvec, tvec, points, uv, subset, kmat):
         points[subset], uv[subset], kmat, None, rvec.copy(), tvec.copy(), criteria=LM_CRITERIA
     )
     return rvec, tvec
+
+
+def _well_spread(points, uv, a, b, c):
+    """Distinct, non-collinear 3D points (area > 1e-4) and image points over 2 px apart."""
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = points[a], points[b], points[c]
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    vx, vy, vz = cx - ax, cy - ay, cz - az
+    area = math.sqrt((uy * vz - uz * vy) ** 2 + (uz * vx - ux * vz) ** 2 + (ux * vy - uy * vx) ** 2)
+    if not area > 1e-4:
+        return False
+    (pa, qa), (pb, qb), (pc, qc) = uv[a], uv[b], uv[c]
+    return math.hypot(pa - pb, qa - qb) > 2.0 and math.hypot(pa - pc, qa - qc) > 2.0 and math.hypot(pb - pc, qb - qc) > 2.0
 
 
 def solve_pnp_lo_ransac(points_in_world, uv, k):
@@ -611,6 +629,7 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
     points = points_in_world - centre
     kmat = k.matrix()
     rng = _Rng(0xB1A7_10C0 ^ n)
+    plain_points, plain_uv = points.tolist(), uv.tolist()  # the sample checks in plain floats
     best = None  # (rvec, tvec, r, inliers)
     needed = PNP_ITERATIONS
     iterations = 0
@@ -619,21 +638,25 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
         a, b, c = (rng.next_u64() % n for _ in range(3))
         if a == b or a == c or b == c:
             continue
-        area = np.linalg.norm(np.cross(points[b] - points[a], points[c] - points[a]))
-        if not (area > 1e-4 and np.linalg.norm(uv[a] - uv[b]) > 2.0
-                and np.linalg.norm(uv[a] - uv[c]) > 2.0 and np.linalg.norm(uv[b] - uv[c]) > 2.0):
+        if not _well_spread(plain_points, plain_uv, a, b, c):
             continue
         sample = [a, b, c]
         try:
             count, rvecs, tvecs = cv2.solveP3P(points[sample], uv[sample], kmat, None, cv2.SOLVEPNP_AP3P)
         except cv2.error:
             continue
-        for i in range(min(max(count, 0), len(rvecs))):
-            rvec, tvec = rvecs[i], tvecs[i]
-            r = cv2.Rodrigues(rvec)[0]
-            inliers = _inliers(r, tvec.ravel(), k, points, uv, PNP_THRESHOLD_PX)
-            if len(inliers) < 4 or (best is not None and len(inliers) <= len(best[3])):
+        h = min(max(count, 0), len(rvecs))
+        if h == 0:
+            continue
+        # Score the sample's poses in one go; then take them in turn, as the Rust loop does.
+        rs = np.array([cv2.Rodrigues(rvecs[i])[0] for i in range(h)])
+        masks = _inlier_masks(rs, np.array([tvecs[i].ravel() for i in range(h)]), k, points, uv, PNP_THRESHOLD_PX)
+        counts = np.count_nonzero(masks, axis=1)
+        for i in range(h):
+            if counts[i] < 4 or (best is not None and counts[i] <= len(best[3])):
                 continue
+            rvec, tvec, r = rvecs[i], tvecs[i], rs[i]
+            inliers = np.nonzero(masks[i])[0]
             if PNP_REFINE:
                 for _ in range(3):
                     try:
