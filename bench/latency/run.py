@@ -446,6 +446,18 @@ end
 
 
 def load_test(service, script, concurrency, duration):
+    """One wrk run; a run in which no request completed is repeated (after the service is idle
+    again) with twice the duration, up to 4 times as long, so that a loaded machine still gives
+    a number."""
+    for factor in (1, 2, 4):
+        result = wrk(service, script, concurrency, duration * factor)
+        if result["requests"] > 0:
+            break
+        service.wait_idle()
+    return result
+
+
+def wrk(service, script, concurrency, duration):
     command = ["wrk", "-t", "1", "-c", str(concurrency), "-d", f"{max(1, round(duration))}s", "--timeout", "120s",
                "-s", str(script), service.base]
     done = subprocess.run(command, capture_output=True, text=True)
