@@ -27,7 +27,7 @@ posenet-v1 ONNX file. The run:
 --keyframe-photos N also sends N keyframe images (evenly spaced) as photos; with
 --keyframe-prior-offset M they carry a prior M metres and 10 degrees off their true pose (an
 app's last fix), so that they refine however good the PoseNet model is. --smoke uses demo/
-(3 queries, 3 keyframe photos with a 0.3 m prior), 2-second load tests and --repeats 1.
+(3 queries, 3 keyframe photos with a 0.3 m prior, --png), 2-second load tests and --repeats 1.
 """
 
 from __future__ import annotations
@@ -73,8 +73,14 @@ def percentiles(values):
         return None
     v = np.sort(np.asarray(values, dtype=float))
     pick = lambda p: float(v[min(len(v) - 1, max(0, math.ceil(p / 100 * len(v)) - 1))])  # noqa: E731
-    return {"p50": pick(50), "p95": pick(95), "p99": pick(99), "mean": float(v.mean()),
-            "max": float(v[-1]), "n": len(v)}
+    return {
+        "p50": pick(50),
+        "p95": pick(95),
+        "p99": pick(99),
+        "mean": float(v.mean()),
+        "max": float(v[-1]),
+        "n": len(v),
+    }
 
 
 def proc_status(pid, key):
@@ -93,8 +99,11 @@ def descendants(pid):
     while todo:
         p = todo.pop()
         try:
-            kids = [int(c) for t in os.listdir(f"/proc/{p}/task")
-                    for c in Path(f"/proc/{p}/task/{t}/children").read_text().split()]
+            kids = [
+                int(c)
+                for t in os.listdir(f"/proc/{p}/task")
+                for c in Path(f"/proc/{p}/task/{t}/children").read_text().split()
+            ]
         except OSError:
             kids = []
         out += kids
@@ -114,12 +123,25 @@ def cpu_seconds(pids):
 
 
 def machine():
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    mem = next((int(line.split()[1]) for line in Path("/proc/meminfo").read_text().splitlines()
-                if line.startswith("MemTotal")), 0)
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
+    mem = next(
+        (
+            int(line.split()[1])
+            for line in Path("/proc/meminfo").read_text().splitlines()
+            if line.startswith("MemTotal")
+        ),
+        0,
+    )
     import cv2
     import onnxruntime
+
     return {
         "nproc": os.cpu_count(),
         "usable_cpus": len(os.sched_getaffinity(0)),
@@ -158,8 +180,14 @@ def rotate_about(q, axis, degrees):
     ax = np.asarray(axis, float) / np.linalg.norm(axis)
     w2, (x2, y2, z2) = math.cos(h), ax * math.sin(h)
     w1, x1, y1, z1 = q
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def photos_of(path, group, limit=None, every=None, prior_offset=None):
@@ -175,27 +203,56 @@ def photos_of(path, group, limit=None, every=None, prior_offset=None):
         k = {key: float(r[key]) if r.get(key) else float(cam[key]) for key in ("fx", "fy", "cx", "cy")}
         position = np.array([float(r[c]) for c in ("x", "y", "z")])
         q = np.array([float(r[c]) for c in ("qw", "qx", "qy", "qz")])
-        photo = {"name": r["name"], "group": group, "file": str(image_of(path, r["name"])),
-                 "intrinsics": k, "truth": {"position": position.tolist(), "orientation": (q / np.linalg.norm(q)).tolist()},
-                 "prior": None}
+        photo = {
+            "name": r["name"],
+            "group": group,
+            "file": str(image_of(path, r["name"])),
+            "intrinsics": k,
+            "truth": {"position": position.tolist(), "orientation": (q / np.linalg.norm(q)).tolist()},
+            "prior": None,
+        }
         if prior_offset is not None:
             off = position + prior_offset * np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
             qp = rotate_about(q / np.linalg.norm(q), [0.0, 1.0, 0.2], 10.0)
-            photo["prior"] = {"position": dict(zip("xyz", off.tolist())),
-                              "orientation": dict(zip(("qw", "qx", "qy", "qz"), qp.tolist()))}
+            photo["prior"] = {
+                "position": dict(zip("xyz", off.tolist(), strict=False)),
+                "orientation": dict(zip(("qw", "qx", "qy", "qz"), qp.tolist(), strict=False)),
+            }
         out.append(photo)
     return out
+
+
+def as_png(photos, folder):
+    """Re-encodes the JPEG photos losslessly as PNG in `folder` (EXIF orientation kept as stored:
+    the demo's photos have none)."""
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for photo in photos:
+        if not photo["file"].endswith(".png"):
+            path = folder / f"{photo['group']}-{photo['name']}.png"
+            image = cv2.imread(photo["file"], cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            cv2.imwrite(str(path), image)
+            photo["file"] = str(path)
 
 
 def multipart(photo, boundary):
     """The localize request's body: `image`, `intrinsics` and (when set) `prior`."""
     data = Path(photo["file"]).read_bytes()
     kind = "image/png" if photo["file"].endswith(".png") else "image/jpeg"
-    parts = [(f'Content-Disposition: form-data; name="image"; filename="{Path(photo["file"]).name}"\r\n'
-              f"Content-Type: {kind}\r\n\r\n").encode() + data,
-             b'Content-Disposition: form-data; name="intrinsics"\r\n\r\n' + json.dumps(photo["intrinsics"]).encode()]
+    parts = [
+        (
+            f'Content-Disposition: form-data; name="image"; filename="{Path(photo["file"]).name}"\r\n'
+            f"Content-Type: {kind}\r\n\r\n"
+        ).encode()
+        + data,
+        b'Content-Disposition: form-data; name="intrinsics"\r\n\r\n'
+        + json.dumps(photo["intrinsics"]).encode(),
+    ]
     if photo["prior"] is not None:
-        parts.append(b'Content-Disposition: form-data; name="prior"\r\n\r\n' + json.dumps(photo["prior"]).encode())
+        parts.append(
+            b'Content-Disposition: form-data; name="prior"\r\n\r\n' + json.dumps(photo["prior"]).encode()
+        )
     sep = f"--{boundary}\r\n".encode()
     return b"".join(sep + p + b"\r\n" for p in parts) + f"--{boundary}--\r\n".encode()
 
@@ -231,8 +288,10 @@ class Service:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise RuntimeError(f"{self.name} exited ({self.process.returncode}); see {self.log}:\n"
-                                   + Path(self.log).read_text()[-3000:])
+                raise RuntimeError(
+                    f"{self.name} exited ({self.process.returncode}); see {self.log}:\n"
+                    + Path(self.log).read_text()[-3000:]
+                )
             try:
                 if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
                     return
@@ -267,11 +326,23 @@ def start_rust(binary, tmp, cpu_workers):
     env = dict(os.environ)
     env.setdefault("ORT_DYLIB_PATH", str(ROOT / ".ort" / "lib" / "libonnxruntime.so"))
     (tmp / "work").mkdir(exist_ok=True)
-    command = [str(binary), "serve", "--bind", f"127.0.0.1:{port}", "--db", str(tmp / "bimloc.db"),
-               "--work-dir", str(tmp / "work"), "--cpu-workers", str(cpu_workers)]
+    command = [
+        str(binary),
+        "serve",
+        "--bind",
+        f"127.0.0.1:{port}",
+        "--db",
+        str(tmp / "bimloc.db"),
+        "--work-dir",
+        str(tmp / "work"),
+        "--cpu-workers",
+        str(cpu_workers),
+    ]
     log = tmp / "rust.log"
-    process = subprocess.Popen(command, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
-                               stdin=subprocess.DEVNULL)
+    with open(log, "wb") as out:  # the child keeps its own descriptor
+        process = subprocess.Popen(
+            command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+        )
     service = Service("rust", f"http://127.0.0.1:{port}", process, log)
     service.command = command
     service.wait_healthy()
@@ -281,11 +352,25 @@ def start_rust(binary, tmp, cpu_workers):
 def start_twin(db, tmp, workers, pnp):
     port = free_port()
     env = dict(os.environ, BIMLOC_TWIN_DB=str(db), BIMLOC_TWIN_PNP=pnp)
-    command = [sys.executable, "-m", "uvicorn", "twin:app", "--app-dir", str(TWIN_DIR), "--host",
-               "127.0.0.1", "--port", str(port), "--workers", str(workers)]
+    command = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "twin:app",
+        "--app-dir",
+        str(TWIN_DIR),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--workers",
+        str(workers),
+    ]
     log = tmp / "twin.log"
-    process = subprocess.Popen(command, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
-                               stdin=subprocess.DEVNULL)
+    with open(log, "wb") as out:  # the child keeps its own descriptor
+        process = subprocess.Popen(
+            command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+        )
     service = Service("twin", f"http://127.0.0.1:{port}", process, log)
     service.command = command
     service.wait_healthy()
@@ -354,10 +439,17 @@ def copy_db(src, dst):
 
 def localize(client, project, body, boundary):
     started = time.perf_counter()
-    res = client.post(f"/v1/projects/{project}/localize", content=body,
-                      headers={"content-type": f"multipart/form-data; boundary={boundary}"})
+    res = client.post(
+        f"/v1/projects/{project}/localize",
+        content=body,
+        headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+    )
     ms = (time.perf_counter() - started) * 1000
-    return res.status_code, (res.json() if res.headers.get("content-type", "").startswith("application/json") else None), ms
+    return (
+        res.status_code,
+        (res.json() if res.headers.get("content-type", "").startswith("application/json") else None),
+        ms,
+    )
 
 
 def sequential(services, photos, bodies, boundary, project, repeats, warmup):
@@ -369,7 +461,7 @@ def sequential(services, photos, bodies, boundary, project, repeats, warmup):
         s.wait_idle()
     records = []
     for rep in range(repeats):
-        for photo, body in zip(photos, bodies):
+        for photo, body in zip(photos, bodies, strict=False):
             rec = {"photo": photo["name"], "group": photo["group"], "repeat": rep}
             for s in services:
                 status, answer, ms = localize(clients[s.name], project, body, boundary)
@@ -404,23 +496,35 @@ def summarize(records, photos, name):
 
 def agreement(records):
     """How far apart the two services' answers are, per photo (first repeat)."""
-    both, coarse, same_flag = [], [], 0
-    first = [r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r["twin"]["status"] == 200]
+    both, coarse, same_flag, same_corr = [], [], 0, 0
+    first = [
+        r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r["twin"]["status"] == 200
+    ]
     for r in first:
         a, b = r["rust"]["answer"], r["twin"]["answer"]
         same_flag += a["refined"] == b["refined"]
+        same_corr += a["correspondences"] == b["correspondences"]
         coarse.append(pose_apart(a, b, "coarse_pose"))
         if a["refined"] and b["refined"]:
             both.append((r["photo"],) + pose_apart(a, b) + (a["inliers"], b["inliers"]))
     return {
         "photos": len(first),
         "same_refined_flag": same_flag,
+        "same_correspondences": same_corr,
         "refined_by_both": len(both),
         "position_apart_m": percentiles([x[1] for x in both]),
         "rotation_apart_deg": percentiles([x[2] for x in both]),
         "coarse_position_apart_m": percentiles([x[0] for x in coarse]),
-        "per_photo": [{"photo": x[0], "position_apart_m": x[1], "rotation_apart_deg": x[2],
-                       "inliers_rust": x[3], "inliers_twin": x[4]} for x in both],
+        "per_photo": [
+            {
+                "photo": x[0],
+                "position_apart_m": x[1],
+                "rotation_apart_deg": x[2],
+                "inliers_rust": x[3],
+                "inliers_twin": x[4],
+            }
+            for x in both
+        ],
     }
 
 
@@ -438,9 +542,12 @@ request = function()
 end
 done = function(summary, latency, requests)
   local e = summary.errors
-  io.write(string.format('WRK_JSON {"requests": %%d, "duration_us": %%d, "errors": {"connect": %%d, "read": %%d, "write": %%d, "status": %%d, "timeout": %%d}, "latency_us": {"min": %%f, "mean": %%f, "p50": %%f, "p95": %%f, "p99": %%f, "max": %%f}}\n',
+  io.write(string.format('WRK_JSON {"requests": %%d, "duration_us": %%d, '
+    .. '"errors": {"connect": %%d, "read": %%d, "write": %%d, "status": %%d, "timeout": %%d}, '
+    .. '"latency_us": {"min": %%f, "mean": %%f, "p50": %%f, "p95": %%f, "p99": %%f, "max": %%f}}\n',
     summary.requests, summary.duration, e.connect, e.read, e.write, e.status, e.timeout,
-    latency.min, latency.mean, latency:percentile(50), latency:percentile(95), latency:percentile(99), latency.max))
+    latency.min, latency.mean, latency:percentile(50), latency:percentile(95),
+    latency:percentile(99), latency.max))
 end
 """
 
@@ -458,8 +565,20 @@ def load_test(service, script, concurrency, duration):
 
 
 def wrk(service, script, concurrency, duration):
-    command = ["wrk", "-t", "1", "-c", str(concurrency), "-d", f"{max(1, round(duration))}s", "--timeout", "120s",
-               "-s", str(script), service.base]
+    command = [
+        "wrk",
+        "-t",
+        "1",
+        "-c",
+        str(concurrency),
+        "-d",
+        f"{max(1, round(duration))}s",
+        "--timeout",
+        "120s",
+        "-s",
+        str(script),
+        service.base,
+    ]
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
@@ -467,7 +586,7 @@ def wrk(service, script, concurrency, duration):
     line = next((x for x in out.splitlines() if x.startswith("WRK_JSON ")), None)
     if line is None:
         raise RuntimeError(f"wrk printed no summary:\n{out}")
-    r = json.loads(line[len("WRK_JSON "):])
+    r = json.loads(line[len("WRK_JSON ") :])
     seconds = r["duration_us"] / 1e6
     ok = r["requests"] - r["errors"]["status"]
     lat = r["latency_us"]
@@ -498,10 +617,13 @@ def peak_rss(service, workers_only):
     workers = [p for p in children if "spawn_main" in cmdline(p)]
     others = [p for p in children if p not in workers]
     hwm = lambda pids: [v for v in (proc_status(p, "VmHWM") for p in pids) if v is not None]  # noqa: E731
-    return {"peak_rss_mib": sum(hwm(workers)), "peak_rss_mib_per_worker": hwm(workers),
-            "peak_rss_mib_supervisor": proc_status(service.process.pid, "VmHWM"),
-            "peak_rss_mib_helpers": sum(hwm(others)),
-            "rss_now_mib": sum(proc_status(p, "VmRSS") or 0 for p in workers)}
+    return {
+        "peak_rss_mib": sum(hwm(workers)),
+        "peak_rss_mib_per_worker": hwm(workers),
+        "peak_rss_mib_supervisor": proc_status(service.process.pid, "VmHWM"),
+        "peak_rss_mib_helpers": sum(hwm(others)),
+        "rss_now_mib": sum(proc_status(p, "VmRSS") or 0 for p in workers),
+    }
 
 
 # --- the report -----------------------------------------------------------------------------
@@ -509,14 +631,18 @@ def peak_rss(service, workers_only):
 
 def table(result):
     r, t = result["services"]["rust"], result["services"]["twin"]
+    imp = result["import"]
     fmt = lambda x, d=1: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
-    lines = [f"# bimloc latency: {result['name']}  ({result['machine']['nproc']} cores, "
-             f"{result['machine']['cpu_model']}, load {result['machine']['loadavg_at_start'][0]:.2f} at start)",
-             f"import: {result['import']['keyframes']} keyframes, {fmt(result['import']['keyframes_per_s_server'])} keyframes/s "
-             f"(server), {fmt(result['import']['keyframes_per_s_client'])} keyframes/s (client, upload included)",
-             f"photos: {r['sequential']['photos']} x {result['config']['repeats']}; twin: {t['workers']} uvicorn workers, PnP {t['pnp']}",
-             "",
-             f"{'':26}{'rust':>12}{'twin':>12}{'rust/twin':>11}"]
+    lines = [
+        f"# bimloc latency: {result['name']}  ({result['machine']['nproc']} cores, "
+        f"{result['machine']['cpu_model']}, load {result['machine']['loadavg_at_start'][0]:.2f} at start)",
+        f"import: {imp['keyframes']} keyframes, {fmt(imp['keyframes_per_s_server'])} keyframes/s (server), "
+        f"{fmt(imp['keyframes_per_s_client'])} keyframes/s (client, upload included)",
+        f"photos: {r['sequential']['photos']} x {result['config']['repeats']}; "
+        f"twin: {t['workers']} uvicorn workers, PnP {t['pnp']}",
+        "",
+        f"{'':26}{'rust':>12}{'twin':>12}{'rust/twin':>11}",
+    ]
 
     def row(label, a, b, d=1):
         ratio = f"{a / b:.3f}" if a is not None and b not in (None, 0) else "-"
@@ -529,46 +655,66 @@ def table(result):
         row(f"  server {st} p50 ms", a and a["p50"], b and b["p50"])
     row("refined (of photos)", r["sequential"]["refined"], t["sequential"]["refined"], 0)
     row("failed", r["sequential"]["failed"], t["sequential"]["failed"], 0)
-    for a, b in zip(r["load"], t["load"]):
+    for a, b in zip(r["load"], t["load"], strict=False):
         row(f"c={a['concurrency']} requests/s", a["requests_per_s"], b["requests_per_s"], 2)
         row(f"c={a['concurrency']} latency p50 ms", a["latency_ms"]["p50"], b["latency_ms"]["p50"])
         row(f"c={a['concurrency']} latency p99 ms", a["latency_ms"]["p99"], b["latency_ms"]["p99"])
     row("peak RSS MiB", r["memory"]["peak_rss_mib"], t["memory"]["peak_rss_mib"])
     ag = result["agreement"]
     lines.append("")
-    lines.append(f"agreement: {ag['refined_by_both']} photos refined by both, same refined flag on "
-                 f"{ag['same_refined_flag']} of {ag['photos']}; poses apart median "
-                 f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
-                 f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
-                 f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m")
+    lines.append(
+        f"agreement: {ag['refined_by_both']} photos refined by both, same refined flag on "
+        f"{ag['same_refined_flag']} of {ag['photos']}; poses apart median "
+        f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
+        f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
+        f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m"
+    )
     return "\n".join(lines)
 
 
 def default_binary():
-    for candidate in (os.environ.get("BIMLOC_BIN"), ROOT / "target/release/bimloc", ROOT / "target/debug/bimloc"):
+    for candidate in (
+        os.environ.get("BIMLOC_BIN"),
+        ROOT / "target/release/bimloc",
+        ROOT / "target/debug/bimloc",
+    ):
         if candidate and Path(candidate).is_file():
             return Path(candidate)
     raise SystemExit("no bimloc binary: build one (cargo build --release --bin bimloc) or pass --bin")
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("keyframes", nargs="?", type=Path, help="keyframe dataset (directory or archive)")
     ap.add_argument("queries", nargs="?", type=Path, help="query dataset directory (role queries)")
     ap.add_argument("model", nargs="?", type=Path, help="posenet-v1 ONNX model")
     ap.add_argument("--name", help="results name: bench/results/latency-NAME.json")
     ap.add_argument("--out", type=Path, help="results file (default bench/results/latency-NAME.json)")
-    ap.add_argument("--bin", type=Path, help="bimloc binary (default $BIMLOC_BIN, target/release, target/debug)")
+    ap.add_argument(
+        "--bin", type=Path, help="bimloc binary (default $BIMLOC_BIN, target/release, target/debug)"
+    )
     ap.add_argument("--smoke", action="store_true", help="seconds-long run on demo/")
     ap.add_argument("--max-queries", type=int, help="use the first N query photos only")
     ap.add_argument("--keyframe-photos", type=int, default=0, help="also send N keyframe images as photos")
-    ap.add_argument("--keyframe-prior-offset", type=float, help="send keyframe photos with a prior this many metres (and 10 deg) off")
+    ap.add_argument(
+        "--keyframe-prior-offset",
+        type=float,
+        help="send keyframe photos with a prior this many metres (and 10 deg) off",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="sequential passes over the photos")
     ap.add_argument("--concurrency", default="1,2,4,8", help="wrk concurrency levels")
     ap.add_argument("--duration", type=int, default=20, help="seconds per wrk run")
-    ap.add_argument("--twin-workers", type=int, default=os.cpu_count(), help="uvicorn worker processes (default: cores)")
+    ap.add_argument(
+        "--twin-workers", type=int, default=os.cpu_count(), help="uvicorn worker processes (default: cores)"
+    )
     ap.add_argument("--twin-pnp", default="lo-ransac", choices=("lo-ransac", "opencv"))
+    ap.add_argument(
+        "--png",
+        action="store_true",
+        help="send JPEG photos re-encoded losslessly as PNG (both services then decode the same pixels)",
+    )
     ap.add_argument("--keep", action="store_true", help="keep the temporary directory (databases, logs)")
     args = ap.parse_args(argv)
     if args.smoke:
@@ -580,7 +726,7 @@ def main(argv=None):
         args.keyframe_photos = args.keyframe_photos or 3
         if args.keyframe_prior_offset is None:
             args.keyframe_prior_offset = 0.3
-        args.repeats, args.duration = 1, 2
+        args.repeats, args.duration, args.png = 1, 2, True
     if not (args.keyframes and args.queries and args.model):
         ap.error("give KEYFRAMES QUERIES MODEL, or --smoke")
     args.name = args.name or args.keyframes.name
@@ -595,10 +741,14 @@ def main(argv=None):
         kf_dir = args.keyframes if args.keyframes.is_dir() else None
         if kf_dir is None:
             ap.error("--keyframe-photos needs KEYFRAMES as a directory")
-        photos += photos_of(kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset)
+        photos += photos_of(
+            kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset
+        )
     boundary = "bimloc-bench-" + uuid.uuid4().hex
-    bodies = [multipart(p, boundary) for p in photos]
     tmp = Path(tempfile.mkdtemp(prefix="bimloc-latency-"))
+    if args.png:
+        as_png(photos, tmp / "photos")
+    bodies = [multipart(p, boundary) for p in photos]
     services = []
     try:
         print(f"rust: {binary}; temporary files in {tmp}", file=sys.stderr)
@@ -606,14 +756,18 @@ def main(argv=None):
         services.append(rust)
         imported, model_info = set_up_rust(rust, args.keyframes, args.model, tmp, project)
         rust_after_import = peak_rss(rust, False)
-        print(f"imported {imported['keyframes']} keyframes in {imported['server_seconds']:.2f} s", file=sys.stderr)
+        print(
+            f"imported {imported['keyframes']} keyframes in {imported['server_seconds']:.2f} s",
+            file=sys.stderr,
+        )
         copy_db(tmp / "bimloc.db", tmp / "twin.db")
         twin = start_twin(tmp / "twin.db", tmp, args.twin_workers, args.twin_pnp)
         services.append(twin)
 
         print(f"localizing {len(photos)} photos x {args.repeats} on both", file=sys.stderr)
-        records = sequential(services, photos, bodies, boundary, project, args.repeats,
-                             warmup=max(2, 2 * args.twin_workers))
+        records = sequential(
+            services, photos, bodies, boundary, project, args.repeats, warmup=max(2, 2 * args.twin_workers)
+        )
 
         # Load tests: photos without a prior only (the queries), cycling.
         load_photos = [i for i, p in enumerate(photos) if p["prior"] is None] or list(range(len(photos)))
@@ -623,8 +777,14 @@ def main(argv=None):
             path.write_bytes(bodies[i])
             paths.append(path)
         script = tmp / "localize.lua"
-        script.write_text(LUA % {"paths": ", ".join(json.dumps(str(p)) for p in paths), "boundary": boundary,
-                                 "path": f"/v1/projects/{project}/localize"})
+        script.write_text(
+            LUA
+            % {
+                "paths": ", ".join(json.dumps(str(p)) for p in paths),
+                "boundary": boundary,
+                "path": f"/v1/projects/{project}/localize",
+            }
+        )
         load = {"rust": [], "twin": []}
         for c in levels:
             for s in services:
@@ -633,8 +793,10 @@ def main(argv=None):
                 load[s.name].append(load_test(s, script, c, args.duration))
         for s in services:
             s.wait_idle()
-        memory = {"rust": dict(peak_rss(rust, False), after_import=rust_after_import),
-                  "twin": peak_rss(twin, True)}
+        memory = {
+            "rust": dict(peak_rss(rust, False), after_import=rust_after_import),
+            "twin": peak_rss(twin, True),
+        }
     finally:
         for s in services:
             s.stop()
@@ -648,38 +810,94 @@ def main(argv=None):
         "command": [sys.executable, *sys.argv] if argv is None else ["run.py", *argv],
         "machine": facts,
         "config": {
-            "keyframes": str(args.keyframes), "queries": str(args.queries), "model": str(args.model),
-            "model_sha256": model_info.get("sha256"), "photos": len(photos),
-            "keyframe_photos": args.keyframe_photos, "keyframe_prior_offset_m": args.keyframe_prior_offset,
-            "repeats": args.repeats, "concurrency": levels, "duration_s": args.duration,
-            "load_test_photos": len(load_photos), "smoke": args.smoke,
+            "keyframes": str(args.keyframes),
+            "queries": str(args.queries),
+            "model": str(args.model),
+            "model_sha256": model_info.get("sha256"),
+            "photos": len(photos),
+            "keyframe_photos": args.keyframe_photos,
+            "keyframe_prior_offset_m": args.keyframe_prior_offset,
+            "repeats": args.repeats,
+            "concurrency": levels,
+            "duration_s": args.duration,
+            "load_test_photos": len(load_photos),
+            "photos_as_png": args.png,
+            "smoke": args.smoke,
         },
         "import": imported,
         "services": {
-            "rust": {"binary": str(binary), "build": "debug" if "/debug/" in str(binary) else "release",
-                     "command": rust.command, "cpu_workers": max(levels), "onnx_threads": 1,
-                     "sequential": summarize(records, photos, "rust"), "load": load["rust"],
-                     "memory": memory["rust"]},
-            "twin": {"command": twin.command, "workers": args.twin_workers, "pnp": args.twin_pnp,
-                     "onnx_threads": 1, "sequential": summarize(records, photos, "twin"),
-                     "load": load["twin"], "memory": memory["twin"]},
+            "rust": {
+                "binary": str(binary),
+                "build": "debug" if "/debug/" in str(binary) else "release",
+                "command": rust.command,
+                "cpu_workers": max(levels),
+                "onnx_threads": 1,
+                "sequential": summarize(records, photos, "rust"),
+                "load": load["rust"],
+                "memory": memory["rust"],
+            },
+            "twin": {
+                "command": twin.command,
+                "workers": args.twin_workers,
+                "pnp": args.twin_pnp,
+                "onnx_threads": 1,
+                "sequential": summarize(records, photos, "twin"),
+                "load": load["twin"],
+                "memory": memory["twin"],
+            },
         },
         "agreement": agreement(records),
-        "photos": [{"photo": r["photo"], "group": r["group"], "repeat": r["repeat"],
-                    **{s: {"status": r[s]["status"], "client_ms": r[s]["client_ms"],
-                           **({k: r[s]["answer"].get(k) for k in ("refined", "reason", "inliers", "correspondences", "pose", "coarse_pose", "timings_ms")}
-                              if r[s]["answer"] and r[s]["status"] == 200 else {"error": r[s]["answer"]})}
-                       for s in ("rust", "twin")}} for r in records],
+        "photos": [
+            {
+                "photo": r["photo"],
+                "group": r["group"],
+                "repeat": r["repeat"],
+                **{
+                    s: {
+                        "status": r[s]["status"],
+                        "client_ms": r[s]["client_ms"],
+                        **(
+                            {
+                                k: r[s]["answer"].get(k)
+                                for k in (
+                                    "refined",
+                                    "reason",
+                                    "inliers",
+                                    "correspondences",
+                                    "pose",
+                                    "coarse_pose",
+                                    "timings_ms",
+                                )
+                            }
+                            if r[s]["answer"] and r[s]["status"] == 200
+                            else {"error": r[s]["answer"]}
+                        ),
+                    }
+                    for s in ("rust", "twin")
+                },
+            }
+            for r in records
+        ],
     }
     rs, ts = result["services"]["rust"], result["services"]["twin"]
-    result["memory_ratio_rust_over_twin"] = (rs["memory"]["peak_rss_mib"] / ts["memory"]["peak_rss_mib"]
-                                            if rs["memory"]["peak_rss_mib"] and ts["memory"]["peak_rss_mib"] else None)
+    result["memory_ratio_rust_over_twin"] = (
+        rs["memory"]["peak_rss_mib"] / ts["memory"]["peak_rss_mib"]
+        if rs["memory"]["peak_rss_mib"] and ts["memory"]["peak_rss_mib"]
+        else None
+    )
     result["ratios"] = {
-        "latency_p50_rust_over_twin": rs["sequential"]["client_ms"]["p50"] / ts["sequential"]["client_ms"]["p50"],
-        "throughput_rust_over_twin": {str(a["concurrency"]): (a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None)
-                                      for a, b in zip(rs["load"], ts["load"])},
-        "load_latency_p50_rust_over_twin": {str(a["concurrency"]): a["latency_ms"]["p50"] / b["latency_ms"]["p50"]
-                                            for a, b in zip(rs["load"], ts["load"])},
+        "latency_p50_rust_over_twin": rs["sequential"]["client_ms"]["p50"]
+        / ts["sequential"]["client_ms"]["p50"],
+        "throughput_rust_over_twin": {
+            str(a["concurrency"]): (
+                a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None
+            )
+            for a, b in zip(rs["load"], ts["load"], strict=False)
+        },
+        "load_latency_p50_rust_over_twin": {
+            str(a["concurrency"]): a["latency_ms"]["p50"] / b["latency_ms"]["p50"]
+            for a, b in zip(rs["load"], ts["load"], strict=False)
+        },
         "peak_rss_rust_over_twin": result.pop("memory_ratio_rust_over_twin"),
     }
     out.parent.mkdir(parents=True, exist_ok=True)

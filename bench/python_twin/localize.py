@@ -212,7 +212,7 @@ def load_index(conn, set_id, project):
         (set_id,),
     ).fetchall()
     keyframes = []
-    for (kid, name, x, y, z, qw, qx, qy, qz, fx, fy, cx, cy, n, uv, desc, pts) in rows:
+    for kid, name, x, y, z, qw, qx, qy, qz, fx, fy, cx, cy, n, uv, desc, pts in rows:
         q = np.array([qw, qx, qy, qz])
         keyframes.append(
             Keyframe(
@@ -383,7 +383,9 @@ def _orient(img, orientation):
     if orientation == 4:
         return cv2.flip(img, 0)
     if orientation in (5, 7):
-        turned = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE if orientation == 5 else cv2.ROTATE_90_COUNTERCLOCKWISE)
+        turned = cv2.rotate(
+            img, cv2.ROTATE_90_CLOCKWISE if orientation == 5 else cv2.ROTATE_90_COUNTERCLOCKWISE
+        )
         return cv2.flip(turned, 1)
     return img
 
@@ -398,7 +400,9 @@ def _orient_intrinsics(k, width, height, orientation):
         return Intrinsics(k.fx, k.fy, w - 1.0 - k.cx, h - 1.0 - k.cy)
     if orientation == 8:
         return Intrinsics(k.fy, k.fx, k.cy, w - 1.0 - k.cx)
-    raise LocalizeError(422, "intrinsics_invalid", "intrinsics: the photo's EXIF orientation mirrors it; send it unmirrored")
+    raise LocalizeError(
+        422, "intrinsics_invalid", "intrinsics: the photo's EXIF orientation mirrors it; send it unmirrored"
+    )
 
 
 def decode(data, given):
@@ -417,7 +421,11 @@ def decode(data, given):
         raise LocalizeError(422, "image_invalid", "the image cannot be decoded")
     width, height, exif = header
     if width * height > MAX_PHOTO_PIXELS:
-        raise LocalizeError(413, "image_too_large", f"the image is {width}x{height} pixels, more than the limit of {MAX_PHOTO_PIXELS} pixels")
+        raise LocalizeError(
+            413,
+            "image_too_large",
+            f"the image is {width}x{height} pixels, more than the limit of {MAX_PHOTO_PIXELS} pixels",
+        )
     orientation, focal_35mm = _tiff_tags(exif) if exif else (None, None)
     if orientation is not None and not 1 <= orientation <= 8:
         orientation = None
@@ -430,9 +438,13 @@ def decode(data, given):
         ok_focal = all(math.isfinite(v) and v > 0 for v in (given.fx, given.fy))
         ok_centre = (-0.5 <= given.cx < width - 0.5) and (-0.5 <= given.cy < height - 0.5)
         if not ok_focal:
-            raise LocalizeError(422, "intrinsics_invalid", "intrinsics: focal lengths must be finite and positive")
+            raise LocalizeError(
+                422, "intrinsics_invalid", "intrinsics: focal lengths must be finite and positive"
+            )
         if not ok_centre:
-            raise LocalizeError(422, "intrinsics_invalid", "intrinsics: principal point lies outside the image")
+            raise LocalizeError(
+                422, "intrinsics_invalid", "intrinsics: principal point lies outside the image"
+            )
         return Photo(rgb, _orient_intrinsics(given, width, height, orientation), "request")
     if focal_35mm:
         f = focal_35mm / FULL_FRAME_DIAGONAL_MM * math.hypot(up_w, up_h)
@@ -614,7 +626,11 @@ def _well_spread(points, uv, a, b, c):
     if not area > 1e-4:
         return False
     (pa, qa), (pb, qb), (pc, qc) = uv[a], uv[b], uv[c]
-    return math.hypot(pa - pb, qa - qb) > 2.0 and math.hypot(pa - pc, qa - qc) > 2.0 and math.hypot(pb - pc, qb - qc) > 2.0
+    return (
+        math.hypot(pa - pb, qa - qb) > 2.0
+        and math.hypot(pa - pc, qa - qc) > 2.0
+        and math.hypot(pb - pc, qb - qc) > 2.0
+    )
 
 
 def solve_pnp_lo_ransac(points_in_world, uv, k):
@@ -636,7 +652,7 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
     while iterations < min(needed, PNP_ITERATIONS):
         iterations += 1
         a, b, c = (rng.next_u64() % n for _ in range(3))
-        if a == b or a == c or b == c:
+        if a in (b, c) or b == c:
             continue
         if not _well_spread(plain_points, plain_uv, a, b, c):
             continue
@@ -650,7 +666,9 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
             continue
         # Score the sample's poses in one go; then take them in turn, as the Rust loop does.
         rs = np.array([cv2.Rodrigues(rvecs[i])[0] for i in range(h)])
-        masks = _inlier_masks(rs, np.array([tvecs[i].ravel() for i in range(h)]), k, points, uv, PNP_THRESHOLD_PX)
+        masks = _inlier_masks(
+            rs, np.array([tvecs[i].ravel() for i in range(h)]), k, points, uv, PNP_THRESHOLD_PX
+        )
         counts = np.count_nonzero(masks, axis=1)
         for i in range(h):
             if counts[i] < 4 or (best is not None and counts[i] <= len(best[3])):
@@ -695,8 +713,14 @@ def solve_pnp_opencv(points_in_world, uv, k):
     points = points_in_world - centre
     kmat = k.matrix()
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        points, uv, kmat, None, iterationsCount=PNP_ITERATIONS, reprojectionError=PNP_THRESHOLD_PX,
-        confidence=PNP_CONFIDENCE, flags=cv2.SOLVEPNP_AP3P,
+        points,
+        uv,
+        kmat,
+        None,
+        iterationsCount=PNP_ITERATIONS,
+        reprojectionError=PNP_THRESHOLD_PX,
+        confidence=PNP_CONFIDENCE,
+        flags=cv2.SOLVEPNP_AP3P,
     )
     if not ok or inliers is None or len(inliers) < 4:
         return None
@@ -714,8 +738,10 @@ def _median_error(r, t, k, points, uv):
     z = p[:, 2]
     err = np.where(
         z > 1e-9,
-        np.hypot(k.fx * p[:, 0] / np.where(z > 1e-9, z, 1.0) + k.cx - uv[:, 0],
-                 k.fy * p[:, 1] / np.where(z > 1e-9, z, 1.0) + k.cy - uv[:, 1]),
+        np.hypot(
+            k.fx * p[:, 0] / np.where(z > 1e-9, z, 1.0) + k.cx - uv[:, 0],
+            k.fy * p[:, 1] / np.where(z > 1e-9, z, 1.0) + k.cy - uv[:, 1],
+        ),
         np.inf,
     )
     return float(np.sort(err)[len(err) // 2])
@@ -777,7 +803,7 @@ def refine(index, photo, coarse, top_k, max_features, pnp):
         uvs.append(uv_photo[q])
         points.append(kf.points_in_world[t])
         origin.append(np.full(len(q), k))
-        out["keyframes"].append({"id": kf.id, "name": kf.name, "matches": int(len(q)), "inliers": 0})
+        out["keyframes"].append({"id": kf.id, "name": kf.name, "matches": len(q), "inliers": 0})
     points_in_world = np.concatenate(points)
     uv_in_image = np.concatenate(uvs).astype(np.float64)
     origin = np.concatenate(origin)
@@ -800,7 +826,7 @@ def refine(index, photo, coarse, top_k, max_features, pnp):
     r, t, inliers, median_error = solution
     for k in origin[inliers]:
         out["keyframes"][k]["inliers"] += 1
-    out["inliers"] = int(len(inliers))
+    out["inliers"] = len(inliers)
     out["reprojection_error_px"] = median_error / scale
     out["pose"] = world_from_camera(r, t)
     return out
@@ -820,8 +846,15 @@ def space_at(spaces, position):
         return inside
 
     def area(poly):
-        return abs(sum(poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
-                       for i in range(len(poly)))) / 2.0
+        return (
+            abs(
+                sum(
+                    poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
+                    for i in range(len(poly))
+                )
+            )
+            / 2.0
+        )
 
     found = [s for s in spaces if s["z_min"] - 0.3 <= z <= s["z_max"] + 0.3 and contains(s["footprint"])]
     if not found:
@@ -845,8 +878,11 @@ def localize(index, image, intrinsics, prior, options, posenet, model_sha, pnp):
         raise LocalizeError(422, "no_coarse_pose", "the project has no PoseNet model; send a prior pose")
     coarse_ms = _ms(started)
     top_k = min(max(options["top_k"], 1), 64) if options.get("top_k") is not None else TOP_K
-    max_features = (min(max(options["max_features"], 100), 10_000)
-                    if options.get("max_features") is not None else MAX_FEATURES)
+    max_features = (
+        min(max(options["max_features"], 100), 10_000)
+        if options.get("max_features") is not None
+        else MAX_FEATURES
+    )
     if not options.get("refine", True):
         result = refine_failed("refine_disabled")
     elif index is None:
@@ -885,6 +921,14 @@ def localize(index, image, intrinsics, prior, options, posenet, model_sha, pnp):
 
 
 def refine_failed(reason):
-    return {"pose": None, "reason": reason, "inliers": 0, "correspondences": 0,
-            "reprojection_error_px": None, "keyframes": [], "features_ms": 0.0,
-            "matching_ms": 0.0, "pnp_ms": 0.0}
+    return {
+        "pose": None,
+        "reason": reason,
+        "inliers": 0,
+        "correspondences": 0,
+        "reprojection_error_px": None,
+        "keyframes": [],
+        "features_ms": 0.0,
+        "matching_ms": 0.0,
+        "pnp_ms": 0.0,
+    }

@@ -31,7 +31,7 @@ from fastapi.responses import JSONResponse
 from starlette.datastructures import UploadFile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import localize as loc  # noqa: E402
+import localize as loc
 
 MAX_IMAGE_BYTES = 32 << 20  # --max-image-bytes default
 MAX_FIELD_BYTES = 4096  # intrinsics, prior, options
@@ -89,7 +89,7 @@ def error(status, code, message):
     return JSONResponse({"error": {"code": code, "message": message}}, status_code=status)
 
 
-class Invalid(Exception):
+class InvalidFieldError(Exception):
     def __init__(self, message):
         self.message = message
 
@@ -98,19 +98,19 @@ def _json_field(name, text, required_keys, optional_keys=()):
     try:
         value = json.loads(text)
     except ValueError as e:
-        raise Invalid(f"{name}: {e}")
+        raise InvalidFieldError(f"{name}: {e}") from None
     if not isinstance(value, dict):
-        raise Invalid(f"{name}: expected an object")
+        raise InvalidFieldError(f"{name}: expected an object")
     unknown = set(value) - set(required_keys) - set(optional_keys)
     missing = set(required_keys) - set(value)
     if unknown or missing:
-        raise Invalid(f"{name}: unknown fields {sorted(unknown)}, missing fields {sorted(missing)}")
+        raise InvalidFieldError(f"{name}: unknown fields {sorted(unknown)}, missing fields {sorted(missing)}")
     return value
 
 
 def _number(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise Invalid(f"{name}: expected a number")
+        raise InvalidFieldError(f"{name}: expected a number")
     return float(v)
 
 
@@ -127,12 +127,12 @@ def parse_prior(text):
     position = np.array([_number("prior", p[k]) for k in ("x", "y", "z")])
     quat = np.array([_number("prior", q[k]) for k in ("qw", "qx", "qy", "qz")])
     if not np.all(np.isfinite(quat)):
-        raise Invalid("prior: quaternion has a non-finite component")
+        raise InvalidFieldError("prior: quaternion has a non-finite component")
     norm = float(np.linalg.norm(quat))
     if abs(norm - 1.0) > 0.05:
-        raise Invalid(f"prior: quaternion norm {norm} is not within 0.05 of 1")
+        raise InvalidFieldError(f"prior: quaternion norm {norm} is not within 0.05 of 1")
     if not np.all(np.isfinite(position)):
-        raise Invalid("prior: position must be finite")
+        raise InvalidFieldError("prior: position must be finite")
     return loc.Pose(position, quat / norm)
 
 
@@ -140,10 +140,10 @@ def parse_options(text):
     v = _json_field("options", text, (), ("refine", "top_k", "max_features", "store"))
     for key in ("top_k", "max_features"):
         if v.get(key) is not None and (isinstance(v[key], bool) or not isinstance(v[key], int) or v[key] < 0):
-            raise Invalid(f"options: {key} must be a non-negative integer")
+            raise InvalidFieldError(f"options: {key} must be a non-negative integer")
     for key in ("refine", "store"):
         if key in v and not isinstance(v[key], bool):
-            raise Invalid(f"options: {key} must be true or false")
+            raise InvalidFieldError(f"options: {key} must be true or false")
     return v
 
 
@@ -151,7 +151,7 @@ async def _text(value):
     if isinstance(value, UploadFile):
         data = await value.read()
         if len(data) > MAX_FIELD_BYTES:
-            raise Invalid("a JSON field is too long")
+            raise InvalidFieldError("a JSON field is too long")
         return data.decode("utf-8")
     return value
 
@@ -166,7 +166,7 @@ async def localize_photo(project: str, request: Request):
     """Same fields as the Rust service: `image` (JPEG/PNG), `intrinsics`, `prior`, `options`."""
     try:
         form = await request.form(max_part_size=MAX_IMAGE_BYTES)
-    except Exception as e:  # noqa: BLE001 (multipart errors come in several types)
+    except Exception as e:
         return error(400, "invalid_multipart", f"the body is not a valid multipart form: {e}")
     try:
         image = intrinsics = prior = None
@@ -182,7 +182,7 @@ async def localize_photo(project: str, request: Request):
             prior = parse_prior(await _text(form["prior"]))
         if "options" in form:
             options = parse_options(await _text(form["options"]))
-    except Invalid as e:
+    except InvalidFieldError as e:
         return error(400, "invalid_field", e.message)
     if not loc.project_exists(state.conn, project):
         return error(404, "project_not_found", f"no project with id {project!r}")
@@ -193,7 +193,11 @@ async def localize_photo(project: str, request: Request):
     if prior is None:
         sha = loc.model_sha256(state.conn, project)
         if sha is None:
-            return error(422, "no_coarse_pose", "the project has no PoseNet model: upload one (PUT .../model) or send a `prior` pose")
+            return error(
+                422,
+                "no_coarse_pose",
+                "the project has no PoseNet model: upload one (PUT .../model) or send a `prior` pose",
+            )
         posenet = state.posenet(project, sha)
     try:
         answer = loc.localize(index, image, intrinsics, prior, options, posenet, sha, state.pnp)

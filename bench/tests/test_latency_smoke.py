@@ -24,9 +24,10 @@ ORT_LIB = Path(os.environ.get("ORT_DYLIB_PATH") or ROOT / ".ort" / "lib" / "libo
 # Keyframe images sent with a prior 0.3 m / 10 deg off refine to their own pose (measured: within
 # 0.1 mm); a wrong frame convention or a broken stage is metres or degrees off, or not refined.
 TRUTH_M, TRUTH_DEG = 0.05, 1.0
-# Both services run the same algorithm on the same features: measured within 0.2 mm / 0.002 deg
-# on the demo's JPEG photos (the two JPEG decoders differ by a few grey levels); 0 on PNGs.
-APART_M, APART_DEG = 0.01, 0.1
+# Both services run the same algorithm on the same features and, with --png, on the same pixels:
+# measured 1e-8 m apart on the demo's keyframe images (the two OpenCV versions' descriptors
+# differ on 0.3 % of the keypoints, which may move a weak solution, but not these).
+APART_M, APART_DEG = 0.001, 0.01
 
 
 def service_binary() -> Path:
@@ -50,7 +51,10 @@ def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("latency") / "latency-smoke.json"
     done = subprocess.run(
         [sys.executable, str(RUN), "--smoke", "--bin", str(binary), "--out", str(out)],
-        capture_output=True, text=True, timeout=300, cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
     )
     assert done.returncode == 0, f"run.py --smoke failed:\n{done.stdout}\n{done.stderr}"
     assert "rust/twin" in done.stdout, done.stdout
@@ -89,7 +93,7 @@ def _error(answer, truth):
     p, o = answer["pose"]["position"], answer["pose"]["orientation"]
     dp = math.dist((p["x"], p["y"], p["z"]), truth["position"])
     q = [o["qw"], o["qx"], o["qy"], o["qz"]]
-    dot = min(1.0, abs(sum(a * b for a, b in zip(q, truth["orientation"]))))
+    dot = min(1.0, abs(sum(a * b for a, b in zip(q, truth["orientation"], strict=False))))
     return dp, math.degrees(2 * math.acos(dot))
 
 
@@ -105,20 +109,30 @@ def test_both_services_localize_the_keyframe_photos(smoke):
     for p in photos:
         for name in ("rust", "twin"):
             answer = p[name]
-            assert answer["status"] == 200 and answer["refined"], f"{name} did not refine {p['photo']}: {answer}"
+            assert answer["status"] == 200 and answer["refined"], (
+                f"{name} did not refine {p['photo']}: {answer}"
+            )
             dp, dr = _error(answer, truth[p["photo"]])
             assert dp < TRUTH_M and dr < TRUTH_DEG, f"{name} on {p['photo']}: {dp:.3f} m, {dr:.2f} deg off"
             assert answer["inliers"] >= 15
 
 
 def test_the_twin_agrees_with_the_service(smoke):
+    """The twin is only a fair comparator while it computes what the service computes: the same
+    coarse poses (PoseNet on the same pixels), the same correspondences and the same poses.
+    When the service's algorithm changes, bench/python_twin must follow."""
     agreement = smoke["agreement"]
+    drift = (
+        "the service and the twin no longer compute the same thing: if the service's localize "
+        "algorithm changed, port the change to bench/python_twin/localize.py. "
+    )
+    counts = [
+        (p["photo"], p["rust"]["correspondences"], p["twin"]["correspondences"]) for p in smoke["photos"]
+    ]
+    assert agreement["photos"] == 6
+    assert agreement["same_refined_flag"] == 6, drift + str(agreement)
+    assert agreement["same_correspondences"] >= 5, drift + f"(photo, rust, twin) correspondences: {counts}"
+    assert agreement["coarse_position_apart_m"]["max"] < 1e-6, agreement
     assert agreement["refined_by_both"] >= 3
     assert agreement["position_apart_m"]["max"] < APART_M, agreement
     assert agreement["rotation_apart_deg"]["max"] < APART_DEG, agreement
-    # Without a prior both run the same PoseNet on the same pixels (up to JPEG decoding).
-    queries = [p for p in smoke["photos"] if p["group"] == "queries"]
-    assert len(queries) == 3
-    for p in queries:
-        a, b = p["rust"]["coarse_pose"]["position"], p["twin"]["coarse_pose"]["position"]
-        assert math.dist(a.values(), b.values()) < 0.01, p
