@@ -419,6 +419,18 @@ fn timed<T>(
     Ok((times, last))
 }
 
+/// The machine's load (the 1, 5 and 15 minute load averages, Linux) and its cores: timings on
+/// a shared machine mean little without them.
+fn machine() -> serde_json::Value {
+    let load: Option<Vec<f64>> = std::fs::read_to_string("/proc/loadavg").ok().map(|s| {
+        s.split_whitespace()
+            .take(3)
+            .filter_map(|v| v.parse().ok())
+            .collect()
+    });
+    json!({"loadavg": load, "cpus": std::thread::available_parallelism().map(|n| n.get()).ok()})
+}
+
 fn stats(times: &[f64]) -> serde_json::Value {
     let mut t = times.to_vec();
     json!({"median_ms": percentile(&mut t, 0.5), "p10_ms": percentile(&mut t, 0.1),
@@ -646,18 +658,32 @@ fn case_json(
     }))
 }
 
+/// A photo to localize, with its truth and the prior it is sent with.
+struct PhotoQuery<'a> {
+    name: &'a str,
+    group: &'a str,
+    bytes: &'a [u8],
+    /// The intrinsics sent with it.
+    given: Intrinsics,
+    truth: WorldFromCamera,
+    prior: WorldFromCamera,
+}
+
 /// A localize photo's case: the service's steps up to PnP, plus the service's own answer to
 /// check that the steps are reproduced (same correspondences, same inliers).
 fn photo_case(
     index: &ProjectIndex,
-    name: &str,
-    group: &str,
-    bytes: &[u8],
-    given: Intrinsics,
-    truth: WorldFromCamera,
-    prior: WorldFromCamera,
+    query: &PhotoQuery<'_>,
     config: &LocalizeConfig,
 ) -> anyhow::Result<Case> {
+    let PhotoQuery {
+        name,
+        group,
+        bytes,
+        given,
+        truth,
+        prior,
+    } = *query;
     let photo = localize::photo::decode(bytes, Some(given), 80_000_000)?;
     let prepared = prepare(&photo, candidates(index, &photo, &prior, config), config);
     let features = vision::extract_orb(&prepared.gray, &photo_orb(index, config))?;
@@ -836,16 +862,16 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
             .expect("index");
         let mut variants = Vec::new();
         for (i, q) in synthetic_queries(&room, queries)?.into_iter().enumerate() {
-            let case = photo_case(
-                &index,
-                &format!("synthetic-q{i:03}"),
-                "synthetic",
-                &q.jpeg,
-                PHOTO_K,
-                q.truth,
-                q.prior,
-                &config,
-            )?;
+            let name = format!("synthetic-q{i:03}");
+            let query = PhotoQuery {
+                name: &name,
+                group: "synthetic",
+                bytes: &q.jpeg,
+                given: PHOTO_K,
+                truth: q.truth,
+                prior: q.prior,
+            };
+            let case = photo_case(&index, &query, &config)?;
             variants.extend(outlier_variants(
                 &case,
                 &fractions,
@@ -873,16 +899,16 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
         let mut rng = Rng::new(7);
         for frame in set.frames.iter().step_by(arg(args, "--stride", 1).max(1)) {
             let prior = perturb(&frame.world_from_camera, &mut rng, prior_m, prior_deg);
-            cases.push(photo_case(
-                &index,
-                &frame.name,
-                &group,
-                &std::fs::read(&frame.rgb)?,
-                frame.intrinsics,
-                frame.world_from_camera,
+            let bytes = std::fs::read(&frame.rgb)?;
+            let query = PhotoQuery {
+                name: &frame.name,
+                group: &group,
+                bytes: &bytes,
+                given: frame.intrinsics,
+                truth: frame.world_from_camera,
                 prior,
-                &config,
-            )?);
+            };
+            cases.push(photo_case(&index, &query, &config)?);
         }
         source = json!({"keyframes": keyframes, "queries": query_dir,
                         "prior": {"max_m": prior_m, "max_deg": prior_deg, "seed": 7}});
@@ -906,6 +932,7 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
         "source": source,
         "localize_config": config,
         "repeat": repeat,
+        "machine_at_end": machine(),
         "cases": cases_json,
     });
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -920,6 +947,7 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
 
 /// `floor`: each stage of one photo's way alone, medians over `--repeat` runs.
 async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let started_on = machine();
     let repeat = arg(args, "--repeat", 50).max(1);
     let threads = arg(args, "--threads", 2);
     let config = LocalizeConfig::default();
@@ -1053,6 +1081,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     });
     let report = json!({
         "benchmark": "floor", "name": name, "source": source, "repeat": repeat,
+        "machine_at_start": started_on, "machine_at_end": machine(),
         "photo": {"size": photo.rgb.dimensions(), "resampled_to": prepared.gray.dimensions(),
                   "features": features.len(), "keyframes_matched": prepared.candidates.len(),
                   "correspondences": pooled.uv_in_image.len(), "pnp": pnp},

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -339,6 +340,13 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
+def _loadavg() -> list[float] | None:
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
 def fmt(v, digits=2) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -428,6 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         "dump": str(args.dump),
         "source": dump.get("source"),
         "settings": {**cfg, "centred": not args.no_centre, "repeat": args.repeat, "recall": {"m": RECALL[0], "deg": RECALL[1]}},
+        "machine": {"loadavg_at_end": _loadavg(), "cpus": os.cpu_count(), "dump": dump.get("machine_at_end")},
         "versions": {
             "opencv": cv2.__version__,
             "poselib": getattr(poselib, "__version__", None),
