@@ -52,11 +52,23 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
     if args.queries is not None:
         q = dataclasses.replace(q, count=args.queries)
         changed["queries"] = args.queries
+    query_camera = preset.query_camera
+    if getattr(args, "query_width", None):
+        base = query_camera or cam
+        qw = args.query_width
+        query_camera = CameraConfig(qw, round(qw * base.height / base.width), base.hfov_deg)
+        changed["query_width"] = qw
+    if getattr(args, "query_samples", None):
+        q = dataclasses.replace(q, render=dataclasses.replace(q.render, samples=args.query_samples))
+        changed["query_samples"] = args.query_samples
     seed = preset.seed if args.seed is None else args.seed
     if args.seed is not None:
         changed["seed"] = args.seed
     # queries follow the keyframe camera unless the preset gives them their own
-    return dataclasses.replace(preset, camera=cam, viewpoints=vp, queries=q, seed=seed), changed
+    return (
+        dataclasses.replace(preset, camera=cam, query_camera=query_camera, viewpoints=vp, queries=q, seed=seed),
+        changed,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,6 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, help="override the preset's seed")
         p.add_argument("--width", type=int, help="override the image width (height keeps the aspect)")
         p.add_argument("--height", type=int, help="override the image height")
+        p.add_argument(
+            "--query-width",
+            type=int,
+            dest="query_width",
+            help="image width of the query photos (same field of view and aspect; default: the keyframes')",
+        )
+        p.add_argument(
+            "--query-samples", type=int, dest="query_samples", help="path-tracing samples per query pixel"
+        )
         p.add_argument("--spacing", type=float, help="override the viewpoint spacing (m)")
         p.add_argument("--offset", type=float, help="override the inward offset (m)")
         p.add_argument("--orientations", type=int, help="override the orientations per position")

@@ -3,7 +3,15 @@
 ORB needs visible, non-repetitive texture, and real buildings have it: plaster has trowel marks
 and stains, floors have planks, ceilings have acoustic tiles, doors have wood grain. Every
 material here is the IFC style's diffuse colour modulated by 3D noise, Voronoi and brick
-patterns (no UVs needed: IFC meshes have none). Two object properties make elements differ:
+patterns (no UVs needed: IFC meshes have none).
+
+The patterns are band-limited: no detail finer than about 3 cm (:data:`MAX_FREQUENCY`). A
+pixel of a 320x240 keyframe covers 1 cm of a wall 3 m away; detail finer than a few pixels
+aliases, and aliasing differs between two renderers (or two sample counts) of the same
+surface, so features on it never repeat between a keyframe and a photo. What ORB can match
+is the detail both see: centimetres to decimetres, stains and patches rather than grain.
+
+Two object properties make elements differ:
 
 * ``bimloc_seed`` (float) shifts the pattern, so two walls never show the same texture;
 * ``bimloc_tint`` (RGB) multiplies the colour, so two walls of one style differ slightly.
@@ -33,6 +41,9 @@ FAMILY_BY_CLASS = {
     "IfcFurnishingElement": "laminate",
     "IfcFurniture": "laminate",
 }
+
+#: Highest spatial frequency of any pattern, cycles per metre (scale x 2^detail of a noise).
+MAX_FREQUENCY = 32.0
 
 FAMILIES = ("plaster", "slab", "ceiling", "wood", "concrete", "metal", "paint", "laminate", "glass")
 
@@ -78,6 +89,7 @@ class _Builder:
     def noise(
         self, vector, scale: float, detail: float = 4.0, roughness: float = 0.55, distortion: float = 0.0
     ):
+        assert scale * 2.0**detail <= MAX_FREQUENCY, (scale, detail)
         n = self.node("ShaderNodeTexNoise")
         self.link(vector, n.inputs["Vector"])
         self.set(n, "Scale", scale)
@@ -87,6 +99,7 @@ class _Builder:
         return n.outputs["Fac"]
 
     def voronoi(self, vector, scale: float, feature: str = "F1"):
+        assert scale <= MAX_FREQUENCY, scale
         n = self.node("ShaderNodeTexVoronoi", feature=feature)
         self.link(vector, n.inputs["Vector"])
         self.set(n, "Scale", scale)
@@ -174,56 +187,58 @@ def build_material(
     bump_height = 0.0
     bump_src = None
     if family == "plaster":
-        # Trowelled plaster: fine grain, cloudy blotches and faint patch edges.
-        fine = b.noise(vec, 38.0, 6.0, 0.7)
-        blotch = b.noise(vec, 2.2, 4.0, 0.6)
-        cells = b.voronoi(vec, 5.0).outputs["Distance"]
-        value = b.math("ADD", b.remap(fine, 0.62, 1.22), b.remap(blotch, -0.2, 0.2))
-        value = b.math("ADD", value, b.remap(cells, -0.08, 0.08))
-        bump_src, bump_height = fine, 0.25
+        # Trowelled plaster: mottling, cloudy blotches and patch edges.
+        mottle = b.noise(vec, 8.0, 2.0, 0.6)
+        blotch = b.noise(vec, 2.2, 3.0, 0.6)
+        patches = b.voronoi(vec, 6.0).outputs["Color"]
+        patch = b.node("ShaderNodeRGBToBW")
+        b.link(patches, patch.inputs[0])
+        value = b.math("ADD", b.remap(mottle, 0.75, 1.1), b.remap(blotch, -0.15, 0.15))
+        value = b.math("ADD", value, b.remap(patch.outputs[0], -0.45, 0.45))
+        bump_src, bump_height = mottle, 0.15
     elif family == "slab":
         # Floors (seen from above) get planks, ceilings (below) acoustic tiles, edges concrete.
         sep_i = b.node("ShaderNodeSeparateXYZ")
         b.link(geo.outputs["Incoming"], sep_i.inputs[0])
         from_above = b.math("GREATER_THAN", sep_i.outputs["Z"], 0.0)
-        planks = b.brick(vec, 1.0, 0.004, 1.2, 0.16, 0.37)
-        grain = b.noise(vec, 24.0, 8.0, 0.7, 1.5)
+        planks = b.brick(vec, 1.0, 0.01, 1.2, 0.16, 0.37)
+        grain = b.noise(vec, 8.0, 2.0, 0.6, 1.5)
         floor = b.math("MULTIPLY", b.remap(planks.outputs["Fac"], 0.7, 1.05), b.remap(grain, 0.75, 1.2))
         tiles = b.brick(vec, 1.0, 0.012, 0.625, 0.625, 0.0)
-        speckle = b.noise(vec, 90.0, 2.0, 0.5)
-        ceiling = b.math("MULTIPLY", b.remap(tiles.outputs["Fac"], 0.75, 1.15), b.remap(speckle, 0.85, 1.12))
-        concrete = b.remap(b.noise(vec, 12.0, 6.0, 0.6), 0.75, 1.2)
+        speckle = b.noise(vec, 8.0, 2.0, 0.6)
+        ceiling = b.math("MULTIPLY", b.remap(tiles.outputs["Fac"], 0.75, 1.15), b.remap(speckle, 0.8, 1.15))
+        concrete = b.remap(b.noise(vec, 6.0, 2.0, 0.6), 0.72, 1.22)
         flat = b.mix_float(from_above, ceiling, floor)
         value = b.mix_float(horizontal, concrete, flat)
         bump_src, bump_height = speckle, 0.2
         roughness = b.mix_float(from_above, 0.9, 0.45)
     elif family == "ceiling":
         tiles = b.brick(vec, 1.0, 0.012, 0.625, 0.625, 0.0)
-        speckle = b.noise(vec, 90.0, 2.0, 0.5)
-        value = b.math("MULTIPLY", b.remap(tiles.outputs["Fac"], 0.75, 1.15), b.remap(speckle, 0.85, 1.12))
+        speckle = b.noise(vec, 8.0, 2.0, 0.6)
+        value = b.math("MULTIPLY", b.remap(tiles.outputs["Fac"], 0.75, 1.15), b.remap(speckle, 0.8, 1.15))
         bump_src, bump_height = speckle, 0.2
     elif family == "wood":
         wave = b.node("ShaderNodeTexWave", wave_type="BANDS", bands_direction="Z")
         b.link(vec, wave.inputs["Vector"])
         b.set(wave, "Scale", 6.0)
         b.set(wave, "Distortion", 9.0)
-        b.set(wave, "Detail", 3.0)
-        knots = b.noise(vec, 18.0, 4.0, 0.6)
+        b.set(wave, "Detail", 1.0)
+        knots = b.noise(vec, 8.0, 2.0, 0.6)
         value = b.math("MULTIPLY", b.remap(wave.outputs["Fac"], 0.75, 1.15), b.remap(knots, 0.85, 1.12))
         roughness, bump_src, bump_height = 0.5, knots, 0.1
     elif family == "concrete":
-        base = b.noise(vec, 9.0, 6.0, 0.6)
-        pores = b.voronoi(vec, 55.0).outputs["Distance"]
+        base = b.noise(vec, 4.0, 3.0, 0.6)
+        pores = b.voronoi(vec, 14.0).outputs["Distance"]
         value = b.math("MULTIPLY", b.remap(base, 0.72, 1.22), b.remap(pores, 0.85, 1.08))
         bump_src, bump_height = pores, 0.3
     elif family == "metal":
-        value = b.remap(b.noise(vec, 20.0, 3.0, 0.5), 0.85, 1.1)
+        value = b.remap(b.noise(vec, 8.0, 2.0, 0.5), 0.82, 1.12)
         roughness = 0.35
     elif family == "laminate":
-        value = b.remap(b.noise(vec, 30.0, 5.0, 0.6, 0.5), 0.8, 1.12)
+        value = b.remap(b.noise(vec, 8.0, 2.0, 0.6, 0.5), 0.78, 1.15)
         roughness = 0.4
     else:  # paint
-        value = b.remap(b.noise(vec, 45.0, 3.0, 0.5), 0.9, 1.06)
+        value = b.remap(b.noise(vec, 8.0, 2.0, 0.5), 0.82, 1.12)
         roughness = 0.5
 
     color = b.node("ShaderNodeVectorMath", operation="MULTIPLY")

@@ -7,9 +7,10 @@ like keyframes, to imitate the gap between renders and real images:
 
 * path-traced Cycles lighting (keyframes use the noise-free unlit look), with the room lights'
   power and colour temperature, and the daylight, changed per frame;
-* material variation: another seed for the per-element colour tints, twice as strong;
+* material variation: another seed for the per-element colour tints, twice as strong (the
+  surface patterns stay the keyframes': a photo shows the same walls, in other light);
 * sensor noise (Gaussian, per channel) and defocus blur, drawn per frame from the preset's
-  ranges, plus a small white-balance error.
+  ranges, and a camera's auto white balance (grey world) with a small residual error.
 
 Everything is drawn from generators seeded by the run's seed, so a run repeats exactly. The
 drawn parameters are written to ``poses.csv`` (extra columns, ignored by importers).
@@ -155,13 +156,16 @@ def write_queries_csv(views: Sequence[QueryView], path: str | Path) -> None:
 
 
 def degrade_photo(path: Path, view: QueryView, intrinsics: Intrinsics, seed: int, index: int) -> None:
-    """Blur, white-balance error and sensor noise, in place (deterministic per frame)."""
+    """Blur, auto white balance with a residual error, and sensor noise, in place
+    (deterministic per frame)."""
     rng = np.random.default_rng([seed, 104729, index])
     img = Image.open(path).convert("RGB")
     blur = view.blur_sigma * intrinsics.width / 640.0
     if blur > 0.05:
         img = img.filter(ImageFilter.GaussianBlur(radius=blur))
     a = np.asarray(img, dtype=np.float32)
+    # A camera's auto white balance (grey world), then its residual error.
+    a *= (a.mean() / np.maximum(a.reshape(-1, 3).mean(axis=0), 1.0))[None, None, :]
     a *= rng.uniform(0.93, 1.07, size=3)[None, None, :]
     a += rng.normal(0.0, view.noise_sigma, size=a.shape)
     out = np.clip(np.rint(a), 0, 255).astype(np.uint8)
@@ -171,7 +175,15 @@ def degrade_photo(path: Path, view: QueryView, intrinsics: Intrinsics, seed: int
 
 
 def query_look(preset) -> SceneLook:
-    return SceneLook(seed=preset.seed + 1, tint_strength=0.12, unlit=preset.queries.render.look == "unlit")
+    return SceneLook(
+        seed=preset.seed + 1,
+        pattern_seed=preset.seed,
+        tint_strength=0.12,
+        # The room lights are sized for the unlit keyframes' brightness; path-traced, they
+        # overexpose white walls (and clip their patterns) by about a stop and a half.
+        exposure=-1.5,
+        unlit=preset.queries.render.look == "unlit",
+    )
 
 
 def run(model, preset, out_dir: str | Path, overwrite: bool = False):

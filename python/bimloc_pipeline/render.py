@@ -59,6 +59,11 @@ class SceneLook:
     """What varies between a keyframe scene and a query scene."""
 
     seed: int = 0
+    """Seeds the per-element colour tints."""
+    pattern_seed: int | None = None
+    """Seeds the per-element surface patterns (``None``: :attr:`seed`). Queries change the tints
+    but must keep the keyframes' patterns: a wall is the same wall in a photo, only its colour
+    and light change, and the patterns are what ORB matches."""
     tint_strength: float = 0.06
     """Per-element colour jitter (relative)."""
     light_power_per_m2: float = 12.0
@@ -215,14 +220,21 @@ class BlenderScene:
         self.elements = model.elements
         labels = semantic_labels(self.elements)
         class_index = {c: int(i) for i, c in labels["classes"].items()}
-        rng = np.random.default_rng(look.seed)
+        pattern_seed = look.seed if look.pattern_seed is None else look.pattern_seed
+        # One draw sequence (pattern, tint, pattern, tint, ...) from the pattern seed, so the
+        # keyframes' patterns do not depend on the tint seed; other tints come from their own.
+        rng = np.random.default_rng(pattern_seed)
+        tint_rng = None if pattern_seed == look.seed else np.random.default_rng(look.seed)
         self.glass_objects = []
         self.lights = []
         materials: dict[tuple[str, str], object] = {}
         collection = self.scene.collection
         for el in self.elements:
             el_seed = float(rng.uniform(0.0, 100.0))
-            el_tint = 1.0 + look.tint_strength * rng.uniform(-1.0, 1.0, size=3)
+            el_jitter = rng.uniform(-1.0, 1.0, size=3)
+            if tint_rng is not None:
+                el_jitter = tint_rng.uniform(-1.0, 1.0, size=3)
+            el_tint = 1.0 + look.tint_strength * el_jitter
             for k, part in enumerate(el.parts):
                 family = family_for(el.ifc_class, part.style.is_glass)
                 key = (family, part.style.name)
@@ -246,11 +258,16 @@ class BlenderScene:
         self.label_object = self._label_mesh(bpy, class_index)
         collection.objects.link(self.label_object)
         self.light_base: list[float] = []
+        raycaster = model.raycaster() if rooms else None
         for room in rooms:
             pts = _light_points(room)
             power = look.light_power_per_m2 * room.area / len(pts)
-            z = room.z_max - 0.05
             for i, (x, y) in enumerate(pts):
+                # Just under the ceiling above the point: a room's z_max is its highest point
+                # (a sloped roof's ridge), which lies outside the room away from the ridge.
+                eye = min(room.z_min + 1.6, room.z_max - 0.1)
+                up = raycaster.ray_distance(np.array([x, y, eye]), np.array([0.0, 0.0, 1.0]))
+                z = min(room.z_max, eye + up) - 0.05
                 light = bpy.data.lights.new(f"light-{room.number}-{i}", "AREA")
                 light.shape = "SQUARE"
                 light.size = 0.6
@@ -327,9 +344,9 @@ class BlenderScene:
         cy.seed = 0
         sc.render.use_persistent_data = True
         sc.render.film_transparent = False
-        # Unlit keyframes hold display colours already: Standard keeps their contrast, which AgX's
-        # film curve flattens; lit renders need AgX's highlight roll-off to look like photos.
-        sc.view_settings.view_transform = "Standard" if self.look.unlit else "AgX"
+        # Standard (the sRGB curve, as a phone's JPEG): AgX's film curve flattens the mid-tone
+        # contrast that the surface patterns live in, and photos clip their highlights anyway.
+        sc.view_settings.view_transform = "Standard"
         sc.view_settings.look = "None"
         sc.view_settings.exposure = self.look.exposure
         sc.render.dither_intensity = 1.0
