@@ -955,6 +955,7 @@ components:
       properties:
         refine: {type: boolean, default: true, description: Refine the coarse pose with ORB + PnP.}
         top_k: {type: integer, minimum: 1, description: Keyframes shortlisted around the coarse pose.}
+        retrieval_k: {type: integer, minimum: 0, description: "Further keyframes matched against: those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed), whatever the coarse pose says. 0 turns this retrieval off. Default 6 when the coarse pose comes from PoseNet, 0 with a prior (the client's pose is trusted)."}
         max_features: {type: integer, minimum: 100, description: ORB features extracted from the photo.}
         store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
     UsedIntrinsics:

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
+use super::direct::{DirectConfig, DirectIndex};
 use crate::keyframes::FeatureConfig;
 use crate::store::{self, Pool, keyframes::IndexedKeyframe, keyframes::Space};
 use crate::vision::{self, PackedDescriptor};
@@ -19,6 +20,11 @@ pub struct ProjectIndex {
     pub spaces: Vec<Space>,
     /// Each keyframe's descriptors packed for the matcher, by keyframe id.
     packed: HashMap<i64, Vec<PackedDescriptor>>,
+    /// Every keyframe feature, hashed for direct 2D-3D matching (keyframe positions are into
+    /// `keyframes`).
+    pub direct: DirectIndex,
+    /// The median focal length of the keyframes, pixels: photos are resampled to it.
+    pub median_fx: f64,
 }
 
 impl ProjectIndex {
@@ -29,16 +35,31 @@ impl ProjectIndex {
         feature_config: FeatureConfig,
         spaces: Vec<Space>,
     ) -> Self {
-        let packed = keyframes
+        let packed: HashMap<i64, Vec<PackedDescriptor>> = keyframes
             .iter()
             .map(|kf| (kf.id, vision::pack(&kf.features.descriptors)))
             .collect();
+        let in_order: Vec<(&[PackedDescriptor], &[nalgebra::Point3<f64>])> = keyframes
+            .iter()
+            .map(|kf| {
+                (
+                    packed[&kf.id].as_slice(),
+                    kf.features.points_in_world.as_slice(),
+                )
+            })
+            .collect();
+        let direct = DirectIndex::build(&in_order, DirectConfig::default());
+        let mut focal: Vec<f64> = keyframes.iter().map(|kf| kf.intrinsics.fx).collect();
+        focal.sort_by(f64::total_cmp);
+        let median_fx = focal.get(focal.len() / 2).copied().unwrap_or(0.0);
         Self {
             set_id,
             keyframes,
             feature_config,
             spaces,
             packed,
+            direct,
+            median_fx,
         }
     }
 
@@ -87,13 +108,19 @@ impl IndexCache {
                 .and_then(|json| serde_json::from_str(&json).ok())
                 .unwrap_or_default();
         let spaces = store::keyframes::spaces(pool, project_id).await?;
+        let index = tokio::task::spawn_blocking(move || {
+            ProjectIndex::new(set_id, keyframes, feature_config, spaces)
+        })
+        .await
+        .map_err(|e| sqlx::Error::Protocol(format!("building the keyframe index: {e}")))?;
         tracing::info!(
             project = project_id,
-            keyframes = keyframes.len(),
+            keyframes = index.keyframes.len(),
+            features = index.direct.len(),
             ms = started.elapsed().as_millis() as u64,
             "keyframe index loaded"
         );
-        let index = Arc::new(ProjectIndex::new(set_id, keyframes, feature_config, spaces));
+        let index = Arc::new(index);
         self.inner
             .lock()
             .expect("index cache lock")

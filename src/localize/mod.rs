@@ -1,12 +1,14 @@
 //! One photo's way: decode -> coarse pose (PoseNet or the client's prior) -> shortlist of
-//! keyframes near it -> ORB matches against them -> PnP-RANSAC on the pooled 2D-3D
-//! correspondences -> the answer.
+//! keyframes near it, plus (for PoseNet's coarse poses) the keyframes that look most like the
+//! photo ([`direct`]: hashed matching against the whole set, votes per keyframe) -> ORB matches
+//! against them -> PnP-RANSAC on the pooled 2D-3D correspondences -> the answer.
 //!
 //! Pooling: the correspondences of every shortlisted keyframe go into one RANSAC. A photo's view
 //! usually overlaps several keyframes partly; pooling gives more inliers and a wider spread over
 //! the image than the best single keyframe, which conditions PnP better, and RANSAC rejects the
 //! keyframes' wrong matches as it rejects any other outlier.
 
+pub mod direct;
 pub mod index;
 pub mod photo;
 
@@ -26,6 +28,10 @@ pub use photo::{IntrinsicsSource, Photo, PhotoError};
 pub struct LocalizeConfig {
     /// Keyframes matched against, nearest to the coarse pose first.
     pub top_k: usize,
+    /// Further keyframes matched against: those with the most votes when the photo's features
+    /// are matched against every keyframe feature of the set at once ([`direct`]), whatever
+    /// the coarse pose says. 0 turns this retrieval off; requests with a prior default to 0.
+    pub retrieval_k: usize,
     /// Shortlist score = position distance (m) + viewing-angle difference (deg) / this: with 30,
     /// 30 degrees of rotation weigh as much as 1 m of distance.
     pub degrees_per_metre: f64,
@@ -46,6 +52,7 @@ impl Default for LocalizeConfig {
     fn default() -> Self {
         Self {
             top_k: 6,
+            retrieval_k: 6,
             degrees_per_metre: 30.0,
             max_view_angle_deg: 100.0,
             matching: MatchConfig::default(),
@@ -67,6 +74,9 @@ pub struct Options {
     /// Keyframes to match against.
     #[serde(default)]
     pub top_k: Option<usize>,
+    /// Keyframes added by retrieval (0 turns retrieval off).
+    #[serde(default)]
+    pub retrieval_k: Option<usize>,
     /// ORB features of the photo, at most.
     #[serde(default)]
     pub max_features: Option<usize>,
@@ -84,6 +94,7 @@ impl Default for Options {
         Self {
             refine: true,
             top_k: None,
+            retrieval_k: None,
             max_features: None,
             store: false,
         }
@@ -182,6 +193,9 @@ pub struct Answer {
     pub matches: Vec<KeyframeMatches>,
 }
 
+/// Retrieval adds a keyframe only with at least this many votes.
+const MIN_VOTES: u32 = 4;
+
 /// The refinement's result.
 #[derive(Debug, Clone)]
 pub struct Refinement {
@@ -257,18 +271,11 @@ pub fn refine(
     if index.keyframes.is_empty() {
         return Refinement::failed("no_keyframes");
     }
-    let candidates = shortlist(&index.keyframes, coarse, config, config.top_k.max(1));
-    if candidates.is_empty() {
-        return Refinement::failed("no_keyframes");
-    }
     // Resample the photo to the keyframes' focal length.
     let started = Instant::now();
-    let mut focal: Vec<f64> = candidates.iter().map(|kf| kf.intrinsics.fx).collect();
-    focal.sort_by(f64::total_cmp);
-    let target = focal[focal.len() / 2];
     let mut scale = 1.0;
-    if config.resample_photo {
-        let s = (target / photo.intrinsics.fx).clamp(0.2, 2.0);
+    if config.resample_photo && index.median_fx > 0.0 {
+        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
         if (s - 1.0).abs() > 0.1 {
             scale = s;
         }
@@ -298,14 +305,73 @@ pub fn refine(
     };
     let features_ms = ms(started);
 
+    // The keyframes to match: those shortlisted around the coarse pose, then those that look
+    // like the photo (most votes of the hashed matching against the whole set).
+    let photo = PhotoFeatures {
+        packed: vision::pack(&features.descriptors),
+        features,
+        intrinsics,
+        scale,
+    };
     let started = Instant::now();
-    let photo_packed = vision::pack(&features.descriptors);
+    let mut candidates = shortlist(&index.keyframes, coarse, config, config.top_k);
+    if config.retrieval_k > 0 {
+        let mut votes = vec![0u32; index.keyframes.len()];
+        for m in index.direct.query(&photo.packed) {
+            votes[index.direct.owner(m.feature).0] += 1;
+        }
+        let mut ranked: Vec<usize> = (0..votes.len())
+            .filter(|&k| votes[k] >= MIN_VOTES)
+            .collect();
+        ranked.sort_by_key(|&k| (std::cmp::Reverse(votes[k]), k));
+        for k in ranked.into_iter().take(config.retrieval_k) {
+            let kf = &index.keyframes[k];
+            if !candidates.iter().any(|c| c.id == kf.id) {
+                candidates.push(kf);
+            }
+        }
+    }
+    let retrieval_ms = ms(started);
+    let mut result = match_and_solve(index, &photo, &candidates, config);
+    result.features_ms = features_ms;
+    result.matching_ms += retrieval_ms;
+    result
+}
+
+/// The photo's features, ready to match.
+struct PhotoFeatures {
+    features: vision::Features,
+    packed: Vec<vision::PackedDescriptor>,
+    /// Of the (resampled) image the features are in.
+    intrinsics: Intrinsics,
+    /// Resampled image pixels per photo pixel.
+    scale: f64,
+}
+
+/// Matches the photo against `candidates` one by one and solves PnP on the pooled
+/// correspondences (`features_ms` is left 0).
+fn match_and_solve(
+    index: &ProjectIndex,
+    photo: &PhotoFeatures,
+    candidates: &[&IndexedKeyframe],
+    config: &LocalizeConfig,
+) -> Refinement {
+    if candidates.is_empty() {
+        return Refinement::failed("no_keyframes");
+    }
+    let started = Instant::now();
+    let (features, photo_packed, intrinsics, scale) = (
+        &photo.features,
+        &photo.packed,
+        photo.intrinsics,
+        photo.scale,
+    );
     let per_keyframe: Vec<Vec<vision::Match>> = {
         use rayon::prelude::*;
         candidates
             .par_iter()
             .map(|kf| match index.packed(kf.id) {
-                Some(train) => vision::match_packed(&photo_packed, train, &config.matching),
+                Some(train) => vision::match_packed(photo_packed, train, &config.matching),
                 None => vision::match_descriptors(
                     &features.descriptors,
                     &kf.features.descriptors,
@@ -343,7 +409,7 @@ pub fn refine(
         reprojection_error_px: None,
         keyframes: uses,
         matches: Vec::new(),
-        features_ms,
+        features_ms: 0.0,
         matching_ms,
         pnp_ms: 0.0,
     };
@@ -485,6 +551,15 @@ pub fn localize(
     let mut config = *config;
     if let Some(k) = request.options.top_k {
         config.top_k = k.clamp(1, 64);
+    }
+    // Retrieval is for PoseNet's coarse poses, metres off. A client's prior (a tracked pose, a
+    // previous fix) is trusted: keyframes far from it add matches to points lifted from far
+    // away, which cost accuracy (measured: 39 -> 37 of 40 within 5 cm on the synthetic room).
+    if coarse_source == CoarseSource::Prior {
+        config.retrieval_k = 0;
+    }
+    if let Some(k) = request.options.retrieval_k {
+        config.retrieval_k = k.min(64);
     }
     if let Some(n) = request.options.max_features {
         config.max_features = n.clamp(100, 10_000);
