@@ -10,7 +10,7 @@ PYTEST := python/.venv/bin/python -m pytest
 # The service binary `cargo test` builds; the pipeline's tests upload their exported model to it.
 export BIMLOC_BIN ?= $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)/debug/bimloc
 
-.PHONY: setup build run test test-rust test-python lint fmt
+.PHONY: setup build run test test-rust test-python test-bench lint fmt
 
 ## Install whatever is missing (idempotent).
 setup:
@@ -25,13 +25,18 @@ run: build
 	$(CARGO) run --release --locked --bin bimloc -- serve --demo-dir $(DEMO_DIR)
 
 ## Run every test: the Rust crate (real HTTP, SQLite, OpenCV, ONNX Runtime) and the Python pipeline.
-test: setup test-rust test-python
+test: setup test-rust test-python test-bench
 
 test-rust:
 	$(CARGO) test --locked
 
 test-python:
 	@if [ -x python/.venv/bin/python ]; then $(PYTEST) -q python/tests; else echo "python/.venv missing: run make setup" >&2; exit 1; fi
+
+## Smoke runs of the benchmarks (bench/: seconds each, so they cannot rot; the full runs are
+## bench/accuracy and bench/latency, see docs/benchmarks.md).
+test-bench:
+	@if [ -x .venv-bench/bin/python ]; then .venv-bench/bin/python -m pytest -q bench/tests; else echo ".venv-bench missing: run make setup" >&2; exit 1; fi
 
 ## Formatting and lints, as CI runs them.
 lint: setup
