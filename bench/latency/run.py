@@ -495,8 +495,9 @@ def summarize(records, photos, name):
 
 
 def agreement(records):
-    """How far apart the two services' answers are, per photo (first repeat)."""
-    both, coarse, same_flag, same_corr = [], [], 0, 0
+    """How far apart the two services' answers are, per photo (first repeat). `same_keyframes`:
+    the same keyframes matched against, in the same order (the shortlist, then retrieval's)."""
+    both, coarse, same_flag, same_corr, same_kf = [], [], 0, 0, 0
     first = [
         r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r["twin"]["status"] == 200
     ]
@@ -504,6 +505,7 @@ def agreement(records):
         a, b = r["rust"]["answer"], r["twin"]["answer"]
         same_flag += a["refined"] == b["refined"]
         same_corr += a["correspondences"] == b["correspondences"]
+        same_kf += [k["id"] for k in a["keyframes"]] == [k["id"] for k in b["keyframes"]]
         coarse.append(pose_apart(a, b, "coarse_pose"))
         if a["refined"] and b["refined"]:
             both.append((r["photo"],) + pose_apart(a, b) + (a["inliers"], b["inliers"]))
@@ -511,6 +513,7 @@ def agreement(records):
         "photos": len(first),
         "same_refined_flag": same_flag,
         "same_correspondences": same_corr,
+        "same_keyframes": same_kf,
         "refined_by_both": len(both),
         "position_apart_m": percentiles([x[1] for x in both]),
         "rotation_apart_deg": percentiles([x[2] for x in both]),
@@ -664,7 +667,8 @@ def table(result):
     lines.append("")
     lines.append(
         f"agreement: {ag['refined_by_both']} photos refined by both, same refined flag on "
-        f"{ag['same_refined_flag']} of {ag['photos']}; poses apart median "
+        f"{ag['same_refined_flag']} of {ag['photos']}, same correspondences on "
+        f"{ag['same_correspondences']}, same keyframes on {ag['same_keyframes']}; poses apart median "
         f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
         f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
         f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m"
@@ -864,6 +868,7 @@ def main(argv=None):
                                     "reason",
                                     "inliers",
                                     "correspondences",
+                                    "keyframes",
                                     "pose",
                                     "coarse_pose",
                                     "timings_ms",

@@ -1,7 +1,8 @@
 """One photo's way, as the Rust service goes it (src/localize, src/vision, src/posenet), in
-Python: decode -> coarse pose (PoseNet or the client's prior) -> shortlist of keyframes near it
--> ORB on the photo -> Hamming matches against each keyframe -> LO-RANSAC PnP on the pooled
-2D-3D correspondences -> the answer.
+Python: decode -> coarse pose (PoseNet or the client's prior) -> ORB on the photo -> shortlist of
+keyframes near the coarse pose, plus (for PoseNet's coarse poses) the keyframes with the most
+votes of a hashed matching against every keyframe feature (retrieval) -> Hamming matches against
+each keyframe -> LO-RANSAC PnP on the pooled 2D-3D correspondences -> the answer.
 
 Every parameter is the Rust default (`LocalizeConfig::default()`), and the keyframes, their
 features, the ORB settings they were extracted with, the rooms and the PoseNet model all come
@@ -31,6 +32,8 @@ import onnxruntime as ort
 # LocalizeConfig::default() (src/localize/mod.rs), MatchConfig / PnpConfig::default()
 # (src/vision/matching.rs, src/vision/pnp.rs).
 TOP_K = 6
+RETRIEVAL_K = 6
+MIN_VOTES = 4  # retrieval adds a keyframe only with at least this many votes
 DEGREES_PER_METRE = 30.0
 MAX_VIEW_ANGLE_DEG = 100.0
 RESAMPLE_PHOTO = True
@@ -42,9 +45,19 @@ MUTUAL = True
 PNP_ITERATIONS = 10_000
 PNP_THRESHOLD_PX = float(np.float32(2.0))
 PNP_CONFIDENCE = 0.9999
-PNP_MIN_INLIERS = 15
+PNP_MIN_INLIERS = 20
 PNP_REFINE = True
 LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+# DirectConfig::default() (src/localize/direct.rs): the retrieval's hashed index.
+DIRECT_TABLES = 12
+DIRECT_BITS = 14
+DIRECT_RATIO = np.float32(0.8)
+DIRECT_MAX_DISTANCE = 64
+DIRECT_MAX_DISTANCE_ALONE = 40
+DIRECT_MIN_SEPARATION = 0.15
+DIRECT_MAX_BUCKET = 256
+DIRECT_SEED = 0x05EE_DB17
+DIRECT_KEEP = 8  # the nearest few kept per photo feature (`KEEP` in DirectIndex::query)
 # src/localize/photo.rs
 DEFAULT_FOCAL_FACTOR = 1.2
 FULL_FRAME_DIAGONAL_MM = 43.266_615
@@ -174,11 +187,17 @@ class ProjectIndex:
     positions: np.ndarray = field(init=False)
     orientations: np.ndarray = field(init=False)
     forwards: np.ndarray = field(init=False)
+    direct: DirectIndex = field(init=False)
+    median_fx: float = field(init=False)
 
     def __post_init__(self):
         self.positions = np.array([k.pose.position for k in self.keyframes]).reshape(-1, 3)
         self.orientations = np.array([k.pose.orientation for k in self.keyframes]).reshape(-1, 4)
         self.forwards = np.array([k.pose.forward() for k in self.keyframes]).reshape(-1, 3)
+        self.direct = DirectIndex([(k.descriptors, k.points_in_world) for k in self.keyframes])
+        # The median focal length of the keyframes: photos are resampled to it.
+        focal = sorted(k.intrinsics.fx for k in self.keyframes)
+        self.median_fx = focal[len(focal) // 2] if focal else 0.0
 
 
 def connect(db_path):
@@ -637,7 +656,7 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
     """LO-RANSAC around `solveP3P` (AP3P) with LM on each new best model's inliers, scored on
     every point, the same sampler and adaptive stop as the Rust service (see src/vision/pnp.rs
     for why not cv2.solvePnPRansac). (R, t) of camera_from_world, the inlier indices, the
-    median inlier reprojection error; None when there are fewer than 15 inliers."""
+    median inlier reprojection error; None when there are fewer than 20 inliers."""
     n = len(points_in_world)
     if n < max(PNP_MIN_INLIERS, 4):
         return None
@@ -747,6 +766,131 @@ def _median_error(r, t, k, points, uv):
     return float(np.sort(err)[len(err) // 2])
 
 
+# --- retrieval (src/localize/direct.rs) ----------------------------------------------------
+
+
+def _bits(descriptors):
+    """n x 256 bits (0/1) of n x 32-byte descriptors, numbered as the Rust code numbers them in
+    its packed descriptors: bit b is bit b % 64 of little-endian word b / 64, which is bit b % 8
+    of byte b / 8."""
+    return np.unpackbits(descriptors, axis=1, bitorder="little")
+
+
+def _packed(descriptors):
+    """n x 4 u64 words (vision::pack: little-endian, 8 bytes each)."""
+    return np.ascontiguousarray(descriptors).view("<u8").reshape(-1, 4)
+
+
+class DirectIndex:
+    """Every keyframe feature of the set, hashed: DirectIndex::build / query with
+    DirectConfig::default(), the same bit positions (the same seeded draw), the same buckets
+    (a stable counting sort by key), and the same nearest-8 list with its tie-breaking, so that
+    the matches, and hence the votes, are the Rust service's."""
+
+    def __init__(self, keyframes):
+        """`keyframes`: per keyframe (descriptors n x 32 u8, points n x 3 f64), index order."""
+        keyframes = keyframes or [(np.zeros((0, 32), np.uint8), np.zeros((0, 3)))]
+        self.packed = _packed(np.concatenate([d for d, _ in keyframes]))
+        self.words = [np.ascontiguousarray(self.packed[:, w]) for w in range(4)]  # gathers faster
+        # Point3<f64>::cast::<f32>: rounded to nearest.
+        self.points = np.concatenate([p for _, p in keyframes]).astype(np.float32)
+        self.owner = np.concatenate([np.full(len(d), k, np.int64) for k, (d, _) in enumerate(keyframes)])
+        n = len(self.packed)
+        bits = min(max(DIRECT_BITS, 1), 24)
+        # Keys draw from the 128 bits whose share of ones is nearest one half (ties: lower bit).
+        all_bits = _bits(self.packed.view(np.uint8).reshape(-1, 32))
+        ones = all_bits.sum(axis=0, dtype=np.int64)
+        skew = np.abs(ones / float(max(n, 1)) - 0.5)
+        balanced = np.lexsort((np.arange(256), skew))[: max(128, bits)].tolist()
+        rng = _Rng(DIRECT_SEED)
+        keys = []
+        for _ in range(DIRECT_TABLES):
+            pool = list(balanced)  # `bits` distinct positions: a partial Fisher-Yates shuffle
+            for i in range(bits):
+                j = i + rng.next_u64() % (len(pool) - i)
+                pool[i], pool[j] = pool[j], pool[i]
+            keys.append(pool[:bits])
+        self.keys = np.array(keys, np.int64).reshape(DIRECT_TABLES, bits)  # tables x bits
+        self.weights = np.int64(1) << np.arange(bits, dtype=np.int64)
+        buckets = 1 << bits
+        order, starts = [], []
+        for table in self.keys:
+            keyed = all_bits[:, table].astype(np.int64) @ self.weights
+            # The counting sort's order: by key, and by feature index within a key.
+            order.append(np.argsort(keyed, kind="stable"))
+            starts.append(np.concatenate([[0], np.cumsum(np.bincount(keyed, minlength=buckets))]))
+        self.order = np.concatenate(order) if order else np.zeros(0, np.int64)  # table t at t * n
+        self.starts = np.array(starts, np.int64).reshape(DIRECT_TABLES, buckets + 1)
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+    def query(self, descriptors):
+        """(photo feature, set-wide feature) of every photo feature that has a match, in photo
+        order. Per photo feature, the Rust loop scans its bucket in table 0, 1, ... (skipping
+        buckets of more than 256) and keeps the 8 nearest distinct features, an equal distance
+        going to the one met first. That is: the candidates sorted by (distance, first
+        encounter), the first 8, which is what is computed here for all photo features at once."""
+        nq, n, tables = len(descriptors), self.n, len(self.keys)
+        none = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if n == 0 or nq == 0:
+            return none
+        q_packed = _packed(descriptors)
+        q_keys = _bits(descriptors)[:, self.keys].astype(np.int64) @ self.weights  # nq x tables
+        t = np.arange(tables)[None, :]
+        lo = self.starts[t, q_keys]
+        size = self.starts[t, q_keys + 1] - lo
+        size[size > DIRECT_MAX_BUCKET] = 0
+        # Every (photo feature, candidate) pair in scan order: photo feature, table, bucket order.
+        size = size.ravel()
+        total = int(size.sum())
+        if total == 0:
+            return none
+        seg_start = np.cumsum(size) - size
+        within = np.arange(total) - np.repeat(seg_start, size)
+        feature = np.take(self.order, np.repeat((lo + t * n).ravel(), size) + within)
+        query = np.repeat(np.arange(nq), size.reshape(nq, tables).sum(axis=1))
+        distance = np.zeros(total, np.int16)
+        for w in range(4):
+            x = np.take(np.ascontiguousarray(q_packed[:, w]), query)
+            x ^= np.take(self.words[w], feature)
+            distance += np.bitwise_count(x)
+        # Only the pairs that can be among a photo feature's 8 nearest: a feature is met at most
+        # once per table, so its 8 nearest distinct features lie within its 8 x 12 nearest pairs
+        # (every pair at that distance kept, so that each kept feature keeps all its pairs).
+        counts = np.cumsum(np.bincount(query * 257 + distance, minlength=nq * 257).reshape(nq, 257), axis=1)
+        reach = np.where(
+            counts[:, -1] >= DIRECT_KEEP * tables, np.argmax(counts >= DIRECT_KEEP * tables, axis=1), 256
+        )
+        kept = np.nonzero(distance <= reach[query])[0]
+        # First encounters only, then by (photo feature, distance, encounter).
+        _, first = np.unique(query[kept] * n + feature[kept], return_index=True)
+        first = kept[first]
+        first = first[np.argsort((query[first] * 257 + distance[first]) * total + first)]
+        qs = query[first]
+        rank = np.arange(len(first)) - np.searchsorted(qs, qs, side="left")
+        keep = rank < DIRECT_KEEP
+        near_f = np.full((nq, DIRECT_KEEP), -1, np.int64)
+        near_d = np.full((nq, DIRECT_KEEP), np.iinfo(np.int64).max, np.int64)
+        near_f[qs[keep], rank[keep]] = feature[first[keep]]
+        near_d[qs[keep], rank[keep]] = distance[first[keep]]
+        best_f, best_d = near_f[:, 0], near_d[:, 0]
+        found = (best_f >= 0) & (best_d <= DIRECT_MAX_DISTANCE)
+        # The ratio test against the nearest whose 3D point lies more than 0.15 m away (f32, as
+        # nalgebra's norm_squared sums it: (x x + y y) + z z).
+        at = self.points[np.maximum(best_f, 0)]
+        diff = self.points[np.maximum(near_f[:, 1:], 0)] - at[:, None, :]
+        far2 = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + diff[..., 2] * diff[..., 2]
+        other = (near_f[:, 1:] >= 0) & (far2 > np.float32(DIRECT_MIN_SEPARATION * DIRECT_MIN_SEPARATION))
+        has_second = other.any(axis=1)
+        second = np.where(has_second, near_d[np.arange(nq), 1 + np.argmax(other, axis=1)], 0)
+        ratio_ok = best_d.astype(np.float32) < DIRECT_RATIO * second.astype(np.float32)
+        accepted = found & np.where(has_second, ratio_ok, best_d <= DIRECT_MAX_DISTANCE_ALONE)
+        matched = np.nonzero(accepted)[0]
+        return matched, best_f[matched]
+
+
 # --- one photo's way (src/localize/mod.rs) --------------------------------------------------
 
 
@@ -766,22 +910,31 @@ def _ms(since):
     return (time.perf_counter() - since) * 1000.0
 
 
-def refine(index, photo, coarse, top_k, max_features, pnp):
-    """ORB + matching + PnP against the shortlist: a dict of the refinement's results."""
+def retrieve(index, descriptors, candidates, retrieval_k):
+    """`candidates` plus the `retrieval_k` keyframes with the most votes (at least 4; ties: the
+    keyframe first in the index) of the photo's hashed matches, those not already in."""
+    if retrieval_k <= 0:
+        return candidates
+    _, features = index.direct.query(descriptors)
+    votes = np.bincount(index.direct.owner[features], minlength=len(index.keyframes))
+    ranked = np.nonzero(votes >= MIN_VOTES)[0]
+    ranked = ranked[np.lexsort((ranked, -votes[ranked]))][:retrieval_k]
+    ids = {kf.id for kf in candidates}
+    return candidates + [index.keyframes[k] for k in ranked if index.keyframes[k].id not in ids]
+
+
+def refine(index, photo, coarse, top_k, retrieval_k, max_features, pnp):
+    """ORB on the (resampled) photo, the keyframes to match (the shortlist around the coarse
+    pose, then retrieval's), matching and PnP: a dict of the refinement's results."""
     out = refine_failed(None)
     if not index.keyframes:
         out["reason"] = "no_keyframes"
         return out
-    candidates = shortlist(index, coarse, max(top_k, 1))
-    if not candidates:
-        out["reason"] = "no_keyframes"
-        return out
+    # Resample the photo to the keyframes' (median) focal length.
     started = time.perf_counter()
-    focal = sorted(kf.intrinsics.fx for kf in candidates)
-    target = focal[len(focal) // 2]
     scale = 1.0
-    if RESAMPLE_PHOTO:
-        s = min(max(target / photo.intrinsics.fx, 0.2), 2.0)
+    if RESAMPLE_PHOTO and index.median_fx > 0.0:
+        s = min(max(index.median_fx / photo.intrinsics.fx, 0.2), 2.0)
         if abs(s - 1.0) > 0.1:
             scale = s
     if scale != 1.0:
@@ -796,7 +949,13 @@ def refine(index, photo, coarse, top_k, max_features, pnp):
     uv_photo, desc_photo = extract_orb(gray, index.orb, max_features)
     out["features_ms"] = _ms(started)
 
+    # The matching's time includes the shortlist and the retrieval, as the service's does.
     started = time.perf_counter()
+    candidates = retrieve(index, desc_photo, shortlist(index, coarse, top_k), retrieval_k)
+    if not candidates:
+        out["reason"] = "no_keyframes"
+        out["matching_ms"] = _ms(started)
+        return out
     points, uvs, origin = [], [], []
     for k, kf in enumerate(candidates):
         q, t = match(desc_photo, kf.descriptors)
@@ -878,6 +1037,10 @@ def localize(index, image, intrinsics, prior, options, posenet, model_sha, pnp):
         raise LocalizeError(422, "no_coarse_pose", "the project has no PoseNet model; send a prior pose")
     coarse_ms = _ms(started)
     top_k = min(max(options["top_k"], 1), 64) if options.get("top_k") is not None else TOP_K
+    # Retrieval is for PoseNet's coarse poses; a client's prior is trusted (off unless asked).
+    retrieval_k = 0 if source == "prior" else RETRIEVAL_K
+    if options.get("retrieval_k") is not None:
+        retrieval_k = min(options["retrieval_k"], 64)
     max_features = (
         min(max(options["max_features"], 100), 10_000)
         if options.get("max_features") is not None
@@ -888,7 +1051,7 @@ def localize(index, image, intrinsics, prior, options, posenet, model_sha, pnp):
     elif index is None:
         result = refine_failed("no_keyframes")
     else:
-        result = refine(index, photo, coarse, top_k, max_features, pnp)
+        result = refine(index, photo, coarse, top_k, retrieval_k, max_features, pnp)
     pose = result["pose"] or coarse
     h, w = photo.rgb.shape[:2]
     k = photo.intrinsics

@@ -137,8 +137,8 @@ def parse_prior(text):
 
 
 def parse_options(text):
-    v = _json_field("options", text, (), ("refine", "top_k", "max_features", "store"))
-    for key in ("top_k", "max_features"):
+    v = _json_field("options", text, (), ("refine", "top_k", "retrieval_k", "max_features", "store"))
+    for key in ("top_k", "retrieval_k", "max_features"):
         if v.get(key) is not None and (isinstance(v[key], bool) or not isinstance(v[key], int) or v[key] < 0):
             raise InvalidFieldError(f"options: {key} must be a non-negative integer")
     for key in ("refine", "store"):

@@ -114,7 +114,7 @@ def test_both_services_localize_the_keyframe_photos(smoke):
             )
             dp, dr = _error(answer, truth[p["photo"]])
             assert dp < TRUTH_M and dr < TRUTH_DEG, f"{name} on {p['photo']}: {dp:.3f} m, {dr:.2f} deg off"
-            assert answer["inliers"] >= 15
+            assert answer["inliers"] >= 20  # PnpConfig::default().min_inliers
 
 
 def test_the_twin_agrees_with_the_service(smoke):
@@ -129,8 +129,14 @@ def test_the_twin_agrees_with_the_service(smoke):
     counts = [
         (p["photo"], p["rust"]["correspondences"], p["twin"]["correspondences"]) for p in smoke["photos"]
     ]
+    keyframes = [
+        (p["photo"], [k["id"] for k in p["rust"]["keyframes"]], [k["id"] for k in p["twin"]["keyframes"]])
+        for p in smoke["photos"]
+    ]
     assert agreement["photos"] == 6
     assert agreement["same_refined_flag"] == 6, drift + str(agreement)
+    # The keyframes matched against: the shortlist, then retrieval's (the queries have no prior).
+    assert agreement["same_keyframes"] >= 5, drift + f"(photo, rust, twin) keyframe ids: {keyframes}"
     assert agreement["same_correspondences"] >= 5, drift + f"(photo, rust, twin) correspondences: {counts}"
     assert agreement["coarse_position_apart_m"]["max"] < 1e-6, agreement
     assert agreement["refined_by_both"] >= 3
