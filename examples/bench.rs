@@ -446,16 +446,11 @@ struct Prepared<'a> {
     scale: f64,
 }
 
-/// The keyframes `localize::refine` matches the photo against, in its order: taken from its own
-/// answer (which lists every candidate), so that the bench follows however the service picks
-/// them (shortlist by the coarse pose, or more).
-fn candidates<'a>(
-    index: &'a ProjectIndex,
-    photo: &Photo,
-    coarse: &WorldFromCamera,
-    config: &LocalizeConfig,
-) -> Vec<&'a IndexedKeyframe> {
-    localize::refine(index, photo, coarse, config)
+/// The keyframes `localize` matched the photo against, in its order: taken from its answer
+/// (which lists every candidate), so that the bench follows however the service picks them
+/// (shortlist around the coarse pose, retrieval).
+fn candidates<'a>(index: &'a ProjectIndex, answer: &localize::Answer) -> Vec<&'a IndexedKeyframe> {
+    answer
         .keyframes
         .iter()
         .filter_map(|used| index.keyframes.iter().find(|kf| kf.id == used.id))
@@ -463,18 +458,16 @@ fn candidates<'a>(
 }
 
 /// `localize::refine`'s resampling, step for step (it keeps the pooled correspondences to
-/// itself): to the median focal length of the candidates (of a one-camera keyframe set, which
-/// every set here is, that is every keyframe's).
+/// itself): to the keyframes' median focal length.
 fn prepare<'a>(
+    index: &ProjectIndex,
     photo: &Photo,
     candidates: Vec<&'a IndexedKeyframe>,
     config: &LocalizeConfig,
 ) -> Prepared<'a> {
-    let mut focal: Vec<f64> = candidates.iter().map(|kf| kf.intrinsics.fx).collect();
-    focal.sort_by(f64::total_cmp);
     let mut scale = 1.0;
-    if config.resample_photo && !focal.is_empty() {
-        let s = (focal[focal.len() / 2] / photo.intrinsics.fx).clamp(0.2, 2.0);
+    if config.resample_photo && index.median_fx > 0.0 {
+        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
         if (s - 1.0).abs() > 0.1 {
             scale = s;
         }
@@ -498,6 +491,25 @@ fn prepare<'a>(
         intrinsics,
         scale,
     }
+}
+
+/// The service's answer for a photo sent with `prior` (and the decoded photo).
+fn service_answer(
+    index: &ProjectIndex,
+    bytes: &[u8],
+    given: Intrinsics,
+    prior: WorldFromCamera,
+    config: &LocalizeConfig,
+) -> anyhow::Result<(localize::Answer, Photo)> {
+    let request = Request {
+        image: bytes,
+        intrinsics: Some(given),
+        prior: Some(prior),
+        options: Options::default(),
+        max_pixels: 80_000_000,
+        model_sha256: None,
+    };
+    Ok(localize::localize(Some(index), &request, None, config)?)
 }
 
 /// The photo's ORB settings: the keyframes' own, with the service's feature budget.
@@ -684,19 +696,10 @@ fn photo_case(
         truth,
         prior,
     } = *query;
-    let photo = localize::photo::decode(bytes, Some(given), 80_000_000)?;
-    let prepared = prepare(&photo, candidates(index, &photo, &prior, config), config);
+    let (answer, photo) = service_answer(index, bytes, given, prior, config)?;
+    let prepared = prepare(index, &photo, candidates(index, &answer), config);
     let features = vision::extract_orb(&prepared.gray, &photo_orb(index, config))?;
     let pooled = pool_matches(index, &prepared.candidates, &features, config, true);
-    let request = Request {
-        image: bytes,
-        intrinsics: Some(given),
-        prior: Some(prior),
-        options: Options::default(),
-        max_pixels: 80_000_000,
-        model_sha256: None,
-    };
-    let (answer, _) = localize::localize(Some(index), &request, None, config)?;
     let reproduced_inliers = if pooled.uv_in_image.len() >= config.min_matches {
         vision::solve_pnp_ransac(
             &pooled.points_in_world,
@@ -1027,8 +1030,11 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
         );
         floor_ms += percentile(&mut times.clone(), 0.5);
     }
-    let chosen = candidates(&index, &photo, &prior, &config);
-    let (times, prepared) = timed(repeat, || Ok(prepare(&photo, chosen.clone(), &config)))?;
+    let (answer, _) = service_answer(&index, &bytes, given, prior, &config)?;
+    let chosen = candidates(&index, &answer);
+    let (times, prepared) = timed(repeat, || {
+        Ok(prepare(&index, &photo, chosen.clone(), &config))
+    })?;
     stages.insert("resample_gray".into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
     let orb = photo_orb(&index, &config);
