@@ -790,16 +790,18 @@ class DirectIndex:
     def __init__(self, keyframes):
         """`keyframes`: per keyframe (descriptors n x 32 u8, points n x 3 f64), index order."""
         keyframes = keyframes or [(np.zeros((0, 32), np.uint8), np.zeros((0, 3)))]
-        self.packed = _packed(np.concatenate([d for d, _ in keyframes]))
-        self.words = [np.ascontiguousarray(self.packed[:, w]) for w in range(4)]  # gathers faster
+        descriptors = np.concatenate([d for d, _ in keyframes])
+        # The packed descriptors word by word: one array per u64 word gathers faster.
+        self.words = [np.ascontiguousarray(_packed(descriptors)[:, w]) for w in range(4)]
         # Point3<f64>::cast::<f32>: rounded to nearest.
         self.points = np.concatenate([p for _, p in keyframes]).astype(np.float32)
-        self.owner = np.concatenate([np.full(len(d), k, np.int64) for k, (d, _) in enumerate(keyframes)])
-        n = len(self.packed)
+        self.owner = np.concatenate([np.full(len(d), k, np.int32) for k, (d, _) in enumerate(keyframes)])
+        n = len(descriptors)
         bits = min(max(DIRECT_BITS, 1), 24)
         # Keys draw from the 128 bits whose share of ones is nearest one half (ties: lower bit).
-        all_bits = _bits(self.packed.view(np.uint8).reshape(-1, 32))
-        ones = all_bits.sum(axis=0, dtype=np.int64)
+        # 256 x n: one bit of every feature per row (numbered as in _bits).
+        by_bit = np.unpackbits(np.ascontiguousarray(descriptors.T), axis=0, bitorder="little")
+        ones = by_bit.sum(axis=1, dtype=np.int64)
         skew = np.abs(ones / float(max(n, 1)) - 0.5)
         balanced = np.lexsort((np.arange(256), skew))[: max(128, bits)].tolist()
         rng = _Rng(DIRECT_SEED)
@@ -813,13 +815,16 @@ class DirectIndex:
         self.keys = np.array(keys, np.int64).reshape(DIRECT_TABLES, bits)  # tables x bits
         self.weights = np.int64(1) << np.arange(bits, dtype=np.int64)
         buckets = 1 << bits
+        key_type = np.uint16 if bits <= 16 else np.uint32  # 16 bits: numpy's stable sort is a radix sort
         order, starts = [], []
         for table in self.keys:
-            keyed = all_bits[:, table].astype(np.int64) @ self.weights
+            keyed = np.zeros(n, key_type)
+            for i, b in enumerate(table):
+                keyed |= by_bit[b].astype(key_type) << key_type(i)
             # The counting sort's order: by key, and by feature index within a key.
-            order.append(np.argsort(keyed, kind="stable"))
+            order.append(np.argsort(keyed, kind="stable").astype(np.int32))
             starts.append(np.concatenate([[0], np.cumsum(np.bincount(keyed, minlength=buckets))]))
-        self.order = np.concatenate(order) if order else np.zeros(0, np.int64)  # table t at t * n
+        self.order = np.concatenate(order) if order else np.zeros(0, np.int32)  # table t at t * n
         self.starts = np.array(starts, np.int64).reshape(DIRECT_TABLES, buckets + 1)
         self.n = n
 
