@@ -21,8 +21,9 @@ turns it off), and each solver's camera_from_world is turned back into world coo
 inverted to world_from_camera in one place, `world_from_camera()`.
 
 Scoring is the same for all: inliers = correspondences within the threshold under the returned
-pose; success = a pose with at least min_inliers (15) of them; errors against the true pose:
-rotation angle (deg) and camera-centre distance (cm), over the successful cases.
+pose; success = a pose with at least min_inliers (the dump's PnP config: 20) of them; errors
+against the true pose: rotation angle (deg) and camera-centre distance (cm), over the
+successful cases.
 """
 
 from __future__ import annotations
