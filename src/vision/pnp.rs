@@ -1,6 +1,7 @@
 //! Camera pose from 2D-3D correspondences: LO-RANSAC (Chum, Matas & Kittler 2003) around
 //! OpenCV's minimal solver (`solveP3P`, AP3P by default), with Levenberg-Marquardt
-//! (`solvePnPRefineLM`) on the inliers of every new best model and at the end.
+//! (`solvePnPRefineLM`) on the inliers of every new best model, and at the end until the inlier
+//! set stops changing.
 //!
 //! Why not `cv::solvePnPRansac`: with AP3P it re-fits the final model with EPnP on all inliers
 //! and returns the inliers of that fit. On interior scenes (points on two or three walls) EPnP
@@ -321,9 +322,29 @@ pub fn solve_pnp_ransac(
             best = Some((pose, inliers));
         }
     }
-    let Some((pose, inliers)) = best else {
+    let Some((mut pose, mut inliers)) = best else {
         return Ok(None);
     };
+    if config.refine {
+        // The final fit: LM and rescoring until the inlier set stops changing. The local
+        // optimisation above stops at three rounds while the count grows; measured on the
+        // bench's pooled correspondences (bench/pnp), 7 of 120 synthetic photos then stayed
+        // 5-8 cm off with fewer inliers than the truth has, and converging fixed every one.
+        for _ in 0..10 {
+            let Ok(refit) = refine_lm(&pose, &points, uv_in_image, &inliers, &k) else {
+                break;
+            };
+            let more = inliers_of(&refit, intrinsics, &points, uv_in_image, threshold);
+            if more.len() < inliers.len() {
+                break;
+            }
+            let settled = more == inliers;
+            (pose, inliers) = (refit, more);
+            if settled {
+                break;
+            }
+        }
+    }
     if inliers.len() < config.min_inliers {
         return Ok(None);
     }
