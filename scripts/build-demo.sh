@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds demo/ (the project `make run` imports on first start) from the FZK-Haus IFC file:
-# renders the pipeline's `demo` preset (640x480 keyframes, photoreal query renders), keeps it
+# renders the pipeline's `demo` preset at 640x480, denser than the preset (a position every
+# 1.25 m of the path, 4 orientations: 288 keyframes) with 12 photoreal query renders, keeps it
 # small enough to commit (RGB as JPEG quality 92, depth and semantic images as rendered), and
 # trains the demo's PoseNet model.
 #   bash scripts/build-demo.sh [IFC]   (default ../shared/data/bim/AC20-FZK-Haus.ifc)
@@ -10,7 +11,8 @@ cd "$root"
 ifc="${1:-../shared/data/bim/AC20-FZK-Haus.ifc}"
 bash scripts/setup-python.sh
 work="out/demo-build"
-python/.venv/bin/bimloc-pipeline all "$ifc" --preset demo --out "$work"
+python/.venv/bin/bimloc-pipeline all "$ifc" --preset demo --out "$work" \
+  --width 640 --height 480 --spacing 1.25 --orientations 4 --queries 12
 rm -rf demo.new
 python/.venv/bin/python - "$work" demo.new <<'PY'
 import json, shutil, sys
@@ -41,8 +43,8 @@ mkdir -p demo
 mv demo.new/keyframes demo/keyframes
 mv demo.new/queries demo/queries
 rmdir demo.new
-# The coarse stage: PoseNet (preset cpu, MobileNetV3-small at 128 px, 30 epochs; about 2 min).
-python/.venv/bin/bimloc-pipeline train demo/keyframes --preset cpu --epochs 30 --out out/models/demo-cpu
+# The coarse stage: PoseNet (preset cpu, MobileNetV3-small at 128 px, 12 epochs; minutes).
+python/.venv/bin/bimloc-pipeline train demo/keyframes --preset cpu --epochs 12 --out out/models/demo-cpu
 cp out/models/demo-cpu/posenet-cpu-*.onnx demo/model.onnx
 cp out/models/demo-cpu/posenet-cpu-*.model-card.json demo/model-card.json
 du -sh demo

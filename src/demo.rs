@@ -1,7 +1,8 @@
 //! The demo project: a directory imported at start-up as the project `demo` when it is missing.
 //!
 //! Layout: `keyframes/` (a dataset in format v1), optionally `model.onnx` (posenet-v1) and
-//! `queries/` (example photos with true poses, not imported). `scripts/build-demo.sh` rebuilds
+//! `queries/` (example photos with true poses: with a model, they are localized without a
+//! prior and kept in the demo's history, so the viewer shows localized photos at once). `scripts/build-demo.sh` rebuilds
 //! it from the IFC file. Seeding never stops the service: a failure is logged, and the
 //! half-made project is removed so that the next start tries again.
 
@@ -72,6 +73,69 @@ async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<
             onnx: &onnx,
         };
         store::models::put(pool, PROJECT, &new).await?;
+        let net = crate::posenet::PoseNet::load(&onnx, config.onnx_threads.max(1))
+            .map_err(|e| anyhow::anyhow!("the demo model: {e}"))?;
+        let stored = localize_examples(pool, dir, &net, &sha256).await?;
+        tracing::info!(photos = stored, "demo example photos localized");
     }
     Ok(true)
+}
+
+/// Localizes the example photos of `queries/` (if any) without a prior, as an app would, and
+/// keeps them in the demo's history, so the viewer shows localized photos from the start.
+async fn localize_examples(
+    pool: &Pool,
+    dir: &Path,
+    net: &crate::posenet::PoseNet,
+    model_sha256: &str,
+) -> anyhow::Result<usize> {
+    let queries = dir.join("queries");
+    if !queries.join("manifest.json").is_file() {
+        return Ok(0);
+    }
+    let set = crate::keyframes::open(&queries).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let index = crate::localize::IndexCache::default()
+        .get(pool, PROJECT)
+        .await?
+        .ok_or_else(|| anyhow::anyhow!("the demo has no keyframes"))?;
+    let mut stored = 0;
+    for frame in &set.frames {
+        let image = std::fs::read(&frame.rgb)?;
+        let request = crate::localize::Request {
+            image: &image,
+            intrinsics: Some(frame.intrinsics),
+            prior: None,
+            options: crate::localize::Options {
+                store: true,
+                ..Default::default()
+            },
+            max_pixels: crate::http::localize::MAX_PHOTO_PIXELS,
+            model_sha256: Some(model_sha256.to_string()),
+        };
+        let coarse = |rgb: &image::RgbImage| {
+            net.predict(rgb)
+                .map(|(pose, _)| pose)
+                .map_err(|e| e.to_string())
+        };
+        let (answer, photo) = crate::localize::localize(
+            Some(&index),
+            &request,
+            Some(&coarse),
+            &crate::localize::LocalizeConfig::default(),
+        )?;
+        let thumbnail = crate::http::localize::thumbnail_jpeg(&photo.rgb);
+        let (id, _, record) = crate::http::localize::records(&answer, true)?;
+        let record = record.expect("stored");
+        store::localizations::insert(
+            pool,
+            &id,
+            PROJECT,
+            answer.refined,
+            &record,
+            thumbnail.as_deref(),
+        )
+        .await?;
+        stored += 1;
+    }
+    Ok(stored)
 }

@@ -11,7 +11,29 @@ async fn the_demo_is_imported_once_on_first_start() {
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("demo");
     let server = TestServer::start_with(|c| c.demo_dir = Some(demo.clone())).await;
     let project = server.get_json("/v1/projects/demo", 200).await;
-    assert_eq!(project["counts"]["keyframes"], 114, "{project}");
+    let keyframes = std::fs::read_to_string(demo.join("keyframes/poses.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    let photos = std::fs::read_to_string(demo.join("queries/poses.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert_eq!(project["counts"]["keyframes"], keyframes, "{project}");
+    // The example photos were localized without a prior and kept in the history: the viewer
+    // shows them at once, some refined by ORB + PnP.
+    assert_eq!(project["counts"]["localizations"], photos, "{project}");
+    let history = server
+        .get_json("/v1/projects/demo/localizations?limit=100", 200)
+        .await;
+    let stored = history["localizations"].as_array().unwrap();
+    assert_eq!(stored.len(), photos);
+    assert!(
+        stored.iter().any(|l| l["refined"] == true),
+        "no example photo refined: {history}"
+    );
     assert_eq!(project["counts"]["spaces"], 7);
     let spaces = server.get_json("/v1/projects/demo/spaces", 200).await;
     let numbers: Vec<&str> = spaces["spaces"]
@@ -54,5 +76,6 @@ async fn the_demo_is_imported_once_on_first_start() {
     let server = server.restart().await;
     let project = server.get_json("/v1/projects/demo", 200).await;
     assert_eq!(project["updated_at"], before);
-    assert_eq!(project["counts"]["keyframes"], 114);
+    assert_eq!(project["counts"]["keyframes"], keyframes);
+    assert_eq!(project["counts"]["localizations"], photos);
 }

@@ -714,9 +714,26 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
             else:
                 needed = max(math.ceil(math.log(1.0 - PNP_CONFIDENCE) / math.log(1.0 - all_good)), 1)
             best = (rvec, tvec, r, inliers)
-    if best is None or len(best[3]) < PNP_MIN_INLIERS:
+    if best is None:
         return None
-    _, tvec, r, inliers = best
+    rvec, tvec, r, inliers = best
+    if PNP_REFINE:
+        # The final fit, as pnp.rs: LM and rescoring until the inlier set stops changing.
+        for _ in range(10):
+            try:
+                rvec2, tvec2 = _refine_lm(rvec, tvec, points, uv, inliers, kmat)
+            except cv2.error:
+                break
+            r2 = cv2.Rodrigues(rvec2)[0]
+            more = _inliers(r2, tvec2.ravel(), k, points, uv, PNP_THRESHOLD_PX)
+            if len(more) < len(inliers):
+                break
+            settled = np.array_equal(more, inliers)
+            rvec, tvec, r, inliers = rvec2, tvec2, r2, more
+            if settled:
+                break
+    if len(inliers) < PNP_MIN_INLIERS:
+        return None
     t = tvec.ravel()
     return r, t - r @ centre, inliers, _median_error(r, t, k, points[inliers], uv[inliers])
 

@@ -198,18 +198,8 @@ async fn localize_photo(
         total_ms = answer.timings_ms.total,
         "localized"
     );
-    let mut body = serde_json::to_value(&answer).map_err(ApiError::internal)?;
-    let id = uuid::Uuid::new_v4().to_string();
-    body["id"] = id.clone().into();
-    body["created_at"] = crate::store::now().into();
-    body["stored"] = store.into();
-    if store {
-        let mut stored = body.clone();
-        let [w, h] = answer.image_size;
-        stored["image_width"] = w.into();
-        stored["image_height"] = h.into();
-        stored["thumbnail_scale"] = thumbnail_scale(w, h).into();
-        stored["matches"] = serde_json::to_value(&answer.matches).map_err(ApiError::internal)?;
+    let (id, body, stored) = records(&answer, store).map_err(ApiError::internal)?;
+    if let Some(stored) = stored {
         localizations::insert(
             &state.pool,
             &id,
@@ -223,13 +213,38 @@ async fn localize_photo(
     Ok(Json(body).into_response())
 }
 
+/// A new localization's id, the answer's JSON, and with `store` the JSON kept in the history
+/// (the answer plus the image size, the thumbnail's scale and the inlier matches).
+pub(crate) fn records(
+    answer: &localize::Answer,
+    store: bool,
+) -> Result<(String, serde_json::Value, Option<serde_json::Value>), serde_json::Error> {
+    let mut body = serde_json::to_value(answer)?;
+    let id = uuid::Uuid::new_v4().to_string();
+    body["id"] = id.clone().into();
+    body["created_at"] = crate::store::now().into();
+    body["stored"] = store.into();
+    let stored = if store {
+        let mut stored = body.clone();
+        let [w, h] = answer.image_size;
+        stored["image_width"] = w.into();
+        stored["image_height"] = h.into();
+        stored["thumbnail_scale"] = thumbnail_scale(w, h).into();
+        stored["matches"] = serde_json::to_value(&answer.matches)?;
+        Some(stored)
+    } else {
+        None
+    };
+    Ok((id, body, stored))
+}
+
 /// Thumbnail pixels per photo pixel: the thumbnail's longer side is at most 640 pixels.
 fn thumbnail_scale(width: u32, height: u32) -> f64 {
     (640.0 / width.max(height) as f64).min(1.0)
 }
 
 /// The photo as a JPEG whose longer side is at most 640 pixels.
-fn thumbnail_jpeg(rgb: &image::RgbImage) -> Option<Vec<u8>> {
+pub(crate) fn thumbnail_jpeg(rgb: &image::RgbImage) -> Option<Vec<u8>> {
     let (w, h) = rgb.dimensions();
     let scale = thumbnail_scale(w, h);
     let small = if scale < 1.0 {
