@@ -135,12 +135,15 @@ impl Quaternion {
         Ok(UnitQuaternion::from_quaternion(q))
     }
 
+    /// The canonical one of the two quaternions of the rotation: `qw >= 0` (as PoseNet's
+    /// contract answers), so equal rotations read equal.
     pub fn from_unit(q: &UnitQuaternion<f64>) -> Self {
+        let sign = if q.w < 0.0 { -1.0 } else { 1.0 };
         Self {
-            qw: q.w,
-            qx: q.i,
-            qy: q.j,
-            qz: q.k,
+            qw: sign * q.w,
+            qx: sign * q.i,
+            qy: sign * q.j,
+            qz: sign * q.k,
         }
     }
 }
