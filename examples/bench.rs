@@ -457,34 +457,15 @@ fn candidates<'a>(index: &'a ProjectIndex, answer: &localize::Answer) -> Vec<&'a
         .collect()
 }
 
-/// `localize::refine`'s resampling, step for step (it keeps the pooled correspondences to
-/// itself): to the keyframes' median focal length.
+/// `localize::refine`'s resampling (`localize::resampled_gray`): to the keyframes' median focal
+/// length.
 fn prepare<'a>(
     index: &ProjectIndex,
     photo: &Photo,
     candidates: Vec<&'a IndexedKeyframe>,
     config: &LocalizeConfig,
 ) -> Prepared<'a> {
-    let mut scale = 1.0;
-    if config.resample_photo && index.median_fx > 0.0 {
-        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
-        if (s - 1.0).abs() > 0.1 {
-            scale = s;
-        }
-    }
-    let (gray, intrinsics) = if scale != 1.0 {
-        let (w, h) = photo.rgb.dimensions();
-        let (nw, nh) = (
-            ((w as f64) * scale).round().max(1.0) as u32,
-            ((h as f64) * scale).round().max(1.0) as u32,
-        );
-        let resized =
-            image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
-        scale = nw as f64 / w as f64;
-        (vision::to_gray(&resized), photo.intrinsics.scaled(scale))
-    } else {
-        (vision::to_gray(&photo.rgb), photo.intrinsics)
-    };
+    let (gray, intrinsics, scale) = localize::resampled_gray(index, photo, config);
     Prepared {
         candidates,
         gray,

@@ -652,6 +652,27 @@ def _well_spread(points, uv, a, b, c):
     )
 
 
+def _optimise(model, points, uv, k, kmat, rounds, go_on):
+    """LM on the inliers and rescoring, at most ``rounds`` times: a refit with fewer inliers is
+    dropped and ends it; ``go_on(old, new)`` says whether to continue after a kept refit (as
+    pnp.rs's two loops)."""
+    rvec, tvec, r, inliers = model
+    for _ in range(rounds):
+        try:
+            rvec2, tvec2 = _refine_lm(rvec, tvec, points, uv, inliers, kmat)
+        except cv2.error:
+            break
+        r2 = cv2.Rodrigues(rvec2)[0]
+        more = _inliers(r2, tvec2.ravel(), k, points, uv, PNP_THRESHOLD_PX)
+        if len(more) < len(inliers):
+            break
+        again = go_on(inliers, more)
+        rvec, tvec, r, inliers = rvec2, tvec2, r2, more
+        if not again:
+            break
+    return rvec, tvec, r, inliers
+
+
 def solve_pnp_lo_ransac(points_in_world, uv, k):
     """LO-RANSAC around `solveP3P` (AP3P) with LM on each new best model's inliers, scored on
     every point, the same sampler and adaptive stop as the Rust service (see src/vision/pnp.rs
@@ -695,19 +716,10 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
             rvec, tvec, r = rvecs[i], tvecs[i], rs[i]
             inliers = np.nonzero(masks[i])[0]
             if PNP_REFINE:
-                for _ in range(3):
-                    try:
-                        rvec2, tvec2 = _refine_lm(rvec, tvec, points, uv, inliers, kmat)
-                    except cv2.error:
-                        break
-                    r2 = cv2.Rodrigues(rvec2)[0]
-                    more = _inliers(r2, tvec2.ravel(), k, points, uv, PNP_THRESHOLD_PX)
-                    if len(more) < len(inliers):
-                        break
-                    grew = len(more) > len(inliers)
-                    rvec, tvec, r, inliers = rvec2, tvec2, r2, more
-                    if not grew:
-                        break
+                # Local optimisation: at most 3 rounds, while the inlier count grows.
+                rvec, tvec, r, inliers = _optimise(
+                    (rvec, tvec, r, inliers), points, uv, k, kmat, 3, lambda old, new: len(new) > len(old)
+                )
             all_good = (len(inliers) / n) ** 3
             if all_good >= 1.0 - 1e-12:
                 needed = iterations
@@ -719,19 +731,9 @@ def solve_pnp_lo_ransac(points_in_world, uv, k):
     rvec, tvec, r, inliers = best
     if PNP_REFINE:
         # The final fit, as pnp.rs: LM and rescoring until the inlier set stops changing.
-        for _ in range(10):
-            try:
-                rvec2, tvec2 = _refine_lm(rvec, tvec, points, uv, inliers, kmat)
-            except cv2.error:
-                break
-            r2 = cv2.Rodrigues(rvec2)[0]
-            more = _inliers(r2, tvec2.ravel(), k, points, uv, PNP_THRESHOLD_PX)
-            if len(more) < len(inliers):
-                break
-            settled = np.array_equal(more, inliers)
-            rvec, tvec, r, inliers = rvec2, tvec2, r2, more
-            if settled:
-                break
+        rvec, tvec, r, inliers = _optimise(
+            (rvec, tvec, r, inliers), points, uv, k, kmat, 10, lambda old, new: not np.array_equal(new, old)
+        )
     if len(inliers) < PNP_MIN_INLIERS:
         return None
     t = tvec.ravel()

@@ -261,6 +261,39 @@ pub fn shortlist<'a>(
     scored.into_iter().take(top_k).map(|(_, kf)| kf).collect()
 }
 
+/// The photo in grey, resampled to the keyframes' median focal length (ORB is only partly
+/// scale-invariant, and photos come at other resolutions than renders) unless within 10 % of
+/// it or `resample_photo` is off: the image, its intrinsics, and its pixels per photo pixel.
+pub fn resampled_gray(
+    index: &ProjectIndex,
+    photo: &Photo,
+    config: &LocalizeConfig,
+) -> (image::GrayImage, Intrinsics, f64) {
+    let mut scale = 1.0;
+    if config.resample_photo && index.median_fx > 0.0 {
+        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
+        if (s - 1.0).abs() > 0.1 {
+            scale = s;
+        }
+    }
+    if scale == 1.0 {
+        return (vision::to_gray(&photo.rgb), photo.intrinsics, 1.0);
+    }
+    let (w, h) = photo.rgb.dimensions();
+    let (nw, nh) = (
+        ((w as f64) * scale).round().max(1.0) as u32,
+        ((h as f64) * scale).round().max(1.0) as u32,
+    );
+    let resized =
+        image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
+    let actual = nw as f64 / w as f64;
+    (
+        vision::to_gray(&resized),
+        photo.intrinsics.scaled(actual),
+        actual,
+    )
+}
+
 /// Refines `coarse` for `photo` against the project's keyframes.
 pub fn refine(
     index: &ProjectIndex,
@@ -271,29 +304,8 @@ pub fn refine(
     if index.keyframes.is_empty() {
         return Refinement::failed("no_keyframes");
     }
-    // Resample the photo to the keyframes' focal length.
     let started = Instant::now();
-    let mut scale = 1.0;
-    if config.resample_photo && index.median_fx > 0.0 {
-        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
-        if (s - 1.0).abs() > 0.1 {
-            scale = s;
-        }
-    }
-    let (gray, intrinsics) = if scale != 1.0 {
-        let (w, h) = photo.rgb.dimensions();
-        let (nw, nh) = (
-            ((w as f64) * scale).round().max(1.0) as u32,
-            ((h as f64) * scale).round().max(1.0) as u32,
-        );
-        let resized =
-            image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
-        let actual = nw as f64 / w as f64;
-        scale = actual;
-        (vision::to_gray(&resized), photo.intrinsics.scaled(actual))
-    } else {
-        (vision::to_gray(&photo.rgb), photo.intrinsics)
-    };
+    let (gray, intrinsics, scale) = resampled_gray(index, photo, config);
     let mut orb = index.feature_config.orb;
     orb.max_features = config.max_features;
     let features = match vision::extract_orb(&gray, &orb) {
