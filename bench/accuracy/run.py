@@ -25,60 +25,23 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
-import math
 import os
 import platform
 import shutil
-import socket
 import statistics
-import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import ROOT, default_binary, pose_error, set_up_rust, start_rust  # bench/harness.py
+
 RECALLS = ((0.05, 5.0), (0.25, 2.0), (1.0, 10.0))
 PAPER = {"posenet_median_m": 5.81, "posenet_median_deg": 69.05}
-
-
-# -- poses --------------------------------------------------------------------------------------
-
-
-def matrix_from_quat(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
-    q = np.array([qw, qx, qy, qz], dtype=float)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def pose_error(estimate: dict, truth: dict) -> tuple[float, float]:
-    """(metres between the camera centres, degrees of the rotation between the orientations);
-    both poses are world_from_camera ``{x, y, z, qw, qx, qy, qz}``."""
-    dt = math.dist([estimate[k] for k in "xyz"], [truth[k] for k in "xyz"])
-    r_est = matrix_from_quat(*(estimate[k] for k in ("qw", "qx", "qy", "qz")))
-    r_true = matrix_from_quat(*(truth[k] for k in ("qw", "qx", "qy", "qz")))
-    cos = (np.trace(r_est.T @ r_true) - 1.0) / 2.0
-    return dt, math.degrees(math.acos(max(-1.0, min(1.0, cos))))
-
-
-def flat_pose(pose: dict) -> dict:
-    """The answer's pose object -> ``{x, y, z, qw, qx, qy, qz}``."""
-    if "position" in pose:
-        p, q = pose["position"], pose["orientation"]
-        return {"x": p["x"], "y": p["y"], "z": p["z"], "qw": q["qw"], "qx": q["qx"], "qy": q["qy"], "qz": q["qz"]}
-    return {k: pose[k] for k in ("x", "y", "z", "qw", "qx", "qy", "qz")}
 
 
 def summarize(errors: list[tuple[float, float]], count: int) -> dict:
@@ -102,107 +65,14 @@ def summarize(errors: list[tuple[float, float]], count: int) -> dict:
     return out
 
 
-# -- the service --------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def find_binary(explicit: str | None) -> Path:
-    if explicit:
-        return Path(explicit)
-    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
-    for candidate in (
-        os.environ.get("BIMLOC_BIN"),
-        target / "release" / "bimloc",
-        target / "debug" / "bimloc",
-    ):
-        if candidate and Path(candidate).is_file():
-            return Path(candidate)
-    sys.exit("no bimloc binary: build it (cargo build --release) or pass --bin")
-
-
-class Service:
-    """``bimloc serve`` on a fresh database in a temporary directory, on a free loopback port."""
-
-    def __init__(self, binary: Path, work: Path):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        env = dict(os.environ)
-        env.setdefault("ORT_DYLIB_PATH", str(ROOT / ".ort" / "lib" / "libonnxruntime.so"))
-        self.log = open(work / "service.log", "wb")
-        self.proc = subprocess.Popen(
-            [
-                str(binary),
-                "serve",
-                "--bind",
-                f"127.0.0.1:{self.port}",
-                "--db",
-                str(work / "bench.db"),
-                "--work-dir",
-                str(work / "work"),
-            ],
-            env=env,
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-        )
-        self.client = httpx.Client(base_url=self.url, timeout=600.0)
-        deadline = time.monotonic() + 60
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"bimloc exited ({self.proc.returncode}); see {work / 'service.log'}")
-            try:
-                if self.client.get("/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("bimloc did not answer /healthz within 60 s")
-            time.sleep(0.1)
-
-    def check(self, res: httpx.Response, *ok: int) -> dict:
-        if res.status_code not in ok:
-            raise RuntimeError(f"{res.request.method} {res.request.url}: {res.status_code} {res.text[:500]}")
-        return res.json() if res.content else {}
-
-    def import_keyframes(self, project: str, dataset: Path) -> dict:
-        buf = io.BytesIO()
-        with tarfile.open(fileobj=buf, mode="w") as tar:
-            for path in sorted(dataset.rglob("*")):
-                rel = path.relative_to(dataset)
-                if path.is_file() and rel.parts[0] != "queries":
-                    tar.add(path, arcname=str(rel))
-        started = time.perf_counter()
-        job = self.check(
-            self.client.post(
-                f"/v1/projects/{project}/keyframes",
-                files={"archive": ("keyframes.tar", buf.getvalue(), "application/x-tar")},
-            ),
-            202,
-        )
-        job = job.get("job", job)
-        while job["status"] not in ("succeeded", "failed", "interrupted"):
-            time.sleep(0.2)
-            job = self.check(self.client.get(f"/v1/jobs/{job['id']}"), 200)
-        if job["status"] != "succeeded":
-            raise RuntimeError(f"keyframe import {job['status']}: {job}")
-        job["client_seconds"] = time.perf_counter() - started
-        return job
-
-    def stop(self) -> None:
-        self.client.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
-
-
 # -- queries ------------------------------------------------------------------------------------
+
+
+def truth_of(row: dict) -> dict:
+    """A poses.csv row's world_from_camera, as harness.pose_error takes it (unit quaternion)."""
+    q = [float(row[k]) for k in ("qw", "qx", "qy", "qz")]
+    norm = sum(c * c for c in q) ** 0.5
+    return {"position": [float(row[k]) for k in "xyz"], "orientation": [c / norm for c in q]}
 
 
 def read_queries(queries: Path) -> tuple[dict, list[dict]]:
@@ -213,14 +83,18 @@ def read_queries(queries: Path) -> tuple[dict, list[dict]]:
     with open(queries / "poses.csv", newline="", encoding="utf-8") as f:
         for row in csv.DictReader(f):
             image = next(
-                (queries / "rgb" / f"{row['name']}{ext}" for ext in (".png", ".jpg", ".jpeg")
-                 if (queries / "rgb" / f"{row['name']}{ext}").exists()),
+                (
+                    queries / "rgb" / f"{row['name']}{ext}"
+                    for ext in (".png", ".jpg", ".jpeg")
+                    if (queries / "rgb" / f"{row['name']}{ext}").exists()
+                ),
                 None,
             )
             if image is None:
                 sys.exit(f"{queries}: no rgb image for {row['name']}")
-            truth = {k: float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")}
-            rows.append({"name": row["name"], "image": image, "truth": truth, "space": row.get("space")})
+            rows.append(
+                {"name": row["name"], "image": image, "truth": truth_of(row), "space": row.get("space")}
+            )
     return manifest, rows
 
 
@@ -235,13 +109,14 @@ def read_controls(keyframes: Path, count: int) -> list[dict]:
     out = []
     for row in picked:
         image = next(p for p in (keyframes / "rgb").glob(f"{row['name']}.*"))
-        truth = {k: float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")}
-        out.append({"name": row["name"], "image": image, "truth": truth, "space": None, "control": True})
+        out.append(
+            {"name": row["name"], "image": image, "truth": truth_of(row), "space": None, "control": True}
+        )
     return out
 
 
 def run(args: argparse.Namespace) -> dict:
-    binary = find_binary(args.bin)
+    binary = Path(args.bin) if args.bin else default_binary()
     manifest, queries = read_queries(args.queries)
     if args.limit:
         queries = queries[: args.limit]
@@ -251,24 +126,16 @@ def run(args: argparse.Namespace) -> dict:
     cam = manifest["camera"]
     intrinsics = json.dumps({k: cam[k] for k in ("fx", "fy", "cx", "cy")})
     work = Path(tempfile.mkdtemp(prefix="bimloc-accuracy-"))
-    service = Service(binary, work)
+    service = start_rust(binary, work)
+    client = httpx.Client(base_url=service.base, timeout=600.0)
     try:
         project = "bench"
-        service.check(service.client.post("/v1/projects", json={"id": project, "name": args.name}), 201)
-        job = service.import_keyframes(project, args.keyframes)
-        model = service.check(
-            service.client.put(
-                f"/v1/projects/{project}/model",
-                files={"model": ("model.onnx", args.model.read_bytes(), "application/octet-stream")},
-            ),
-            200,
-            201,
-        )
+        imported, model = set_up_rust(service, args.keyframes, args.model, work, project)
         rows = []
         for q in queries + controls:
             mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
             started = time.perf_counter()
-            res = service.client.post(
+            res = client.post(
                 f"/v1/projects/{project}/localize",
                 files={"image": (q["image"].name, q["image"].read_bytes(), mime)},
                 data={
@@ -277,9 +144,11 @@ def run(args: argparse.Namespace) -> dict:
                 },
             )
             client_ms = (time.perf_counter() - started) * 1000.0
-            answer = service.check(res, 200)
-            coarse = pose_error(flat_pose(answer["coarse_pose"]), q["truth"])
-            final = pose_error(flat_pose(answer["pose"]), q["truth"])
+            if res.status_code != 200:
+                raise RuntimeError(f"localize {q['name']}: {res.status_code} {res.text[:500]}")
+            answer = res.json()
+            coarse = pose_error({"pose": answer["coarse_pose"]}, q["truth"])
+            final = pose_error(answer, q["truth"])
             space = (answer.get("space") or {}).get("number")
             rows.append(
                 {
@@ -302,6 +171,7 @@ def run(args: argparse.Namespace) -> dict:
             if args.verbose:
                 print(json.dumps(rows[-1]), file=sys.stderr)
     finally:
+        client.close()
         service.stop()
         shutil.rmtree(work, ignore_errors=True)
 
@@ -321,10 +191,10 @@ def run(args: argparse.Namespace) -> dict:
         "machine": {"nproc": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
         "keyframes": {
             "dataset": str(args.keyframes),
-            "count": job["progress"].get("total"),
-            "import": job.get("result"),
-            "camera": json.loads((args.keyframes / "manifest.json").read_text())["camera"],
-            "import_seconds_client": job["client_seconds"],
+            "count": imported["keyframes"],
+            "import": imported["job_result"],
+            "camera": kf_cam,
+            "import_seconds_client": imported["client_seconds"],
         },
         "queries": {"dataset": str(args.queries), "count": n, "camera": cam},
         "model": {"file": str(args.model), "sha256": model.get("sha256")},
@@ -382,7 +252,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="JSON result file (default bench/results/accuracy-NAME.json)")
     p.add_argument("--limit", type=int, help="only the first N queries")
     p.add_argument(
-        "--controls", type=int, default=0, help="also send N keyframe images as photos (must refine; reported apart)"
+        "--controls",
+        type=int,
+        default=0,
+        help="also send N keyframe images as photos (must refine; reported apart)",
     )
     p.add_argument("--smoke", action="store_true", help="the committed demo, seconds; writes only --out")
     p.add_argument("-v", "--verbose", action="store_true")

@@ -39,12 +39,9 @@ import math
 import os
 import platform
 import shutil
-import signal
-import socket
 import sqlite3
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 import uuid
@@ -53,7 +50,20 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import (  # bench/harness.py, shared with bench/accuracy
+    ROOT,
+    Service,
+    default_binary,
+    descendants,
+    free_port,
+    pose_apart,
+    pose_error,
+    proc_status,
+    set_up_rust,
+    start_rust,
+)
+
 TWIN_DIR = ROOT / "bench" / "python_twin"
 STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
 
@@ -61,10 +71,6 @@ STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
 # --- small helpers --------------------------------------------------------------------------
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def percentiles(values):
@@ -83,43 +89,6 @@ def percentiles(values):
     }
 
 
-def proc_status(pid, key):
-    """A /proc/PID/status value in MiB (VmHWM, VmRSS), or None."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
-
-def descendants(pid):
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            kids = [
-                int(c)
-                for t in os.listdir(f"/proc/{p}/task")
-                for c in Path(f"/proc/{p}/task/{t}/children").read_text().split()
-            ]
-        except OSError:
-            kids = []
-        out += kids
-        todo += kids
-    return out
-
-
-def cpu_seconds(pids):
-    total = 0
-    for pid in pids:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])  # utime, stime
-        except OSError:
-            pass
-    return total / os.sysconf("SC_CLK_TCK")
 
 
 def machine():
@@ -257,96 +226,11 @@ def multipart(photo, boundary):
     return b"".join(sep + p + b"\r\n" for p in parts) + f"--{boundary}--\r\n".encode()
 
 
-def pose_error(answer, truth):
-    """(position error m, rotation error deg) of an answer's pose."""
-    p, o = answer["pose"]["position"], answer["pose"]["orientation"]
-    q = np.array([o["qw"], o["qx"], o["qy"], o["qz"]])
-    dp = float(np.linalg.norm(np.array([p["x"], p["y"], p["z"]]) - truth["position"]))
-    dot = min(1.0, abs(float(q @ np.asarray(truth["orientation"])) / np.linalg.norm(q)))
-    return dp, math.degrees(2 * math.acos(dot))
-
-
-def pose_apart(a, b, key="pose"):
-    pa, pb = a[key]["position"], b[key]["position"]
-    qa = np.array([a[key]["orientation"][c] for c in ("qw", "qx", "qy", "qz")])
-    qb = np.array([b[key]["orientation"][c] for c in ("qw", "qx", "qy", "qz")])
-    dp = math.dist((pa["x"], pa["y"], pa["z"]), (pb["x"], pb["y"], pb["z"]))
-    return dp, math.degrees(2 * math.acos(min(1.0, abs(float(qa @ qb)))))
 
 
 # --- the services ---------------------------------------------------------------------------
 
 
-class Service:
-    def __init__(self, name, base, process, log):
-        self.name, self.base, self.process, self.log = name, base, process, log
-
-    def pids(self):
-        return [self.process.pid] + descendants(self.process.pid)
-
-    def wait_healthy(self, timeout=120.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(
-                    f"{self.name} exited ({self.process.returncode}); see {self.log}:\n"
-                    + Path(self.log).read_text()[-3000:]
-                )
-            try:
-                if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        raise RuntimeError(f"{self.name} did not answer /healthz within {timeout} s; see {self.log}")
-
-    def wait_idle(self, timeout=60.0):
-        """Until its processes stop using CPU (work left over from a load test finishes)."""
-        deadline = time.monotonic() + timeout
-        last = cpu_seconds(self.pids())
-        while time.monotonic() < deadline:
-            time.sleep(0.25)
-            now = cpu_seconds(self.pids())
-            if now - last < 0.02:
-                return
-            last = now
-
-    def stop(self):
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-
-
-def start_rust(binary, tmp, cpu_workers):
-    port = free_port()
-    env = dict(os.environ)
-    env.setdefault("ORT_DYLIB_PATH", str(ROOT / ".ort" / "lib" / "libonnxruntime.so"))
-    (tmp / "work").mkdir(exist_ok=True)
-    command = [
-        str(binary),
-        "serve",
-        "--bind",
-        f"127.0.0.1:{port}",
-        "--db",
-        str(tmp / "bimloc.db"),
-        "--work-dir",
-        str(tmp / "work"),
-        "--cpu-workers",
-        str(cpu_workers),
-    ]
-    log = tmp / "rust.log"
-    with open(log, "wb") as out:  # the child keeps its own descriptor
-        process = subprocess.Popen(
-            command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-        )
-    service = Service("rust", f"http://127.0.0.1:{port}", process, log)
-    service.command = command
-    service.wait_healthy()
-    return service
 
 
 def start_twin(db, tmp, workers, pnp):
@@ -383,50 +267,6 @@ def start_twin(db, tmp, workers, pnp):
     return service
 
 
-def tar_of(path, tmp):
-    if path.is_file():
-        return path
-    archive = tmp / "keyframes.tar"
-    with tarfile.open(archive, "w") as tar:
-        tar.add(path, arcname="set")
-    return archive
-
-
-def set_up_rust(rust, keyframes, model, tmp, project):
-    client = httpx.Client(base_url=rust.base, timeout=3600)
-    res = client.post("/v1/projects", json={"name": project, "id": project})
-    res.raise_for_status()
-    archive = tar_of(keyframes, tmp)
-    started = time.perf_counter()
-    with open(archive, "rb") as f:
-        res = client.post(f"/v1/projects/{project}/keyframes", files={"archive": (archive.name, f)})
-    if res.status_code != 202:
-        raise RuntimeError(f"import refused: {res.status_code} {res.text}")
-    job_id = res.json()["id"]
-    while True:
-        job = client.get(f"/v1/jobs/{job_id}").json()
-        if job["status"] == "succeeded":
-            break
-        if job["status"] == "failed":
-            raise RuntimeError(f"import failed: {job}")
-        time.sleep(0.02)
-    wall = time.perf_counter() - started
-    result = job["result"]
-    n = int(result["keyframes"])
-    imported = {
-        "keyframes": n,
-        "archive_bytes": archive.stat().st_size,
-        "client_seconds": wall,
-        "server_seconds": result.get("seconds"),
-        "keyframes_per_s_client": n / wall,
-        "keyframes_per_s_server": n / result["seconds"] if result.get("seconds") else None,
-        "job_result": result,
-    }
-    with open(model, "rb") as f:
-        res = client.put(f"/v1/projects/{project}/model", files={"model": (Path(model).name, f)})
-    if res.status_code != 200:
-        raise RuntimeError(f"model refused: {res.status_code} {res.text}")
-    return imported, res.json()
 
 
 def copy_db(src, dst):
@@ -676,15 +516,6 @@ def table(result):
     return "\n".join(lines)
 
 
-def default_binary():
-    for candidate in (
-        os.environ.get("BIMLOC_BIN"),
-        ROOT / "target/release/bimloc",
-        ROOT / "target/debug/bimloc",
-    ):
-        if candidate and Path(candidate).is_file():
-            return Path(candidate)
-    raise SystemExit("no bimloc binary: build one (cargo build --release --bin bimloc) or pass --bin")
 
 
 def main(argv=None):
