@@ -18,8 +18,14 @@ use crate::store::{self, Pool};
 pub const PROJECT: &str = "demo";
 
 /// Imports `dir` as the project `demo` unless it exists already.
-pub async fn seed(pool: &Pool, dir: &Path, config: &Config) {
-    match seed_inner(pool, dir, config).await {
+pub async fn seed(
+    pool: &Pool,
+    dir: &Path,
+    config: &Config,
+    index: &crate::localize::IndexCache,
+    models: &crate::posenet::ModelCache,
+) {
+    match seed_inner(pool, dir, config, index, models).await {
         Ok(true) => tracing::info!(dir = %dir.display(), "demo project imported"),
         Ok(false) => {}
         Err(e) => {
@@ -31,7 +37,13 @@ pub async fn seed(pool: &Pool, dir: &Path, config: &Config) {
     }
 }
 
-async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<bool> {
+async fn seed_inner(
+    pool: &Pool,
+    dir: &Path,
+    config: &Config,
+    index: &crate::localize::IndexCache,
+    models: &crate::posenet::ModelCache,
+) -> anyhow::Result<bool> {
     let keyframes = dir.join("keyframes");
     if !keyframes.is_dir() {
         tracing::warn!(dir = %dir.display(), "no keyframes/ in the demo directory: no demo project");
@@ -58,9 +70,13 @@ async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<
     let model = dir.join("model.onnx");
     if model.is_file() {
         let onnx = std::fs::read(&model)?;
-        let bytes = onnx.clone();
-        let info = tokio::task::spawn_blocking(move || crate::posenet::inspect(&bytes)).await??;
         let sha256 = hex::encode(sha2::Sha256::digest(&onnx));
+        // Loading checks the contract and leaves the model warm in the service's cache.
+        let (cache, key, bytes) = (models.clone(), sha256.clone(), onnx.clone());
+        let net = tokio::task::spawn_blocking(move || cache.get_or_load(&key, || bytes))
+            .await?
+            .map_err(|e| anyhow::anyhow!("the demo model: {e}"))?;
+        let info = net.info();
         let new = store::models::NewModel {
             file_name: "model.onnx",
             sha256: &sha256,
@@ -73,9 +89,7 @@ async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<
             onnx: &onnx,
         };
         store::models::put(pool, PROJECT, &new).await?;
-        let net = crate::posenet::PoseNet::load(&onnx, config.onnx_threads.max(1))
-            .map_err(|e| anyhow::anyhow!("the demo model: {e}"))?;
-        let stored = localize_examples(pool, dir, &net, &sha256).await?;
+        let stored = localize_examples(pool, dir, index, &net, &sha256).await?;
         tracing::info!(photos = stored, "demo example photos localized");
     }
     Ok(true)
@@ -86,6 +100,7 @@ async fn seed_inner(pool: &Pool, dir: &Path, config: &Config) -> anyhow::Result<
 async fn localize_examples(
     pool: &Pool,
     dir: &Path,
+    index: &crate::localize::IndexCache,
     net: &crate::posenet::PoseNet,
     model_sha256: &str,
 ) -> anyhow::Result<usize> {
@@ -94,7 +109,7 @@ async fn localize_examples(
         return Ok(0);
     }
     let set = crate::keyframes::open(&queries).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let index = crate::localize::IndexCache::default()
+    let index = index
         .get(pool, PROJECT)
         .await?
         .ok_or_else(|| anyhow::anyhow!("the demo has no keyframes"))?;

@@ -62,12 +62,15 @@ where
             "recovered from an unclean stop"
         );
     }
-    if let Some(dir) = &config.demo_dir {
-        demo::seed(&pool, dir, &config).await;
-    }
     let grace = Duration::from_secs(config.shutdown_grace_secs);
-    tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");
     let state = http::state(config, pool.clone(), tokens);
+    if let Some(dir) = &state.config.demo_dir {
+        // Seeding localizes the example photos: with the service's own index and model caches,
+        // which then serve the first requests warm.
+        demo::seed(&state.pool, dir, &state.config, &state.index, &state.models).await;
+    }
+    let config = &state.config;
+    tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");
     let app = http::router(state);
 
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
