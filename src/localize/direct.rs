@@ -4,11 +4,12 @@
 //!
 //! PoseNet's coarse pose is metres and tens of degrees off; keyframes shortlisted around it
 //! often see none of what the photo sees. Two cheaper retrievals failed on rendered buildings,
-//! where only a tenth or so of a photo's features repeat in any keyframe (FZK-Haus, 6 photos,
-//! 114 keyframes): a 512-word TF-IDF bag of words ranked the keyframes that share most
-//! features with the photo 4th to 96th, and ratio-test votes of the 300 strongest features
-//! 1st to 87th. Ratio-test votes of all features ranked them in the top three, at the cost of
-//! matching against every keyframe; hashing gets those votes for a few hundred distances per
+//! where only a tenth or so of a photo's features repeat in any keyframe. Measured on FZK-Haus
+//! (114 keyframes, the 5 photos that share any features with them): the best placed of the
+//! three keyframes sharing most features with a photo ranked 1st to 51st under a 512-word
+//! TF-IDF bag of words, 1st to 70th under ratio-test votes of the photo's 300 strongest
+//! features, and 1st to 3rd (6th once) under ratio-test votes of all its features, at the cost
+//! of matching against every keyframe; hashing gets those votes for a few hundred distances per
 //! photo feature. The matches themselves are not used as correspondences: pooled with the
 //! shortlist's they cost accuracy (3D points lifted far from the photo's viewpoint).
 //!
