@@ -60,32 +60,24 @@ if [ ! -f "$ort_lib" ]; then
 fi
 ln -sfn "libonnxruntime.so.$ORT_VERSION" "$ort_dir/libonnxruntime.so"
 
-# --- The HTTP API's test tools (openapi-python-client, openapi-spec-validator) ----------------
-# A venv of its own, .venv-tools (ignored by git); a stamp holds the requirements' hash.
-tools_venv="$root/.venv-tools"
-tools_req="$root/scripts/requirements-tools.txt"
-tools_want="$(sha256sum "$tools_req" | cut -d' ' -f1)"
-if [ ! -x "$tools_venv/bin/python" ] || [ "$(cat "$tools_venv/.bimloc-stamp" 2>/dev/null)" != "$tools_want" ]; then
-  say "creating $tools_venv (pinned in scripts/requirements-tools.txt)"
-  python3 -m venv "$tools_venv"
-  "$tools_venv/bin/python" -m pip install -q --upgrade pip
-  "$tools_venv/bin/python" -m pip install -q -r "$tools_req"
-  echo "$tools_want" > "$tools_venv/.bimloc-stamp"
-fi
-
-# --- The benchmarks' environment (bench/: the Python twin, PnP solvers, smoke tests) ----------
-# .venv-bench (ignored by git), pinned in bench/requirements.txt (wrk, the load generator, is a
-# Debian package above).
-bench_venv="$root/.venv-bench"
-bench_req="$root/bench/requirements.txt"
-bench_want="$(sha256sum "$bench_req" | cut -d' ' -f1)"
-if [ ! -x "$bench_venv/bin/python" ] || [ "$(cat "$bench_venv/.bimloc-stamp" 2>/dev/null)" != "$bench_want" ]; then
-  say "creating $bench_venv (pinned in bench/requirements.txt)"
-  python3 -m venv "$bench_venv"
-  "$bench_venv/bin/python" -m pip install -q --upgrade pip
-  "$bench_venv/bin/python" -m pip install -q -r "$bench_req"
-  echo "$bench_want" > "$bench_venv/.bimloc-stamp"
-fi
+# --- Pinned venvs of their own (ignored by git); a stamp holds the requirements' hash ----------
+# pinned_venv DIR REQUIREMENTS: (re)creates DIR when it is missing or REQUIREMENTS changed.
+pinned_venv() {
+  local venv="$root/$1" req="$root/$2" want
+  want="$(sha256sum "$req" | cut -d' ' -f1)"
+  if [ ! -x "$venv/bin/python" ] || [ "$(cat "$venv/.bimloc-stamp" 2>/dev/null)" != "$want" ]; then
+    say "creating $venv (pinned in $2)"
+    python3 -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --upgrade pip
+    "$venv/bin/python" -m pip install -q -r "$req"
+    echo "$want" > "$venv/.bimloc-stamp"
+  fi
+}
+# The HTTP API's test tools (openapi-python-client, openapi-spec-validator).
+pinned_venv .venv-tools scripts/requirements-tools.txt
+# The benchmarks (bench/: the Python twin, PnP solvers, smoke tests; wrk, the load generator,
+# is a Debian package above).
+pinned_venv .venv-bench bench/requirements.txt
 
 # --- The offline pipeline's Python environment ----------------------------------------------------
 if [ -f "$root/scripts/setup-python.sh" ]; then
