@@ -42,6 +42,14 @@ fn arg(args: &[String], name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
+/// The mode's two positional paths (a keyframe set and a query set), or `usage` as the error.
+fn dataset_pair(args: &[String], usage: &str) -> anyhow::Result<(PathBuf, PathBuf)> {
+    match (args.get(1), args.get(2)) {
+        (Some(keyframes), Some(queries)) => Ok((PathBuf::from(keyframes), PathBuf::from(queries))),
+        _ => Err(anyhow::anyhow!("usage: {usage}")),
+    }
+}
+
 fn percentile(values: &mut [f64], p: f64) -> f64 {
     if values.is_empty() {
         return f64::NAN;
@@ -237,14 +245,7 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
 }
 
 async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
-    let keyframes = PathBuf::from(
-        args.get(1)
-            .ok_or_else(|| anyhow::anyhow!("queries KEYFRAMES_DIR QUERIES_DIR"))?,
-    );
-    let query_dir = PathBuf::from(
-        args.get(2)
-            .ok_or_else(|| anyhow::anyhow!("queries KEYFRAMES_DIR QUERIES_DIR"))?,
-    );
+    let (keyframes, query_dir) = dataset_pair(args, "queries KEYFRAMES_DIR QUERIES_DIR")?;
     let prior_m = arg(args, "--prior-m", 1) as f64;
     let prior_deg = arg(args, "--prior-deg", 20) as f64;
     let work = tempfile::tempdir()?;
@@ -306,14 +307,7 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
 /// Where matching fails on a query set: per query, with the truth as the prior, how many
 /// photo features, matches and matches consistent with the true pose (within 3 px) there are.
 async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
-    let keyframes = PathBuf::from(
-        args.get(1)
-            .ok_or_else(|| anyhow::anyhow!("diagnose KEYFRAMES QUERIES"))?,
-    );
-    let query_dir = PathBuf::from(
-        args.get(2)
-            .ok_or_else(|| anyhow::anyhow!("diagnose KEYFRAMES QUERIES"))?,
-    );
+    let (keyframes, query_dir) = dataset_pair(args, "diagnose KEYFRAMES QUERIES")?;
     let work = tempfile::tempdir()?;
     let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
     let index = IndexCache::default().get(&pool, "q").await?.expect("index");
@@ -870,8 +864,7 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
                                       "variant_points": points, "noise_px": noise_px, "outlier_percent": fractions}});
     } else {
         let usage = "correspondences KEYFRAMES_DIR QUERIES_DIR --out FILE";
-        let keyframes = PathBuf::from(args.get(1).ok_or_else(|| anyhow::anyhow!(usage))?);
-        let query_dir = PathBuf::from(args.get(2).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let (keyframes, query_dir) = dataset_pair(args, usage)?;
         let prior_m = arg_f64(args, "--prior-m", 1.0);
         let prior_deg = arg_f64(args, "--prior-deg", 20.0);
         let group = arg_str(args, "--group").unwrap_or("queries").to_string();
@@ -947,8 +940,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
         (pool, "box", q.jpeg, PHOTO_K, q.truth, q.prior, source)
     } else {
         let usage = "floor KEYFRAMES_DIR QUERIES_DIR [--query N]";
-        let keyframes = PathBuf::from(args.get(1).ok_or_else(|| anyhow::anyhow!(usage))?);
-        let query_dir = PathBuf::from(args.get(2).ok_or_else(|| anyhow::anyhow!(usage))?);
+        let (keyframes, query_dir) = dataset_pair(args, usage)?;
         let (pool, _) = imported(work.path(), "q", &keyframes, threads).await?;
         let set =
             bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
