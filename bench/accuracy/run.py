@@ -3,33 +3,45 @@
     .venv-bench/bin/python bench/accuracy/run.py \\
         --keyframes out/institute-demo --queries out/institute-demo/queries \\
         --model out/models/institute-cpu/posenet-cpu-....onnx --name institute
+    .venv-bench/bin/python bench/accuracy/run.py --keyframes demo/keyframes --queries demo/queries \\
+        --prior-m 0.5 --prior-deg 10 --features sift --name fzk-demo-prior-sift
 
 It starts ``bimloc serve`` on a fresh database (release binary; ``--bin`` to choose), creates a
-project, imports the keyframes as an archive (``POST .../keyframes``, then the job), uploads the
-PoseNet model (``PUT .../model``), and sends every query photo to ``POST .../localize`` with the
-query camera's intrinsics and no prior, as an app would. Against the queries' true poses it
-reports, for the coarse pose (PoseNet alone) and for the answer (refined where refinement
-succeeded, else the coarse pose):
+project, imports the keyframes as an archive (``POST .../keyframes``, then the job; with
+``--features orb|sift`` the multipart text field ``features`` goes beside ``archive``), uploads the
+PoseNet model (``PUT .../model``) when one is given, and sends every query photo to
+``POST .../localize`` with its camera's intrinsics, as an app would:
+
+* without a prior (the default), PoseNet gives the coarse pose;
+* with ``--prior-m M --prior-deg D [--prior-seed S]``, each photo's ``prior`` is its true pose
+  with the camera centre moved by exactly M metres in a seeded random direction and the
+  orientation turned by exactly D degrees about a seeded random axis (``harness.seeded_prior``:
+  the draw depends on the seed and the photo's name only, so bench/peer draws the same priors).
+  ``--model`` is then optional.
+
+Against the queries' true poses it reports, for the coarse pose (PoseNet alone, or the prior) and
+for the answer (refined where refinement succeeded, else the coarse pose):
 
 * median and mean translation error (m) and rotation error (deg);
 * recall at (5 cm, 5 deg), (25 cm, 2 deg) and (1 m, 10 deg);
-* the share refined, and the reasons of the rest.
+* the share refined, the refined answers' median errors, and the reasons of the rest;
+* false accepts: photos answered ``refined: true`` more than 25 cm or 5 deg from the truth
+  (how many, and which).
 
-Writes ``bench/results/accuracy-<name>.json`` (every query's numbers too) and prints a table.
-``--controls N`` also sends N keyframe images as photos, reported apart: they must refine to
-millimetres, or something is broken. ``--smoke`` runs on the committed demo (its query photos
-and 2 controls, seconds) and writes nothing unless ``--out``.
+Writes ``bench/results/accuracy-<name>.json`` (every query's numbers too, the prior settings, the
+feature kind, the machine's load average and core count) and prints a table. ``--controls N``
+also sends N keyframe images as photos (with a prior drawn the same way when one is asked for),
+reported apart: they must refine to millimetres, or something is broken. ``--smoke`` runs on the
+committed demo (its query photos and 2 controls, seconds) and writes nothing unless ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
 import shutil
-import statistics
 import sys
 import tempfile
 import time
@@ -38,81 +50,31 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from harness import ROOT, default_binary, pose_error, set_up_rust, start_rust  # bench/harness.py
+from harness import (  # bench/harness.py, shared with bench/latency and bench/peer
+    ROOT,
+    accuracy_summary,
+    default_binary,
+    machine_load,
+    pose_error,
+    read_controls,
+    read_queries,
+    seeded_prior,
+    set_up_rust,
+    start_rust,
+    summary_lines,
+)
 
-RECALLS = ((0.05, 5.0), (0.25, 2.0), (1.0, 10.0))
 PAPER = {"posenet_median_m": 5.81, "posenet_median_deg": 69.05}
 
 
-def summarize(errors: list[tuple[float, float]], count: int) -> dict:
-    """Medians, means and recalls over ``count`` queries; ``errors`` may be shorter (the
-    missing ones count as misses in the recalls)."""
-    if not errors:
-        return {"count": 0}
-    t = [e[0] for e in errors]
-    r = [e[1] for e in errors]
-    out = {
-        "count": len(errors),
-        "median_m": statistics.median(t),
-        "mean_m": statistics.fmean(t),
-        "median_deg": statistics.median(r),
-        "mean_deg": statistics.fmean(r),
-        "recall": {},
-    }
-    for m, deg in RECALLS:
-        hits = sum(1 for a, b in errors if a <= m and b <= deg)
-        out["recall"][f"{m:g}m_{deg:g}deg"] = hits / count
-    return out
+def with_prior(args: argparse.Namespace) -> bool:
+    return args.prior_m is not None or args.prior_deg is not None
 
 
-# -- queries ------------------------------------------------------------------------------------
-
-
-def truth_of(row: dict) -> dict:
-    """A poses.csv row's world_from_camera, as harness.pose_error takes it (unit quaternion)."""
-    q = [float(row[k]) for k in ("qw", "qx", "qy", "qz")]
-    norm = sum(c * c for c in q) ** 0.5
-    return {"position": [float(row[k]) for k in "xyz"], "orientation": [c / norm for c in q]}
-
-
-def read_queries(queries: Path) -> tuple[dict, list[dict]]:
-    manifest = json.loads((queries / "manifest.json").read_text())
-    if manifest.get("role") != "queries":
-        sys.exit(f"{queries}: manifest role is {manifest.get('role')!r}, not 'queries'")
-    rows = []
-    with open(queries / "poses.csv", newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            image = next(
-                (
-                    queries / "rgb" / f"{row['name']}{ext}"
-                    for ext in (".png", ".jpg", ".jpeg")
-                    if (queries / "rgb" / f"{row['name']}{ext}").exists()
-                ),
-                None,
-            )
-            if image is None:
-                sys.exit(f"{queries}: no rgb image for {row['name']}")
-            rows.append(
-                {"name": row["name"], "image": image, "truth": truth_of(row), "space": row.get("space")}
-            )
-    return manifest, rows
-
-
-def read_controls(keyframes: Path, count: int) -> list[dict]:
-    """``count`` keyframe images (evenly spread) as photos: a control that must refine to
-    millimetres, reported apart from the queries."""
-    if count <= 0:
-        return []
-    with open(keyframes / "poses.csv", newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
-    picked = rows[:: max(1, len(rows) // count)][:count]
-    out = []
-    for row in picked:
-        image = next(p for p in (keyframes / "rgb").glob(f"{row['name']}.*"))
-        out.append(
-            {"name": row["name"], "image": image, "truth": truth_of(row), "space": None, "control": True}
-        )
-    return out
+def prior_settings(args: argparse.Namespace) -> dict | None:
+    if not with_prior(args):
+        return None
+    return {"metres": args.prior_m or 0.0, "degrees": args.prior_deg or 0.0, "seed": args.prior_seed}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -122,26 +84,28 @@ def run(args: argparse.Namespace) -> dict:
         queries = queries[: args.limit]
     controls = read_controls(args.keyframes, args.controls)
     kf_cam = json.loads((args.keyframes / "manifest.json").read_text())["camera"]
-    kf_intrinsics = json.dumps({k: kf_cam[k] for k in ("fx", "fy", "cx", "cy")})
     cam = manifest["camera"]
-    intrinsics = json.dumps({k: cam[k] for k in ("fx", "fy", "cx", "cy")})
+    prior = prior_settings(args)
+    load_at_start = os.getloadavg()
     work = Path(tempfile.mkdtemp(prefix="bimloc-accuracy-"))
     service = start_rust(binary, work)
     client = httpx.Client(base_url=service.base, timeout=600.0)
     try:
         project = "bench"
-        imported, model = set_up_rust(service, args.keyframes, args.model, work, project)
+        imported, model = set_up_rust(service, args.keyframes, args.model, work, project, args.features)
         rows = []
         for q in queries + controls:
             mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
+            data = {"intrinsics": json.dumps(q["intrinsics"]), "options": json.dumps({"store": False})}
+            sent_prior = None
+            if prior:
+                sent_prior = seeded_prior(q["truth"], q["name"], prior["metres"], prior["degrees"], prior["seed"])
+                data["prior"] = json.dumps(sent_prior)
             started = time.perf_counter()
             res = client.post(
                 f"/v1/projects/{project}/localize",
                 files={"image": (q["image"].name, q["image"].read_bytes(), mime)},
-                data={
-                    "intrinsics": kf_intrinsics if q.get("control") else intrinsics,
-                    "options": json.dumps({"store": False}),
-                },
+                data=data,
             )
             client_ms = (time.perf_counter() - started) * 1000.0
             if res.status_code != 200:
@@ -157,6 +121,7 @@ def run(args: argparse.Namespace) -> dict:
                     "reason": answer.get("reason"),
                     "inliers": answer["inliers"],
                     "correspondences": answer["correspondences"],
+                    "coarse_source": answer.get("coarse_source"),
                     "coarse_error_m": coarse[0],
                     "coarse_error_deg": coarse[1],
                     "error_m": final[0],
@@ -164,6 +129,7 @@ def run(args: argparse.Namespace) -> dict:
                     "space_true": q["space"],
                     "space_answered": space,
                     "control": bool(q.get("control")),
+                    "prior": sent_prior,
                     "client_ms": client_ms,
                     "timings_ms": answer["timings_ms"],
                 }
@@ -178,31 +144,30 @@ def run(args: argparse.Namespace) -> dict:
     control_rows = [r for r in rows if r["control"]]
     rows = [r for r in rows if not r["control"]]
     n = len(rows)
-    refined = [r for r in rows if r["refined"]]
-    reasons: dict[str, int] = {}
-    for r in rows:
-        if not r["refined"]:
-            reasons[r["reason"] or "unknown"] = reasons.get(r["reason"] or "unknown", 0) + 1
     with_space = [r for r in rows if r["space_true"]]
     return {
         "benchmark": "accuracy",
         "name": args.name,
-        "command": " ".join(["bench/accuracy/run.py", *sys.argv[1:]]),
-        "machine": {"nproc": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
+        "command": " ".join(["bench/accuracy/run.py", *(sys.argv[1:] if args.argv is None else args.argv)]),
+        "machine": {
+            **machine_load(),
+            "load_avg_at_start": list(load_at_start),
+            "platform": platform.platform(),
+        },
+        "binary": str(binary),
+        "prior": prior,
+        "features": args.features,
         "keyframes": {
             "dataset": str(args.keyframes),
             "count": imported["keyframes"],
             "import": imported["job_result"],
             "camera": kf_cam,
             "import_seconds_client": imported["client_seconds"],
+            "features_sent": args.features,
         },
         "queries": {"dataset": str(args.queries), "count": n, "camera": cam},
-        "model": {"file": str(args.model), "sha256": model.get("sha256")},
-        "coarse": summarize([(r["coarse_error_m"], r["coarse_error_deg"]) for r in rows], n),
-        "answer": summarize([(r["error_m"], r["error_deg"]) for r in rows], n),
-        "refined_only": summarize([(r["error_m"], r["error_deg"]) for r in refined], n),
-        "refined_share": len(refined) / n if n else 0.0,
-        "failure_reasons": reasons,
+        "model": {"file": str(args.model), "sha256": model.get("sha256")} if args.model else None,
+        **accuracy_summary(rows),
         "space_correct": (
             sum(1 for r in with_space if r["space_answered"] == r["space_true"]) / len(with_space)
             if with_space
@@ -215,23 +180,17 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def table(result: dict) -> str:
-    def row(label: str, s: dict) -> str:
-        if not s.get("count"):
-            return f"| {label} | - | - | - | - | - | - | - |"
-        r = s["recall"]
-        return (
-            f"| {label} | {s['median_m']:.3f} | {s['mean_m']:.3f} | {s['median_deg']:.2f} | {s['mean_deg']:.2f}"
-            f" | {100 * r['0.05m_5deg']:.0f} % | {100 * r['0.25m_2deg']:.0f} % | {100 * r['1m_10deg']:.0f} % |"
-        )
-
+    prior = result["prior"]
+    coarse = (
+        f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)" if prior else "coarse (PoseNet alone)"
+    )
+    load = result["machine"]["load_avg"]
     lines = [
-        f"{result['name']}: {result['queries']['count']} queries, {result['keyframes']['count']} keyframes",
-        "| stage | median m | mean m | median deg | mean deg | R(5 cm, 5 deg) | R(25 cm, 2 deg) | R(1 m, 10 deg) |",
-        "|---|---|---|---|---|---|---|---|",
-        row("coarse (PoseNet alone)", result["coarse"]),
-        row("answer (refined, else coarse)", result["answer"]),
-        row("refined only", result["refined_only"]),
-        f"refined: {100 * result['refined_share']:.0f} %; not refined: {result['failure_reasons'] or 'none'}",
+        f"{result['name']}: {result['queries']['count']} queries, {result['keyframes']['count']} keyframes,"
+        f" features {result['features'] or 'service default'},"
+        f" prior {'seed ' + str(prior['seed']) if prior else 'none (PoseNet)'};"
+        f" load {load[0]:.2f} on {result['machine']['nproc']} cores",
+        *summary_lines(result, coarse),
         f"room correct: {result['space_correct']}",
     ]
     for c in result["controls"]:
@@ -246,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--keyframes", type=Path, help="keyframe dataset directory (format v1)")
     p.add_argument("--queries", type=Path, help="query dataset directory (role queries)")
-    p.add_argument("--model", type=Path, help="PoseNet ONNX model (posenet-v1)")
+    p.add_argument("--model", type=Path, help="PoseNet ONNX model (posenet-v1); optional with a prior")
     p.add_argument("--name", default="run")
     p.add_argument("--bin", help="the bimloc binary (default: target/release/bimloc)")
     p.add_argument("--out", type=Path, help="JSON result file (default bench/results/accuracy-NAME.json)")
@@ -257,18 +216,31 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="also send N keyframe images as photos (must refine; reported apart)",
     )
+    p.add_argument("--prior-m", type=float, help="send each photo a prior this many metres off its true pose")
+    p.add_argument("--prior-deg", type=float, help="... and turned this many degrees off its true orientation")
+    p.add_argument("--prior-seed", type=int, default=0, help="seed of the priors' directions and axes")
+    p.add_argument(
+        "--features",
+        choices=("orb", "sift"),
+        help="the keyframe import's `features` field (not sent when not given: the service's default)",
+    )
     p.add_argument("--smoke", action="store_true", help="the committed demo, seconds; writes only --out")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
+    args.argv = argv
     if args.smoke:
         demo = ROOT / "demo"
         args.keyframes = args.keyframes or demo / "keyframes"
         args.queries = args.queries or demo / "queries"
-        args.model = args.model or demo / "model.onnx"
+        if not with_prior(args):
+            args.model = args.model or demo / "model.onnx"
         args.name = "smoke" if args.name == "run" else args.name
         args.controls = args.controls or 2
-    if not (args.keyframes and args.queries and args.model):
-        p.error("--keyframes, --queries and --model are required (or --smoke)")
+    if not (args.keyframes and args.queries and (args.model or with_prior(args))):
+        p.error("--keyframes, --queries and --model (or --prior-m/--prior-deg) are required (or --smoke)")
+    for flag, value in (("--prior-m", args.prior_m), ("--prior-deg", args.prior_deg)):
+        if value is not None and value < 0:
+            p.error(f"{flag} must be >= 0")
     result = run(args)
     out = args.out or (None if args.smoke else ROOT / "bench" / "results" / f"accuracy-{args.name}.json")
     if out:

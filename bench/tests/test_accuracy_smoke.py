@@ -3,17 +3,42 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def service_binary() -> Path:
+    """$BIMLOC_BIN, else {$CARGO_TARGET_DIR or target}/{release,debug}/bimloc; skip without one."""
+    if os.environ.get("BIMLOC_BIN"):
+        path = Path(os.environ["BIMLOC_BIN"])
+        assert path.is_file(), f"BIMLOC_BIN={path} does not exist"
+        return path
+    target = Path(os.environ.get("CARGO_TARGET_DIR") or ROOT / "target")
+    for candidate in (target / "release" / "bimloc", target / "debug" / "bimloc"):
+        if candidate.is_file():
+            return candidate
+    pytest.skip("no bimloc binary: cargo build --bin bimloc (or set BIMLOC_BIN)")
 
 
 def test_accuracy_smoke_reports_every_query_and_the_controls_refine(tmp_path):
     out = tmp_path / "accuracy.json"
+    binary = service_binary()
     run = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "accuracy" / "run.py"), "--smoke", "--out", str(out)],
+        [
+            sys.executable,
+            str(ROOT / "bench" / "accuracy" / "run.py"),
+            "--smoke",
+            "--bin",
+            str(binary),
+            "--out",
+            str(out),
+        ],
         capture_output=True,
         text=True,
         timeout=600,
@@ -30,6 +55,10 @@ def test_accuracy_smoke_reports_every_query_and_the_controls_refine(tmp_path):
     refined = sum(1 for q in result["queries_detail"] if q["refined"])
     assert result["refined_share"] == refined / len(queries)
     assert sum(result["failure_reasons"].values()) == len(queries) - refined
+    assert result["refined_count"] == refined
+    false_accepts = result["false_accepts"]
+    assert false_accepts["count"] == len(false_accepts["photos"]) <= refined
+    assert result["prior"] is None and len(result["machine"]["load_avg"]) == 3
     # A keyframe image sent as the photo (no prior: PoseNet, then retrieval) refines to
     # millimetres; if not, localization is broken, whatever the renders look like.
     assert len(result["controls"]) == 2
