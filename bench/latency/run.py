@@ -1,33 +1,42 @@
-"""Latency and throughput of the Rust service against its Python twin, on one machine, in one run.
+"""Latency and throughput of the Rust service against a comparator, on one machine, in one run:
+the peer (bench/peer: the opencv-python + PoseLib script a user would write instead, behind
+FastAPI) or the Python twin (bench/python_twin: the service's algorithm as of commit fcc46cd,
+ported line by line and frozen there).
 
     .venv-bench/bin/python bench/latency/run.py KEYFRAMES QUERIES MODEL.onnx --name NAME
     .venv-bench/bin/python bench/latency/run.py out/institute-demo out/institute-demo/queries \\
         out/models/institute-cpu/posenet-cpu-mobilenet_v3_small-128-bauto.onnx --name institute
-    .venv-bench/bin/python bench/latency/run.py --smoke          # the demo, in seconds
+    .venv-bench/bin/python bench/latency/run.py demo/keyframes demo/queries --against peer \\
+        --prior-m 0.5 --prior-deg 10 --features orb --name fzk-demo-peer-orb
+    .venv-bench/bin/python bench/latency/run.py --smoke          # the demo against the peer, seconds
 
-KEYFRAMES is a keyframe dataset (docs/dataset-format.md; a directory or a .tar/.tar.gz/.zip),
-QUERIES a dataset directory of role `queries` (its photos, intrinsics and true poses), MODEL a
-posenet-v1 ONNX file. The run:
+KEYFRAMES is a keyframe dataset (docs/dataset-format.md; a directory or a .tar/.tar.gz/.zip; the
+peer needs a directory), QUERIES a dataset directory of role `queries` (its photos, intrinsics and
+true poses), MODEL a posenet-v1 ONNX file (optional when every photo has a prior). The run:
 
 1. starts `bimloc serve` (--bin; a fresh database and work dir in a temporary directory,
    --cpu-workers = the highest concurrency measured, so that load tests queue instead of
    answering 503 `busy`), creates a project, imports KEYFRAMES over HTTP (POST .../keyframes,
-   polling the job: keyframes/s) and uploads MODEL;
-2. copies the database (SQLite backup) and starts the Python twin (bench/python_twin, uvicorn
-   with --twin-workers worker processes, default one per core) on the copy;
-3. localizes every photo on both, without a prior, alternating between the services photo by
-   photo (--repeats times): client latency p50/p95/p99, the answers' timings_ms per stage,
-   refined/failed counts, accuracy against the true poses, and how far the two services' poses
-   are apart;
-4. runs `wrk` at each --concurrency for --duration seconds on both, alternating, cycling
-   through the photos: requests/s and latency percentiles;
-5. reads both services' peak RSS (VmHWM; the twin's summed over its worker processes),
-   and writes bench/results/latency-NAME.json and a table on stdout.
+   with `features` when --features is given; polling the job: keyframes/s) and uploads MODEL;
+2. starts the comparators of --against (default `twin`): the twin on a copy of the database
+   (SQLite backup; uvicorn with --twin-workers worker processes, default one per core), the
+   peer on KEYFRAMES (bench/peer/serve.py, uvicorn with --peer-workers processes, default 2,
+   features of --features, default orb);
+3. localizes every photo on every service, alternating between them photo by photo
+   (--repeats times): client latency p50/p95/p99, the answers' timings_ms per stage,
+   refined/failed counts and the refined share, accuracy against the true poses, and (with the
+   twin) how far its poses are from the service's;
+4. runs `wrk` at each --concurrency for --duration seconds on every service, alternating,
+   cycling through the query photos: requests/s and latency percentiles;
+5. reads peak RSS (VmHWM; the comparators' summed over their worker processes), and writes
+   bench/results/latency-NAME.json and a table on stdout.
 
---keyframe-photos N also sends N keyframe images (evenly spaced) as photos; with
---keyframe-prior-offset M they carry a prior M metres and 10 degrees off their true pose (an
-app's last fix), so that they refine however good the PoseNet model is. --smoke uses demo/
-(3 queries, 3 keyframe photos with a 0.3 m prior, --png), 2-second load tests and --repeats 1.
+Photos carry no prior (PoseNet gives the coarse pose) unless --prior-m/--prior-deg gives every
+photo the seeded prior of bench/accuracy and bench/peer (harness.seeded_prior); the peer has no
+PoseNet and needs one. --keyframe-photos N also sends N keyframe images (evenly spaced) as
+photos; with --keyframe-prior-offset M (and no --prior-m) they carry a prior M metres and 10
+degrees off their true pose. --smoke uses demo/ against the peer: 3 queries and 3 keyframe photos,
+all with a seeded prior 0.3 m / 10 deg off, --png, 2-second load tests and --repeats 1.
 """
 
 from __future__ import annotations
@@ -60,11 +69,14 @@ from harness import (  # bench/harness.py, shared with bench/accuracy
     pose_apart,
     pose_error,
     proc_status,
+    seeded_prior,
     set_up_rust,
     start_rust,
 )
 
 TWIN_DIR = ROOT / "bench" / "python_twin"
+PEER_DIR = ROOT / "bench" / "peer"
+COMPARATORS = ("twin", "peer")
 STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
 
 
@@ -159,8 +171,10 @@ def rotate_about(q, axis, degrees):
     )
 
 
-def photos_of(path, group, limit=None, every=None, prior_offset=None):
-    """Photos of a dataset directory: name, file, intrinsics, true pose, optional prior."""
+def photos_of(path, group, limit=None, every=None, prior_offset=None, prior=None):
+    """Photos of a dataset directory: name, file, intrinsics, true pose, optional prior: with
+    ``prior`` (metres, degrees, seed), harness.seeded_prior's (as bench/accuracy and bench/peer
+    draw it), else with ``prior_offset`` M, M metres along (1, 1, 0) and 10 degrees off."""
     manifest, rows = read_dataset(path)
     cam = manifest["camera"]
     if every:
@@ -180,7 +194,9 @@ def photos_of(path, group, limit=None, every=None, prior_offset=None):
             "truth": {"position": position.tolist(), "orientation": (q / np.linalg.norm(q)).tolist()},
             "prior": None,
         }
-        if prior_offset is not None:
+        if prior is not None:
+            photo["prior"] = seeded_prior(photo["truth"], r["name"], *prior)
+        elif prior_offset is not None:
             off = position + prior_offset * np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
             qp = rotate_about(q / np.linalg.norm(q), [0.0, 1.0, 0.2], 10.0)
             photo["prior"] = {
@@ -269,6 +285,41 @@ def start_twin(db, tmp, workers, pnp):
 
 
 
+def start_peer(keyframes, features, tmp, workers):
+    """bench/peer/serve.py under uvicorn with ``workers`` worker processes, each of which has
+    extracted the keyframes' features when it reports its start-up complete."""
+    port = free_port()
+    env = dict(os.environ, BIMLOC_PEER_KEYFRAMES=str(keyframes), BIMLOC_PEER_FEATURES=features)
+    command = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "serve:app",
+        "--app-dir",
+        str(PEER_DIR),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--workers",
+        str(workers),
+    ]
+    log = tmp / "peer.log"
+    with open(log, "wb") as out:  # the child keeps its own descriptor
+        process = subprocess.Popen(
+            command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+        )
+    service = Service("peer", f"http://127.0.0.1:{port}", process, log)
+    service.command = command
+    service.wait_healthy(timeout=600)
+    deadline = time.monotonic() + 600
+    while Path(log).read_text().count("Application startup complete") < workers:
+        if time.monotonic() > deadline or process.poll() is not None:
+            raise RuntimeError(f"the peer's workers did not all start; see {log}")
+        time.sleep(0.1)
+    return service
+
+
 def copy_db(src, dst):
     with sqlite3.connect(src) as s, sqlite3.connect(dst) as d:
         s.backup(d)
@@ -323,6 +374,7 @@ def summarize(records, photos, name):
     return {
         "requests": len(records),
         "http_errors": len(records) - len(ok),
+        "refined_share": len(refined) / len(first) if first else 0.0,
         "client_ms": percentiles([r[name]["client_ms"] for r in records]),
         "server_ms": {st: percentiles([a["answer"]["timings_ms"][st] for a in ok]) for st in STAGES},
         "photos": len(first),
@@ -334,18 +386,20 @@ def summarize(records, photos, name):
     }
 
 
-def agreement(records):
-    """How far apart the two services' answers are, per photo (first repeat). `same_keyframes`:
-    the same keyframes matched against, in the same order (the shortlist, then retrieval's)."""
+def agreement(records, other="twin"):
+    """How far apart the service's and the twin's answers are, per photo (first repeat).
+    `same_keyframes`: the same keyframes matched against, in the same order (the shortlist, then
+    retrieval's). The twin is frozen at the algorithm of commit fcc46cd (bench/python_twin), so
+    these numbers say how far the service has moved since, not whether the twin is broken."""
     both, coarse, same_flag, same_corr, same_kf = [], [], 0, 0, 0
     first = [
-        r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r["twin"]["status"] == 200
+        r for r in records if r["repeat"] == 0 and r["rust"]["status"] == 200 and r[other]["status"] == 200
     ]
     for r in first:
-        a, b = r["rust"]["answer"], r["twin"]["answer"]
+        a, b = r["rust"]["answer"], r[other]["answer"]
         same_flag += a["refined"] == b["refined"]
         same_corr += a["correspondences"] == b["correspondences"]
-        same_kf += [k["id"] for k in a["keyframes"]] == [k["id"] for k in b["keyframes"]]
+        same_kf += [k.get("id") for k in a["keyframes"]] == [k.get("id") for k in b["keyframes"]]
         coarse.append(pose_apart(a, b, "coarse_pose"))
         if a["refined"] and b["refined"]:
             both.append((r["photo"],) + pose_apart(a, b) + (a["inliers"], b["inliers"]))
@@ -473,49 +527,88 @@ def peak_rss(service, workers_only):
 
 
 def table(result):
-    r, t = result["services"]["rust"], result["services"]["twin"]
+    names = ["rust", *result["config"]["against"]]
+    services = result["services"]
     imp = result["import"]
     fmt = lambda x, d=1: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
     lines = [
         f"# bimloc latency: {result['name']}  ({result['machine']['nproc']} cores, "
-        f"{result['machine']['cpu_model']}, load {result['machine']['loadavg_at_start'][0]:.2f} at start)",
+        f"{result['machine']['cpu_model']}, load {result['machine']['loadavg_at_start'][0]:.2f} at start, "
+        f"{result['machine']['loadavg_at_end'][0]:.2f} at end)",
         f"import: {imp['keyframes']} keyframes, {fmt(imp['keyframes_per_s_server'])} keyframes/s (server), "
-        f"{fmt(imp['keyframes_per_s_client'])} keyframes/s (client, upload included)",
-        f"photos: {r['sequential']['photos']} x {result['config']['repeats']}; "
-        f"twin: {t['workers']} uvicorn workers, PnP {t['pnp']}",
-        "",
-        f"{'':26}{'rust':>12}{'twin':>12}{'rust/twin':>11}",
+        f"{fmt(imp['keyframes_per_s_client'])} keyframes/s (client, upload included); "
+        f"features {result['config']['features'] or 'service default'}",
+        f"photos: {services['rust']['sequential']['photos']} x {result['config']['repeats']}; prior "
+        + (
+            "{metres:g} m / {degrees:g} deg (seed {seed})".format(**result["config"]["prior"])
+            if result["config"]["prior"]
+            else "none (PoseNet) for the queries"
+        ),
     ]
+    if "twin" in services:
+        lines.append(f"twin: {services['twin']['workers']} uvicorn workers, PnP {services['twin']['pnp']}")
+    if "peer" in services:
+        lines.append(
+            f"peer: {services['peer']['workers']} uvicorn workers, features {services['peer']['features']}"
+        )
+    lines += ["", f"{'':26}" + "".join(f"{n:>12}" for n in names) + "".join(f"{'rust/' + n:>12}" for n in names[1:])]
 
-    def row(label, a, b, d=1):
-        ratio = f"{a / b:.3f}" if a is not None and b not in (None, 0) else "-"
-        lines.append(f"{label:26}{fmt(a, d):>12}{fmt(b, d):>12}{ratio:>11}")
+    def row(label, values, d=1):
+        a = values[0]
+        ratios = [f"{a / b:.3f}" if a is not None and b not in (None, 0) else "-" for b in values[1:]]
+        lines.append(f"{label:26}" + "".join(f"{fmt(v, d):>12}" for v in values) + "".join(f"{x:>12}" for x in ratios))
 
+    seq = {n: services[n]["sequential"] for n in names}
     for p in ("p50", "p95", "p99"):
-        row(f"client latency {p} ms", r["sequential"]["client_ms"][p], t["sequential"]["client_ms"][p])
+        row(f"client latency {p} ms", [seq[n]["client_ms"][p] for n in names])
     for st in STAGES:
-        a, b = r["sequential"]["server_ms"][st], t["sequential"]["server_ms"][st]
-        row(f"  server {st} p50 ms", a and a["p50"], b and b["p50"])
-    row("refined (of photos)", r["sequential"]["refined"], t["sequential"]["refined"], 0)
-    row("failed", r["sequential"]["failed"], t["sequential"]["failed"], 0)
-    for a, b in zip(r["load"], t["load"], strict=False):
-        row(f"c={a['concurrency']} requests/s", a["requests_per_s"], b["requests_per_s"], 2)
-        row(f"c={a['concurrency']} latency p50 ms", a["latency_ms"]["p50"], b["latency_ms"]["p50"])
-        row(f"c={a['concurrency']} latency p99 ms", a["latency_ms"]["p99"], b["latency_ms"]["p99"])
-    row("peak RSS MiB", r["memory"]["peak_rss_mib"], t["memory"]["peak_rss_mib"])
-    ag = result["agreement"]
-    lines.append("")
-    lines.append(
-        f"agreement: {ag['refined_by_both']} photos refined by both, same refined flag on "
-        f"{ag['same_refined_flag']} of {ag['photos']}, same correspondences on "
-        f"{ag['same_correspondences']}, same keyframes on {ag['same_keyframes']}; poses apart median "
-        f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
-        f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
-        f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m"
-    )
+        row(f"  server {st} p50 ms", [seq[n]["server_ms"][st] and seq[n]["server_ms"][st]["p50"] for n in names])
+    row("refined (of photos)", [seq[n]["refined"] for n in names], 0)
+    row("refined share", [seq[n]["refined_share"] for n in names], 2)
+    row("failed", [seq[n]["failed"] for n in names], 0)
+    for i, level in enumerate(services["rust"]["load"]):
+        c = level["concurrency"]
+        loads = [services[n]["load"][i] for n in names]
+        row(f"c={c} requests/s", [x["requests_per_s"] for x in loads], 2)
+        row(f"c={c} latency p50 ms", [x["latency_ms"]["p50"] for x in loads])
+        row(f"c={c} latency p99 ms", [x["latency_ms"]["p99"] for x in loads])
+    row("peak RSS MiB", [services[n]["memory"]["peak_rss_mib"] for n in names])
+    ag = result.get("agreement")
+    if ag:
+        lines.append("")
+        lines.append(
+            f"agreement with the frozen twin: {ag['refined_by_both']} photos refined by both, same refined flag on "
+            f"{ag['same_refined_flag']} of {ag['photos']}, same correspondences on "
+            f"{ag['same_correspondences']}, same keyframes on {ag['same_keyframes']}; poses apart median "
+            f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
+            f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
+            f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['max'], 6)} m"
+        )
     return "\n".join(lines)
 
 
+def ratios(rust, other):
+    """Rust over ``other``: client latency p50, throughput and load latency p50 per
+    concurrency, peak RSS."""
+    return {
+        "latency_p50": rust["sequential"]["client_ms"]["p50"] / other["sequential"]["client_ms"]["p50"],
+        "throughput": {
+            str(a["concurrency"]): (a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None)
+            for a, b in zip(rust["load"], other["load"], strict=False)
+        },
+        "load_latency_p50": {
+            str(a["concurrency"]): a["latency_ms"]["p50"] / b["latency_ms"]["p50"]
+            for a, b in zip(rust["load"], other["load"], strict=False)
+        },
+        "peak_rss": (
+            rust["memory"]["peak_rss_mib"] / other["memory"]["peak_rss_mib"]
+            if rust["memory"]["peak_rss_mib"] and other["memory"]["peak_rss_mib"]
+            else None
+        ),
+    }
+
+
+ANSWER_KEYS = ("refined", "reason", "inliers", "correspondences", "keyframes", "pose", "coarse_pose", "timings_ms")
 
 
 def main(argv=None):
@@ -524,19 +617,28 @@ def main(argv=None):
     )
     ap.add_argument("keyframes", nargs="?", type=Path, help="keyframe dataset (directory or archive)")
     ap.add_argument("queries", nargs="?", type=Path, help="query dataset directory (role queries)")
-    ap.add_argument("model", nargs="?", type=Path, help="posenet-v1 ONNX model")
+    ap.add_argument("model", nargs="?", type=Path, help="posenet-v1 ONNX model (optional with --prior-m/--prior-deg)")
     ap.add_argument("--name", help="results name: bench/results/latency-NAME.json")
     ap.add_argument("--out", type=Path, help="results file (default bench/results/latency-NAME.json)")
     ap.add_argument(
         "--bin", type=Path, help="bimloc binary (default $BIMLOC_BIN, target/release, target/debug)"
     )
-    ap.add_argument("--smoke", action="store_true", help="seconds-long run on demo/")
+    ap.add_argument("--smoke", action="store_true", help="seconds-long run on demo/, against the peer")
+    ap.add_argument(
+        "--against",
+        help="comma-separated comparators: twin (bench/python_twin, frozen at fcc46cd; the default), "
+        "peer (bench/peer, needs a prior)",
+    )
+    ap.add_argument("--features", choices=("orb", "sift"), help="keyframe import's `features` field and the peer's kind")
+    ap.add_argument("--prior-m", type=float, help="send every photo a seeded prior this many metres off")
+    ap.add_argument("--prior-deg", type=float, help="... and this many degrees off (harness.seeded_prior)")
+    ap.add_argument("--prior-seed", type=int, default=0)
     ap.add_argument("--max-queries", type=int, help="use the first N query photos only")
     ap.add_argument("--keyframe-photos", type=int, default=0, help="also send N keyframe images as photos")
     ap.add_argument(
         "--keyframe-prior-offset",
         type=float,
-        help="send keyframe photos with a prior this many metres (and 10 deg) off",
+        help="send keyframe photos with a prior this many metres (and 10 deg) off (without --prior-m)",
     )
     ap.add_argument("--repeats", type=int, default=3, help="sequential passes over the photos")
     ap.add_argument("--concurrency", default="1,2,4,8", help="wrk concurrency levels")
@@ -545,6 +647,7 @@ def main(argv=None):
         "--twin-workers", type=int, default=os.cpu_count(), help="uvicorn worker processes (default: cores)"
     )
     ap.add_argument("--twin-pnp", default="lo-ransac", choices=("lo-ransac", "opencv"))
+    ap.add_argument("--peer-workers", type=int, default=2, help="the peer's uvicorn worker processes")
     ap.add_argument(
         "--png",
         action="store_true",
@@ -555,15 +658,24 @@ def main(argv=None):
     if args.smoke:
         args.keyframes = args.keyframes or ROOT / "demo/keyframes"
         args.queries = args.queries or ROOT / "demo/queries"
-        args.model = args.model or ROOT / "demo/model.onnx"
         args.name = args.name or "smoke"
+        args.against = args.against or "peer"
         args.max_queries = args.max_queries or 3
         args.keyframe_photos = args.keyframe_photos or 3
-        if args.keyframe_prior_offset is None:
-            args.keyframe_prior_offset = 0.3
+        if args.prior_m is None and args.prior_deg is None:
+            args.prior_m, args.prior_deg = 0.3, 10.0
         args.repeats, args.duration, args.png = 1, 2, True
-    if not (args.keyframes and args.queries and args.model):
-        ap.error("give KEYFRAMES QUERIES MODEL, or --smoke")
+    against = [a for a in (args.against or "twin").split(",") if a]
+    if not against or any(a not in COMPARATORS for a in against) or len(set(against)) != len(against):
+        ap.error(f"--against takes a comma-separated subset of {COMPARATORS}")
+    with_prior = args.prior_m is not None or args.prior_deg is not None
+    prior = (args.prior_m or 0.0, args.prior_deg or 0.0, args.prior_seed) if with_prior else None
+    if not (args.keyframes and args.queries and (args.model or with_prior)):
+        ap.error("give KEYFRAMES QUERIES MODEL (MODEL optional with --prior-m/--prior-deg), or --smoke")
+    if "peer" in against and not with_prior:
+        ap.error("the peer has no PoseNet: give --prior-m/--prior-deg (or --against twin)")
+    if "peer" in against and not args.keyframes.is_dir():
+        ap.error("the peer reads KEYFRAMES as a directory")
     args.name = args.name or args.keyframes.name
     out = args.out or ROOT / f"bench/results/latency-{args.name}.json"
     binary = (args.bin or default_binary()).resolve()
@@ -571,41 +683,46 @@ def main(argv=None):
     project = "bench"
 
     facts = machine()
-    photos = photos_of(args.queries, "queries", limit=args.max_queries)
+    photos = photos_of(args.queries, "queries", limit=args.max_queries, prior=prior)
     if args.keyframe_photos:
         kf_dir = args.keyframes if args.keyframes.is_dir() else None
         if kf_dir is None:
             ap.error("--keyframe-photos needs KEYFRAMES as a directory")
         photos += photos_of(
-            kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset
+            kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset, prior=prior
         )
     boundary = "bimloc-bench-" + uuid.uuid4().hex
     tmp = Path(tempfile.mkdtemp(prefix="bimloc-latency-"))
     if args.png:
         as_png(photos, tmp / "photos")
     bodies = [multipart(p, boundary) for p in photos]
-    services = []
+    services, started = [], {}
     try:
         print(f"rust: {binary}; temporary files in {tmp}", file=sys.stderr)
         rust = start_rust(binary, tmp, max(levels))
         services.append(rust)
-        imported, model_info = set_up_rust(rust, args.keyframes, args.model, tmp, project)
+        imported, model_info = set_up_rust(rust, args.keyframes, args.model, tmp, project, args.features)
         rust_after_import = peak_rss(rust, False)
         print(
             f"imported {imported['keyframes']} keyframes in {imported['server_seconds']:.2f} s",
             file=sys.stderr,
         )
-        copy_db(tmp / "bimloc.db", tmp / "twin.db")
-        twin = start_twin(tmp / "twin.db", tmp, args.twin_workers, args.twin_pnp)
-        services.append(twin)
+        if "twin" in against:
+            copy_db(tmp / "bimloc.db", tmp / "twin.db")
+            started["twin"] = start_twin(tmp / "twin.db", tmp, args.twin_workers, args.twin_pnp)
+            services.append(started["twin"])
+        if "peer" in against:
+            t0 = time.perf_counter()
+            started["peer"] = start_peer(args.keyframes, args.features or "orb", tmp, args.peer_workers)
+            started["peer"].start_seconds = time.perf_counter() - t0
+            services.append(started["peer"])
 
-        print(f"localizing {len(photos)} photos x {args.repeats} on both", file=sys.stderr)
-        records = sequential(
-            services, photos, bodies, boundary, project, args.repeats, warmup=max(2, 2 * args.twin_workers)
-        )
+        print(f"localizing {len(photos)} photos x {args.repeats} on {len(services)} services", file=sys.stderr)
+        workers = max([args.twin_workers if "twin" in against else 1, args.peer_workers if "peer" in against else 1])
+        records = sequential(services, photos, bodies, boundary, project, args.repeats, warmup=max(2, 2 * workers))
 
-        # Load tests: photos without a prior only (the queries), cycling.
-        load_photos = [i for i, p in enumerate(photos) if p["prior"] is None] or list(range(len(photos)))
+        # Load tests: the query photos (without a prior unless --prior-m/--prior-deg), cycling.
+        load_photos = [i for i, p in enumerate(photos) if p["group"] == "queries"] or list(range(len(photos)))
         paths = []
         for i in load_photos:
             path = tmp / f"body-{i}.bin"
@@ -620,7 +737,7 @@ def main(argv=None):
                 "path": f"/v1/projects/{project}/localize",
             }
         )
-        load = {"rust": [], "twin": []}
+        load = {s.name: [] for s in services}
         for c in levels:
             for s in services:
                 s.wait_idle()
@@ -628,10 +745,9 @@ def main(argv=None):
                 load[s.name].append(load_test(s, script, c, args.duration))
         for s in services:
             s.wait_idle()
-        memory = {
-            "rust": dict(peak_rss(rust, False), after_import=rust_after_import),
-            "twin": peak_rss(twin, True),
-        }
+        memory = {"rust": dict(peak_rss(rust, False), after_import=rust_after_import)}
+        for name, s in started.items():
+            memory[name] = peak_rss(s, True)
     finally:
         for s in services:
             s.stop()
@@ -647,8 +763,11 @@ def main(argv=None):
         "config": {
             "keyframes": str(args.keyframes),
             "queries": str(args.queries),
-            "model": str(args.model),
+            "model": str(args.model) if args.model else None,
             "model_sha256": model_info.get("sha256"),
+            "against": against,
+            "features": args.features,
+            "prior": dict(zip(("metres", "degrees", "seed"), prior, strict=True)) if prior else None,
             "photos": len(photos),
             "keyframe_photos": args.keyframe_photos,
             "keyframe_prior_offset_m": args.keyframe_prior_offset,
@@ -671,71 +790,52 @@ def main(argv=None):
                 "load": load["rust"],
                 "memory": memory["rust"],
             },
-            "twin": {
-                "command": twin.command,
-                "workers": args.twin_workers,
-                "pnp": args.twin_pnp,
-                "onnx_threads": 1,
-                "sequential": summarize(records, photos, "twin"),
-                "load": load["twin"],
-                "memory": memory["twin"],
-            },
         },
-        "agreement": agreement(records),
-        "photos": [
-            {
-                "photo": r["photo"],
-                "group": r["group"],
-                "repeat": r["repeat"],
-                **{
-                    s: {
-                        "status": r[s]["status"],
-                        "client_ms": r[s]["client_ms"],
-                        **(
-                            {
-                                k: r[s]["answer"].get(k)
-                                for k in (
-                                    "refined",
-                                    "reason",
-                                    "inliers",
-                                    "correspondences",
-                                    "keyframes",
-                                    "pose",
-                                    "coarse_pose",
-                                    "timings_ms",
-                                )
-                            }
-                            if r[s]["answer"] and r[s]["status"] == 200
-                            else {"error": r[s]["answer"]}
-                        ),
-                    }
-                    for s in ("rust", "twin")
-                },
-            }
-            for r in records
-        ],
     }
-    rs, ts = result["services"]["rust"], result["services"]["twin"]
-    result["memory_ratio_rust_over_twin"] = (
-        rs["memory"]["peak_rss_mib"] / ts["memory"]["peak_rss_mib"]
-        if rs["memory"]["peak_rss_mib"] and ts["memory"]["peak_rss_mib"]
-        else None
-    )
+    if "twin" in started:
+        result["services"]["twin"] = {
+            "command": started["twin"].command,
+            "workers": args.twin_workers,
+            "pnp": args.twin_pnp,
+            "onnx_threads": 1,
+            "sequential": summarize(records, photos, "twin"),
+            "load": load["twin"],
+            "memory": memory["twin"],
+        }
+        result["agreement"] = agreement(records, "twin")
+    if "peer" in started:
+        result["services"]["peer"] = {
+            "command": started["peer"].command,
+            "workers": args.peer_workers,
+            "features": args.features or "orb",
+            "start_seconds": started["peer"].start_seconds,
+            "sequential": summarize(records, photos, "peer"),
+            "load": load["peer"],
+            "memory": memory["peer"],
+        }
     result["ratios"] = {
-        "latency_p50_rust_over_twin": rs["sequential"]["client_ms"]["p50"]
-        / ts["sequential"]["client_ms"]["p50"],
-        "throughput_rust_over_twin": {
-            str(a["concurrency"]): (
-                a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None
-            )
-            for a, b in zip(rs["load"], ts["load"], strict=False)
-        },
-        "load_latency_p50_rust_over_twin": {
-            str(a["concurrency"]): a["latency_ms"]["p50"] / b["latency_ms"]["p50"]
-            for a, b in zip(rs["load"], ts["load"], strict=False)
-        },
-        "peak_rss_rust_over_twin": result.pop("memory_ratio_rust_over_twin"),
+        name: ratios(result["services"]["rust"], result["services"][name]) for name in started
     }
+    result["photos"] = [
+        {
+            "photo": r["photo"],
+            "group": r["group"],
+            "repeat": r["repeat"],
+            **{
+                s: {
+                    "status": r[s]["status"],
+                    "client_ms": r[s]["client_ms"],
+                    **(
+                        {k: r[s]["answer"].get(k) for k in ANSWER_KEYS}
+                        if r[s]["answer"] and r[s]["status"] == 200
+                        else {"error": r[s]["answer"]}
+                    ),
+                }
+                for s in ("rust", *started)
+            },
+        }
+        for r in records
+    ]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(table(result))
