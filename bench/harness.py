@@ -395,7 +395,12 @@ def accuracy_summary(rows):
             "threshold_deg": FALSE_ACCEPT_DEG,
             "count": len(false),
             "photos": [
-                {"name": r["name"], "error_m": r["error_m"], "error_deg": r["error_deg"], "inliers": r.get("inliers")}
+                {
+                    "name": r["name"],
+                    "error_m": r["error_m"],
+                    "error_deg": r["error_deg"],
+                    "inliers": r.get("inliers"),
+                }
                 for r in false
             ],
         },
@@ -409,10 +414,9 @@ def summary_lines(result, coarse_label):
         if not s.get("count"):
             return f"| {label} | - | - | - | - | - | - | - |"
         r = s["recall"]
-        return (
-            f"| {label} | {s['median_m']:.3f} | {s['mean_m']:.3f} | {s['median_deg']:.2f} | {s['mean_deg']:.2f}"
-            f" | {100 * r['0.05m_5deg']:.0f} % | {100 * r['0.25m_2deg']:.0f} % | {100 * r['1m_10deg']:.0f} % |"
-        )
+        errors = f"{s['median_m']:.3f} | {s['mean_m']:.3f} | {s['median_deg']:.2f} | {s['mean_deg']:.2f}"
+        recalls = " | ".join(f"{100 * r[k]:.0f} %" for k in ("0.05m_5deg", "0.25m_2deg", "1m_10deg"))
+        return f"| {label} | {errors} | {recalls} |"
 
     ro = result["refined_only"]
     fa = result["false_accepts"]
@@ -421,7 +425,8 @@ def summary_lines(result, coarse_label):
     )
     named = ", ".join(f"{p['name']} ({p['error_m']:.2f} m, {p['error_deg']:.1f} deg)" for p in fa["photos"])
     return [
-        "| stage | median m | mean m | median deg | mean deg | R(5 cm, 5 deg) | R(25 cm, 2 deg) | R(1 m, 10 deg) |",
+        "| stage | median m | mean m | median deg | mean deg"
+        " | R(5 cm, 5 deg) | R(25 cm, 2 deg) | R(1 m, 10 deg) |",
         "|---|---|---|---|---|---|---|---|",
         row(coarse_label, result["coarse"]),
         row("answer (refined, else coarse)", result["answer"]),

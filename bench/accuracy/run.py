@@ -99,7 +99,9 @@ def run(args: argparse.Namespace) -> dict:
             data = {"intrinsics": json.dumps(q["intrinsics"]), "options": json.dumps({"store": False})}
             sent_prior = None
             if prior:
-                sent_prior = seeded_prior(q["truth"], q["name"], prior["metres"], prior["degrees"], prior["seed"])
+                sent_prior = seeded_prior(
+                    q["truth"], q["name"], prior["metres"], prior["degrees"], prior["seed"]
+                )
                 data["prior"] = json.dumps(sent_prior)
             started = time.perf_counter()
             res = client.post(
@@ -182,7 +184,9 @@ def run(args: argparse.Namespace) -> dict:
 def table(result: dict) -> str:
     prior = result["prior"]
     coarse = (
-        f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)" if prior else "coarse (PoseNet alone)"
+        f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)"
+        if prior
+        else "coarse (PoseNet alone)"
     )
     load = result["machine"]["load_avg"]
     lines = [
@@ -217,7 +221,9 @@ def main(argv: list[str] | None = None) -> int:
         help="also send N keyframe images as photos (must refine; reported apart)",
     )
     p.add_argument("--prior-m", type=float, help="send each photo a prior this many metres off its true pose")
-    p.add_argument("--prior-deg", type=float, help="... and turned this many degrees off its true orientation")
+    p.add_argument(
+        "--prior-deg", type=float, help="... and turned this many degrees off its true orientation"
+    )
     p.add_argument("--prior-seed", type=int, default=0, help="seed of the priors' directions and axes")
     p.add_argument(
         "--features",

@@ -83,8 +83,6 @@ STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
 # --- small helpers --------------------------------------------------------------------------
 
 
-
-
 def percentiles(values):
     """p50/p95/p99 (nearest rank on the sorted values), mean and count; None when empty."""
     if not values:
@@ -99,8 +97,6 @@ def percentiles(values):
         "max": float(v[-1]),
         "n": len(v),
     }
-
-
 
 
 def machine():
@@ -242,11 +238,7 @@ def multipart(photo, boundary):
     return b"".join(sep + p + b"\r\n" for p in parts) + f"--{boundary}--\r\n".encode()
 
 
-
-
 # --- the services ---------------------------------------------------------------------------
-
-
 
 
 def start_twin(db, tmp, workers, pnp):
@@ -281,8 +273,6 @@ def start_twin(db, tmp, workers, pnp):
             raise RuntimeError(f"the twin's workers did not all start; see {log}")
         time.sleep(0.1)
     return service
-
-
 
 
 def start_peer(keyframes, features, tmp, workers):
@@ -551,18 +541,26 @@ def table(result):
         lines.append(
             f"peer: {services['peer']['workers']} uvicorn workers, features {services['peer']['features']}"
         )
-    lines += ["", f"{'':26}" + "".join(f"{n:>12}" for n in names) + "".join(f"{'rust/' + n:>12}" for n in names[1:])]
+    lines += [
+        "",
+        f"{'':26}" + "".join(f"{n:>12}" for n in names) + "".join(f"{'rust/' + n:>12}" for n in names[1:]),
+    ]
 
     def row(label, values, d=1):
         a = values[0]
         ratios = [f"{a / b:.3f}" if a is not None and b not in (None, 0) else "-" for b in values[1:]]
-        lines.append(f"{label:26}" + "".join(f"{fmt(v, d):>12}" for v in values) + "".join(f"{x:>12}" for x in ratios))
+        lines.append(
+            f"{label:26}" + "".join(f"{fmt(v, d):>12}" for v in values) + "".join(f"{x:>12}" for x in ratios)
+        )
 
     seq = {n: services[n]["sequential"] for n in names}
     for p in ("p50", "p95", "p99"):
         row(f"client latency {p} ms", [seq[n]["client_ms"][p] for n in names])
     for st in STAGES:
-        row(f"  server {st} p50 ms", [seq[n]["server_ms"][st] and seq[n]["server_ms"][st]["p50"] for n in names])
+        row(
+            f"  server {st} p50 ms",
+            [seq[n]["server_ms"][st] and seq[n]["server_ms"][st]["p50"] for n in names],
+        )
     row("refined (of photos)", [seq[n]["refined"] for n in names], 0)
     row("refined share", [seq[n]["refined_share"] for n in names], 2)
     row("failed", [seq[n]["failed"] for n in names], 0)
@@ -577,8 +575,8 @@ def table(result):
     if ag:
         lines.append("")
         lines.append(
-            f"agreement with the frozen twin: {ag['refined_by_both']} photos refined by both, same refined flag on "
-            f"{ag['same_refined_flag']} of {ag['photos']}, same correspondences on "
+            f"agreement with the frozen twin: {ag['refined_by_both']} photos refined by both, "
+            f"same refined flag on {ag['same_refined_flag']} of {ag['photos']}, same correspondences on "
             f"{ag['same_correspondences']}, same keyframes on {ag['same_keyframes']}; poses apart median "
             f"{fmt(ag['position_apart_m'] and ag['position_apart_m']['p50'], 6)} m / "
             f"{fmt(ag['rotation_apart_deg'] and ag['rotation_apart_deg']['p50'], 4)} deg, max "
@@ -593,7 +591,9 @@ def ratios(rust, other):
     return {
         "latency_p50": rust["sequential"]["client_ms"]["p50"] / other["sequential"]["client_ms"]["p50"],
         "throughput": {
-            str(a["concurrency"]): (a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None)
+            str(a["concurrency"]): (
+                a["requests_per_s"] / b["requests_per_s"] if b["requests_per_s"] else None
+            )
             for a, b in zip(rust["load"], other["load"], strict=False)
         },
         "load_latency_p50": {
@@ -608,7 +608,16 @@ def ratios(rust, other):
     }
 
 
-ANSWER_KEYS = ("refined", "reason", "inliers", "correspondences", "keyframes", "pose", "coarse_pose", "timings_ms")
+ANSWER_KEYS = (
+    "refined",
+    "reason",
+    "inliers",
+    "correspondences",
+    "keyframes",
+    "pose",
+    "coarse_pose",
+    "timings_ms",
+)
 
 
 def main(argv=None):
@@ -617,7 +626,9 @@ def main(argv=None):
     )
     ap.add_argument("keyframes", nargs="?", type=Path, help="keyframe dataset (directory or archive)")
     ap.add_argument("queries", nargs="?", type=Path, help="query dataset directory (role queries)")
-    ap.add_argument("model", nargs="?", type=Path, help="posenet-v1 ONNX model (optional with --prior-m/--prior-deg)")
+    ap.add_argument(
+        "model", nargs="?", type=Path, help="posenet-v1 ONNX model (optional with --prior-m/--prior-deg)"
+    )
     ap.add_argument("--name", help="results name: bench/results/latency-NAME.json")
     ap.add_argument("--out", type=Path, help="results file (default bench/results/latency-NAME.json)")
     ap.add_argument(
@@ -629,7 +640,9 @@ def main(argv=None):
         help="comma-separated comparators: twin (bench/python_twin, frozen at fcc46cd; the default), "
         "peer (bench/peer, needs a prior)",
     )
-    ap.add_argument("--features", choices=("orb", "sift"), help="keyframe import's `features` field and the peer's kind")
+    ap.add_argument(
+        "--features", choices=("orb", "sift"), help="keyframe import's `features` field and the peer's kind"
+    )
     ap.add_argument("--prior-m", type=float, help="send every photo a seeded prior this many metres off")
     ap.add_argument("--prior-deg", type=float, help="... and this many degrees off (harness.seeded_prior)")
     ap.add_argument("--prior-seed", type=int, default=0)
@@ -689,7 +702,11 @@ def main(argv=None):
         if kf_dir is None:
             ap.error("--keyframe-photos needs KEYFRAMES as a directory")
         photos += photos_of(
-            kf_dir, "keyframes", every=args.keyframe_photos, prior_offset=args.keyframe_prior_offset, prior=prior
+            kf_dir,
+            "keyframes",
+            every=args.keyframe_photos,
+            prior_offset=args.keyframe_prior_offset,
+            prior=prior,
         )
     boundary = "bimloc-bench-" + uuid.uuid4().hex
     tmp = Path(tempfile.mkdtemp(prefix="bimloc-latency-"))
@@ -717,9 +734,15 @@ def main(argv=None):
             started["peer"].start_seconds = time.perf_counter() - t0
             services.append(started["peer"])
 
-        print(f"localizing {len(photos)} photos x {args.repeats} on {len(services)} services", file=sys.stderr)
-        workers = max([args.twin_workers if "twin" in against else 1, args.peer_workers if "peer" in against else 1])
-        records = sequential(services, photos, bodies, boundary, project, args.repeats, warmup=max(2, 2 * workers))
+        print(
+            f"localizing {len(photos)} photos x {args.repeats} on {len(services)} services", file=sys.stderr
+        )
+        workers = max(
+            [args.twin_workers if "twin" in against else 1, args.peer_workers if "peer" in against else 1]
+        )
+        records = sequential(
+            services, photos, bodies, boundary, project, args.repeats, warmup=max(2, 2 * workers)
+        )
 
         # Load tests: the query photos (without a prior unless --prior-m/--prior-deg), cycling.
         load_photos = [i for i, p in enumerate(photos) if p["group"] == "queries"] or list(range(len(photos)))

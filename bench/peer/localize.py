@@ -232,8 +232,8 @@ def resample(gray, intrinsics, target_fx):
 def localize(keyframes, image, intrinsics, prior, kind="orb"):
     """Localizes one photo. ``keyframes``: a dataset directory (its features are extracted on
     first use, then cached) or a KeyframeSet; ``image``: encoded bytes, a path or an array;
-    ``intrinsics``: {fx, fy, cx, cy} of the photo as given (None: 1.2 x the longer side); ``prior``: an API pose dict
-    (world_from_camera). Returns the answer dict (see the module's docstring)."""
+    ``intrinsics``: {fx, fy, cx, cy} of the photo as given (None: 1.2 x the longer side);
+    ``prior``: an API pose dict (world_from_camera). Returns the answer dict (see the module's docstring)."""
     kf = keyframes if isinstance(keyframes, KeyframeSet) else keyframe_set(keyframes, kind)
     kind = kf.kind
     timings = {"decode": 0.0, "coarse": 0.0, "features": 0.0, "matching": 0.0, "pnp": 0.0}
@@ -283,7 +283,7 @@ def localize(keyframes, image, intrinsics, prior, kind="orb"):
         "inlier_ratio": 0.0,
         "correspondences": len(world),
         "keyframes": used,
-        "features": int(len(descriptors)),
+        "features": len(descriptors),
         "intrinsics": dict(k, scale=scale, width=int(gray.shape[1]), height=int(gray.shape[0])),
         "timings_ms": timings,
     }
@@ -325,4 +325,3 @@ def localize(keyframes, image, intrinsics, prior, kind="orb"):
             answer["reason"] = "too_few_inliers"
     timings["total"] = _ms(total)
     return answer
-

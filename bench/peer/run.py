@@ -150,10 +150,10 @@ def table(result):
             f"peer {result['name']}: {result['queries']['count']} queries, {kf['count']} keyframes,"
             f" features {result['features']}, prior {prior['metres']:g} m / {prior['degrees']:g} deg"
             f" (seed {prior['seed']}); load {load[0]:.2f} on {result['machine']['nproc']} cores",
-            f"keyframe features: {kf['features_with_depth']} with depth, loaded in {kf['load_seconds']:.1f} s",
+            f"keyframe features: {kf['features_with_depth']} with depth,"
+            f" loaded in {kf['load_seconds']:.1f} s",
             *summary_lines(result, f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)"),
-            "median ms: "
-            + ", ".join(f"{st} {ms[st]:.1f}" for st in STAGES if ms[st] is not None),
+            "median ms: " + ", ".join(f"{st} {ms[st]:.1f}" for st in STAGES if ms[st] is not None),
             *(
                 f"control {c['name']} (a keyframe as the photo): refined {c['refined']},"
                 f" {100 * c['error_m']:.1f} cm, {c['error_deg']:.2f} deg"

@@ -5,7 +5,8 @@ bench/peer/localize.py, with the localize form fields the service takes.
         serve:app --app-dir bench/peer --host 127.0.0.1 --port 8091 --workers 2
     curl -s http://127.0.0.1:8091/v1/projects/demo/localize -F image=@photo.png \\
         -F 'intrinsics={"fx": 554.26, "fy": 554.26, "cx": 319.5, "cy": 239.5}' \\
-        -F 'prior={"position": {"x": 1.1, "y": 0.6, "z": 1.5}, "orientation": {"qw": 0.77, "qx": -0.62, "qy": 0.1, "qz": 0.05}}'
+        -F 'prior={"position": {"x": 1.1, "y": 0.6, "z": 1.5},
+                  "orientation": {"qw": 0.77, "qx": -0.62, "qy": 0.1, "qz": 0.05}}'
 
 Settings (environment, read by every worker process): `BIMLOC_PEER_KEYFRAMES`, the keyframe
 dataset directory (required; every project id answers from it), and `BIMLOC_PEER_FEATURES`, `orb`
@@ -31,7 +32,7 @@ from fastapi.responses import JSONResponse
 from starlette.datastructures import UploadFile
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import localize as peer  # noqa: E402  bench/peer/localize.py
+import localize as peer
 
 MAX_IMAGE_BYTES = 32 << 20
 keyframes: peer.KeyframeSet | None = None
@@ -60,14 +61,19 @@ async def _text(value):
 
 @app.get("/healthz")
 async def healthz():
-    return {"status": "ok", "version": "peer", "features": keyframes.kind, "keyframes": len(keyframes.keyframes)}
+    return {
+        "status": "ok",
+        "version": "peer",
+        "features": keyframes.kind,
+        "keyframes": len(keyframes.keyframes),
+    }
 
 
 @app.post("/v1/projects/{project}/localize")
 async def localize_photo(project: str, request: Request):
     try:
         form = await request.form(max_part_size=MAX_IMAGE_BYTES)
-    except Exception as e:  # noqa: BLE001 - any parse failure is the client's
+    except Exception as e:
         return error(400, "invalid_multipart", f"the body is not a valid multipart form: {e}")
     if "image" not in form:
         return error(400, "missing_field", "the multipart form has no `image` field")

@@ -50,7 +50,7 @@ def test_accuracy_smoke_reports_every_query_and_the_controls_refine(tmp_path):
     for stage in ("coarse", "answer"):
         summary = result[stage]
         assert summary["count"] == len(queries)
-        assert 0.0 <= summary["median_m"] and 0.0 <= summary["median_deg"] <= 180.0
+        assert summary["median_m"] >= 0.0 and 0.0 <= summary["median_deg"] <= 180.0
         assert set(summary["recall"]) == {"0.05m_5deg", "0.25m_2deg", "1m_10deg"}
     refined = sum(1 for q in result["queries_detail"] if q["refined"])
     assert result["refined_share"] == refined / len(queries)

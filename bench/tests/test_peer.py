@@ -104,7 +104,9 @@ def test_run_reports_the_accuracy_summary(tmp_path):
     result = json.loads(out.read_text())
     assert result["queries"]["count"] == 3 == len(result["queries_detail"])
     assert result["prior"] == {"metres": 0.5, "degrees": 10.0, "seed": 0} and result["features"] == "orb"
-    assert result["coarse"]["median_m"] == pytest.approx(0.5) and result["coarse"]["median_deg"] == pytest.approx(10)
+    assert result["coarse"]["median_m"] == pytest.approx(0.5) and result["coarse"][
+        "median_deg"
+    ] == pytest.approx(10)
     assert set(result["answer"]["recall"]) == {"0.05m_5deg", "0.25m_2deg", "1m_10deg"}
     refined = [q for q in result["queries_detail"] if q["refined"]]
     assert result["refined_share"] == len(refined) / 3

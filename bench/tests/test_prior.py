@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from harness import pose_error, quat_multiply, seeded_prior  # noqa: E402
+from harness import pose_error, quat_multiply, seeded_prior
 
 TRUTH = {"position": [1.0, 2.0, 1.6], "orientation": [0.612372436, -0.612372436, 0.353553391, -0.353553391]}
 
