@@ -262,7 +262,10 @@ paths:
         the answer is the job; follow it at `/v1/jobs/{job}`. All or nothing: a failed or
         interrupted import leaves the previous keyframe set intact. When the project has a BIM
         model and the manifest's `source.bim_sha256` names another file, the import fails with
-        `bim_mismatch` (409) unless `force` is true. The archive is unpacked and validated
+        `bim_mismatch` (409) unless `force` is true. `features` chooses the feature kind of the
+        new set (`orb` or `sift`, RootSIFT; default: the service's `--features`, `sift` unless
+        configured otherwise): photos localized against the set are described with the same
+        kind and settings. The archive is unpacked and validated
         before the job starts, so bad input answers at once: 415 `archive_format_unknown`; 422
         `archive_unsafe_path` (zip-slip, links), `archive_too_large` (expands past
         `--max-archive-expanded-bytes`), `manifest_missing`, `manifest_invalid`,
@@ -288,6 +291,10 @@ paths:
                   type: boolean
                   default: false
                   description: Import even when the manifest's `source.bim_sha256` names another BIM file.
+                features:
+                  type: string
+                  enum: [orb, sift]
+                  description: 'The feature kind to extract: `orb` (256-bit ORB, Hamming matching) or `sift` (RootSIFT, 128 dimensions, Euclidean matching). Default: the service''s `--features` (`BIMLOC_FEATURES`). Anything else answers 400 `invalid_field`.'
       responses:
         '202':
           description: Accepted; the import job.
@@ -460,9 +467,13 @@ paths:
       operationId: localize
       summary: Localize a photo.
       description: |
-        Coarse pose from the project's PoseNet model (or from `prior`), then ORB matching against
-        the keyframes nearest it and PnP-RANSAC. A photo that cannot be refined still gets the
-        coarse pose with `refined: false` and a `reason`. Without a model and without `prior`:
+        Coarse pose from the project's PoseNet model (or from `prior`), then feature matching
+        (the keyframe set's kind: ORB or RootSIFT) against the keyframes nearest it (and, for
+        PoseNet's coarse poses, those retrieval finds), PnP-RANSAC, and guided re-matching with
+        the first pose until the inlier set settles. A photo that cannot be refined still gets
+        the coarse pose with `refined: false` and a `reason`. 409 `keyframe_set_unreadable`
+        when the active keyframe set's stored feature config cannot be read (import the
+        keyframes again). Without a model and without `prior`:
         422 `no_coarse_pose`. Images: 400 `empty_image`, 415 `unsupported_image_format` (not
         JPEG or PNG), 422 `image_invalid` (corrupt or truncated), 422 `image_too_large` (more
         than 80 megapixels: decompression bombs), 413 `payload_too_large` (over
@@ -503,6 +514,11 @@ paths:
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
+        '409':
+          description: '`keyframe_set_unreadable`: the active keyframe set''s stored feature config cannot be read; import the keyframes again.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
         '413': {$ref: '#/components/responses/PayloadTooLarge'}
         '415': {$ref: '#/components/responses/UnsupportedMediaType'}
         '422': {$ref: '#/components/responses/Unprocessable'}
@@ -739,7 +755,7 @@ components:
           description: The id to use in paths; default a slug of the name (`FZK Haus` -> `fzk-haus`).
     Project:
       type: object
-      required: [id, name, description, created_at, updated_at, counts, bim, model]
+      required: [id, name, description, created_at, updated_at, counts, feature_kind, bim, model]
       properties:
         id: {type: string, description: 'What `{project}` takes in every path.'}
         name: {type: string}
@@ -747,6 +763,10 @@ components:
         created_at: {type: string, format: date-time}
         updated_at: {type: string, format: date-time, description: Last change to the project or anything it owns.}
         counts: {$ref: '#/components/schemas/ProjectCounts'}
+        feature_kind:
+          type: [string, 'null']
+          enum: [orb, sift, null]
+          description: The feature kind of the active keyframe set; null without one.
         bim:
           oneOf:
             - $ref: '#/components/schemas/BimSummary'
@@ -869,11 +889,15 @@ components:
         storey: {type: [string, 'null']}
         path: {type: [string, 'null'], description: Inspection path id.}
         path_index: {type: [integer, 'null']}
-        feature_count: {type: integer, minimum: 0, description: ORB features lifted to 3D.}
+        feature_count: {type: integer, minimum: 0, description: Features (of the set's kind) lifted to 3D.}
     KeyframePage:
       type: object
-      required: [keyframes, next_cursor]
+      required: [feature_kind, keyframes, next_cursor]
       properties:
+        feature_kind:
+          type: [string, 'null']
+          enum: [orb, sift, null]
+          description: The feature kind of the active keyframe set; null without one.
         keyframes:
           type: array
           items: {$ref: '#/components/schemas/Keyframe'}
@@ -953,10 +977,10 @@ components:
       type: object
       description: The `options` form field of localize.
       properties:
-        refine: {type: boolean, default: true, description: Refine the coarse pose with ORB + PnP.}
+        refine: {type: boolean, default: true, description: Refine the coarse pose with feature matching + PnP.}
         top_k: {type: integer, minimum: 1, description: Keyframes shortlisted around the coarse pose.}
         retrieval_k: {type: integer, minimum: 0, description: "Further keyframes matched against: those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed), whatever the coarse pose says. 0 turns this retrieval off. Default 6 when the coarse pose comes from PoseNet, 0 with a prior (the client's pose is trusted)."}
-        max_features: {type: integer, minimum: 100, description: ORB features extracted from the photo.}
+        max_features: {type: integer, minimum: 100, description: Features (of the keyframe set's kind) extracted from the photo.}
         store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
     UsedIntrinsics:
       type: object
@@ -971,11 +995,15 @@ components:
           enum: [request, exif, default]
     MatchedKeyframe:
       type: object
-      required: [id, name, matches, inliers]
+      required: [id, name, source, matches, inliers]
       properties:
         id: {type: integer, format: int64}
         name: {type: string}
-        matches: {type: integer, minimum: 0}
+        source:
+          type: string
+          enum: [shortlist, retrieval, guided]
+          description: 'Why it was matched against: `shortlist` (near the coarse pose), `retrieval` (its features vote most for the photo), `guided` (near the first solved pose, added for guided re-matching).'
+        matches: {type: integer, minimum: 0, description: Correspondences it gave (after guided re-matching when that ran).}
         inliers: {type: integer, minimum: 0}
     SpaceRef:
       type: object
@@ -986,18 +1014,19 @@ components:
         storey: {type: string}
     Timings:
       type: object
-      required: [decode, coarse, features, matching, pnp, total]
+      required: [decode, coarse, features, matching, pnp, guided, total]
       description: Milliseconds per stage.
       properties:
         decode: {type: number}
         coarse: {type: number}
         features: {type: number}
         matching: {type: number}
-        pnp: {type: number}
+        pnp: {type: number, description: The first PnP-RANSAC.}
+        guided: {type: number, description: Guided re-matching and its re-solves (0 when it did not run).}
         total: {type: number}
     Localization:
       type: object
-      required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source,
+      required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source, feature_kind, guided_rounds,
                  inliers, inlier_ratio, reprojection_error_px, correspondences, keyframes, intrinsics,
                  image_size, space, timings_ms, model_sha256]
       properties:
@@ -1009,15 +1038,20 @@ components:
         refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
         reason:
           type: [string, 'null']
-          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 ORB correspondences), `too_few_inliers` (no pose with 15 inliers), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
+          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
         coarse_pose: {$ref: '#/components/schemas/Pose'}
         coarse_source: {type: string, enum: [posenet, prior]}
+        feature_kind:
+          type: [string, 'null']
+          enum: [orb, sift, null]
+          description: The feature kind of the keyframe set the photo was matched against (null without keyframes).
+        guided_rounds: {type: integer, minimum: 0, description: 'Rounds of guided re-matching run after the first pose (0: none).'}
         inliers: {type: integer, minimum: 0}
         inlier_ratio: {type: number, minimum: 0, maximum: 1}
         reprojection_error_px:
           type: [number, 'null']
           description: Median reprojection error of the inliers, pixels of the uploaded photo.
-        correspondences: {type: integer, minimum: 0, description: 2D-3D correspondences pooled from the matched keyframes (RANSAC's input).}
+        correspondences: {type: integer, minimum: 0, description: 2D-3D correspondences pooled from the matched keyframes (the last RANSAC's input; after guided re-matching when that ran).}
         keyframes:
           type: array
           items: {$ref: '#/components/schemas/MatchedKeyframe'}

@@ -19,17 +19,22 @@
 //! other PnP solvers on. `--synthetic` does the same on the seeded box room, and adds variants
 //! of each synthetic photo with known outlier fractions. `floor` times each stage alone on one
 //! photo: PoseNet (with `--model`; ORT_DYLIB_PATH), ORB, matching against the shortlist, PnP.
-//! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_CLAHE=3`
-//! imports (and so localizes) with CLAHE before ORB (`OrbConfig::clahe_clip`).
+//! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_FEATURES=orb`
+//! or `sift` chooses the keyframe set's feature kind (default: the service's default);
+//! `BENCH_CLAHE=3` imports (and so localizes) ORB with CLAHE (`OrbConfig::clahe_clip`).
+//! Every mode calls the service's own stages (`bimloc::localize::{shortlist, correspondences,
+//! solve}`), not copies of them.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use bimloc::geometry::{Intrinsics, Point2, Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
+use bimloc::localize::correspondences::{
+    self, Candidate, Correspondences, KeyframeSource, PhotoFeatures,
+};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Photo, ProjectIndex, Request};
 use bimloc::store;
-use bimloc::store::keyframes::IndexedKeyframe;
 use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
 use bimloc::vision;
 use serde_json::json;
@@ -76,8 +81,13 @@ async fn imported(
         },
     )
     .await?;
+    let kind = match std::env::var("BENCH_FEATURES") {
+        Ok(k) => k.parse().map_err(|e: String| anyhow::anyhow!(e))?,
+        Err(_) => bimloc::vision::FeatureKind::default_kind(),
+    };
     let mut options = ImportOptions {
         threads,
+        features: bimloc::keyframes::FeatureConfig::of_kind(kind),
         ..Default::default()
     };
     options.features.orb.clahe_clip = std::env::var("BENCH_CLAHE")
@@ -315,11 +325,11 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let config = LocalizeConfig::default();
     let mut rows = Vec::new();
     for frame in &set.frames {
-        let rgb = bimloc::keyframes::read_rgb(&frame.rgb).map_err(|e| anyhow::anyhow!(e))?;
-        let mut orb = index.feature_config.orb;
-        orb.max_features = config.max_features;
-        let features = bimloc::vision::extract_orb(&bimloc::vision::to_gray(&rgb), &orb)?;
-        let packed = bimloc::vision::pack(&features.descriptors);
+        let bytes = std::fs::read(&frame.rgb)?;
+        // The photo at the keyframes' focal length, as localize sees it.
+        let photo = localize::photo::decode(&bytes, Some(frame.intrinsics), 80_000_000)?;
+        let photo = PhotoFeatures::extract(&index, &photo, &config)?;
+        let features = &photo.features;
         let camera_from_world = frame.world_from_camera.inverse();
         let mut per_keyframe = Vec::new();
         for kf in localize::shortlist(
@@ -328,16 +338,16 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
             &config,
             config.top_k,
         ) {
-            let matches = bimloc::vision::match_packed(
-                &packed,
-                index.packed(kf.id).unwrap_or(&[]),
+            let matches = vision::match_sets(
+                &photo.set,
+                &vision::MatchSet::new(&kf.features.descriptors),
                 &config.matching,
             );
             let consistent = matches
                 .iter()
                 .filter(|m| {
                     let [u, v] = features.keypoints[m.query].uv_in_image;
-                    frame
+                    photo
                         .intrinsics
                         .project(
                             &camera_from_world
@@ -354,14 +364,14 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
                 .points_in_world
                 .iter()
                 .filter(|p| {
-                    frame
+                    photo
                         .intrinsics
                         .project(&camera_from_world.point_in_camera(p))
                         .is_some_and(|uv| {
                             uv.x >= 0.0
                                 && uv.y >= 0.0
-                                && uv.x < frame.width as f64
-                                && uv.y < frame.height as f64
+                                && uv.x < photo.width as f64
+                                && uv.y < photo.height as f64
                         })
                 })
                 .count();
@@ -431,41 +441,22 @@ fn stats(times: &[f64]) -> serde_json::Value {
            "p90_ms": percentile(&mut t, 0.9), "runs": t.len()})
 }
 
-/// A photo ready for ORB, as `localize::refine` prepares it: the keyframes it matches against,
-/// and the grey image resampled to the keyframes' focal length, with its intrinsics.
-struct Prepared<'a> {
-    candidates: Vec<&'a IndexedKeyframe>,
-    gray: image::GrayImage,
-    intrinsics: Intrinsics,
-    scale: f64,
-}
-
-/// The keyframes `localize` matched the photo against, in its order: taken from its answer
-/// (which lists every candidate), so that the bench follows however the service picks them
-/// (shortlist around the coarse pose, retrieval).
-fn candidates<'a>(index: &'a ProjectIndex, answer: &localize::Answer) -> Vec<&'a IndexedKeyframe> {
+/// The keyframes `localize` matched the photo against first, in its order: taken from its
+/// answer (which lists every candidate with why it was chosen), so that the bench follows
+/// however the service picks them (shortlist around the coarse pose, retrieval). Keyframes that
+/// guided re-matching added are left out: they are not part of the first correspondences.
+fn candidates<'a>(index: &'a ProjectIndex, answer: &localize::Answer) -> Vec<Candidate<'a>> {
     answer
         .keyframes
         .iter()
-        .filter_map(|used| index.keyframes.iter().find(|kf| kf.id == used.id))
+        .filter(|used| used.source != KeyframeSource::Guided)
+        .filter_map(|used| {
+            index.keyframe(used.id).map(|keyframe| Candidate {
+                keyframe,
+                source: used.source,
+            })
+        })
         .collect()
-}
-
-/// `localize::refine`'s resampling (`localize::resampled_gray`): to the keyframes' median focal
-/// length.
-fn prepare<'a>(
-    index: &ProjectIndex,
-    photo: &Photo,
-    candidates: Vec<&'a IndexedKeyframe>,
-    config: &LocalizeConfig,
-) -> Prepared<'a> {
-    let (gray, intrinsics, scale) = localize::resampled_gray(index, photo, config);
-    Prepared {
-        candidates,
-        gray,
-        intrinsics,
-        scale,
-    }
 }
 
 /// The service's answer for a photo sent with `prior` (and the decoded photo).
@@ -487,60 +478,19 @@ fn service_answer(
     Ok(localize::localize(Some(index), &request, None, config)?)
 }
 
-/// The photo's ORB settings: the keyframes' own, with the service's feature budget.
-fn photo_orb(index: &ProjectIndex, config: &LocalizeConfig) -> vision::OrbConfig {
-    let mut orb = index.feature_config.orb;
-    orb.max_features = config.max_features;
-    orb
-}
-
-/// The pooled 2D-3D correspondences: every shortlisted keyframe's matches, in shortlist order.
-struct Pooled {
-    uv_in_image: Vec<Point2<f64>>,
-    points_in_world: Vec<Point3<f64>>,
-    matches_per_keyframe: Vec<usize>,
-}
-
-/// Matching and pooling as `localize::refine` does them (`parallel`: over keyframes with rayon,
-/// as the service does; else one thread).
-fn pool_matches(
-    index: &ProjectIndex,
-    candidates: &[&IndexedKeyframe],
-    features: &vision::Features,
+/// The first correspondences as localize builds them (`parallel`: over keyframes with rayon,
+/// as the service does; else on one thread).
+fn first_correspondences(
+    photo: &PhotoFeatures,
+    candidates: &[Candidate<'_>],
     config: &LocalizeConfig,
     parallel: bool,
-) -> Pooled {
-    use rayon::prelude::*;
-    let photo_packed = vision::pack(&features.descriptors);
-    let one = |kf: &&IndexedKeyframe| match index.packed(kf.id) {
-        Some(train) => vision::match_packed(&photo_packed, train, &config.matching),
-        None => vision::match_descriptors(
-            &features.descriptors,
-            &kf.features.descriptors,
-            &config.matching,
-        ),
-    };
-    let per_keyframe: Vec<Vec<vision::Match>> = if parallel {
-        candidates.par_iter().map(one).collect()
-    } else {
-        candidates.iter().map(one).collect()
-    };
-    let mut pooled = Pooled {
-        uv_in_image: Vec::new(),
-        points_in_world: Vec::new(),
-        matches_per_keyframe: Vec::new(),
-    };
-    for (kf, matches) in candidates.iter().zip(&per_keyframe) {
-        for m in matches {
-            let [u, v] = features.keypoints[m.query].uv_in_image;
-            pooled.uv_in_image.push(Point2::new(u as f64, v as f64));
-            pooled
-                .points_in_world
-                .push(kf.features.points_in_world[m.train]);
-        }
-        pooled.matches_per_keyframe.push(matches.len());
+) -> anyhow::Result<Correspondences> {
+    if parallel {
+        return Ok(correspondences::match_keyframes(photo, candidates, config));
     }
-    pooled
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    Ok(one.install(|| correspondences::match_keyframes(photo, candidates, config)))
 }
 
 /// A pose as a row-major 4x4 matrix.
@@ -672,54 +622,43 @@ fn photo_case(
         prior,
     } = *query;
     let (answer, photo) = service_answer(index, bytes, given, prior, config)?;
-    let prepared = prepare(index, &photo, candidates(index, &answer), config);
-    let features = vision::extract_orb(&prepared.gray, &photo_orb(index, config))?;
-    let pooled = pool_matches(index, &prepared.candidates, &features, config, true);
-    let reproduced_inliers = if pooled.uv_in_image.len() >= config.min_matches {
-        vision::solve_pnp_ransac(
-            &pooled.points_in_world,
-            &pooled.uv_in_image,
-            &prepared.intrinsics,
-            &config.pnp,
-        )?
-        .map_or(0, |s| s.inliers.len())
-    } else {
-        0
-    };
-    let reproduces =
-        answer.correspondences == pooled.uv_in_image.len() && answer.inliers == reproduced_inliers;
+    let features = PhotoFeatures::extract(index, &photo, config)?;
+    let chosen = candidates(index, &answer);
+    let pooled = first_correspondences(&features, &chosen, config, true)?;
+    // The service's own solve stage on the same correspondences must give its answer.
+    let solved = localize::solve::solve(index, &features, chosen.clone(), pooled.clone(), config);
+    let reproduces = answer.correspondences == solved.correspondences
+        && answer.inliers == solved.inliers
+        && answer.refined == solved.pose.is_some();
     if !reproduces {
         eprintln!(
-            "warning: {name}: the service pooled {} correspondences with {} inliers, the bench's steps {} with {}",
-            answer.correspondences,
-            answer.inliers,
-            pooled.uv_in_image.len(),
-            reproduced_inliers
+            "warning: {name}: the service answered {} correspondences with {} inliers, the bench's stages {} with {}",
+            answer.correspondences, answer.inliers, solved.correspondences, solved.inliers
         );
     }
-    let keyframes: Vec<_> = prepared
-        .candidates
+    let keyframes: Vec<_> = chosen
         .iter()
-        .zip(&pooled.matches_per_keyframe)
-        .map(|(kf, m)| json!({"name": kf.name, "matches": m}))
+        .zip(&pooled.matches_per_candidate)
+        .map(|(c, m)| json!({"name": c.keyframe.name, "source": c.source, "matches": m}))
         .collect();
-    let (w, h) = prepared.gray.dimensions();
+    let (w, h) = (features.width, features.height);
     Ok(Case {
         name: name.to_string(),
         group: group.to_string(),
         image_size: [w, h],
-        intrinsics: prepared.intrinsics,
+        intrinsics: features.intrinsics,
         truth,
         uv_in_image: pooled.uv_in_image,
         points_in_world: pooled.points_in_world,
         is_outlier: None,
         meta: json!({
             "photo": {"size": photo.rgb.dimensions(), "intrinsics": {"fx": given.fx, "fy": given.fy, "cx": given.cx, "cy": given.cy},
-                      "resample_scale": prepared.scale, "features": features.len()},
+                      "resample_scale": features.scale, "features": features.features.len(),
+                      "feature_kind": index.kind()},
             "prior_world_from_camera": matrix4(&prior),
             "keyframes": keyframes,
             "service": {"refined": answer.refined, "reason": answer.reason, "correspondences": answer.correspondences,
-                        "inliers": answer.inliers, "reproduced": reproduces},
+                        "inliers": answer.inliers, "guided_rounds": answer.guided_rounds, "reproduced": reproduces},
         }),
     })
 }
@@ -1005,53 +944,47 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     }
     let (answer, _) = service_answer(&index, &bytes, given, prior, &config)?;
     let chosen = candidates(&index, &answer);
-    let (times, prepared) = timed(repeat, || {
-        Ok(prepare(&index, &photo, chosen.clone(), &config))
+    let (times, (gray, _, _)) = timed(repeat, || {
+        Ok(localize::resampled_gray(&index, &photo, &config))
     })?;
     stages.insert("resample_gray".into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
-    let orb = photo_orb(&index, &config);
-    let (times, features) = timed(repeat, || Ok(vision::extract_orb(&prepared.gray, &orb)?))?;
-    stages.insert("orb".into(), stats(&times));
+    let (times, _) = timed(repeat, || {
+        Ok(index
+            .feature_config
+            .extract(&gray, Some(config.max_features))?)
+    })?;
+    stages.insert(index.kind().as_str().into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
+    let features = PhotoFeatures::extract(&index, &photo, &config)?;
     let (times, pooled) = timed(repeat, || {
-        Ok(pool_matches(
-            &index,
-            &prepared.candidates,
-            &features,
-            &config,
-            true,
-        ))
+        first_correspondences(&features, &chosen, &config, true)
     })?;
     stages.insert("matching".into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
     let (times, _) = timed(repeat, || {
-        Ok(pool_matches(
-            &index,
-            &prepared.candidates,
-            &features,
-            &config,
-            false,
-        ))
+        first_correspondences(&features, &chosen, &config, false)
     })?;
     stages.insert("matching_one_thread".into(), stats(&times));
-    let (times, solution) = timed(repeat, || {
-        Ok(vision::solve_pnp_ransac(
-            &pooled.points_in_world,
-            &pooled.uv_in_image,
-            &prepared.intrinsics,
-            &config.pnp,
-        )?)
+    // The solve stage: PnP, guided re-matching and the checks, as the service runs them.
+    let (times, solved) = timed(repeat, || {
+        Ok(localize::solve::solve(
+            &index,
+            &features,
+            chosen.clone(),
+            pooled.clone(),
+            &config,
+        ))
     })?;
-    stages.insert("pnp".into(), stats(&times));
+    stages.insert("solve".into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
-    let pnp = match &solution {
-        Some(s) => {
-            let estimate = s.camera_from_world.inverse();
-            json!({"solved": true, "inliers": s.inliers.len(), "iterations": s.iterations,
+    let pnp = match &solved.pose {
+        Some(estimate) => {
+            json!({"solved": true, "inliers": solved.inliers, "guided_rounds": solved.guided_rounds,
+                   "pnp_ms": solved.pnp_ms, "guided_ms": solved.guided_ms,
                    "error_m": estimate.distance_to(&truth), "error_deg": estimate.angle_to_deg(&truth)})
         }
-        None => json!({"solved": false}),
+        None => json!({"solved": false, "reason": solved.reason}),
     };
     let name = arg_str(args, "--name").unwrap_or(if flag(args, "--synthetic") {
         "synthetic"
@@ -1061,13 +994,14 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let report = json!({
         "benchmark": "floor", "name": name, "source": source, "repeat": repeat,
         "machine_at_start": started_on, "machine_at_end": machine(),
-        "photo": {"size": photo.rgb.dimensions(), "resampled_to": prepared.gray.dimensions(),
-                  "features": features.len(), "keyframes_matched": prepared.candidates.len(),
-                  "correspondences": pooled.uv_in_image.len(), "pnp": pnp},
+        "photo": {"size": photo.rgb.dimensions(), "resampled_to": [features.width, features.height],
+                  "feature_kind": index.kind(), "features": features.features.len(),
+                  "keyframes_matched": chosen.len(),
+                  "correspondences": pooled.len(), "pnp": pnp},
         "rayon_threads": rayon::current_num_threads(),
         "stages_ms": stages,
         "floor_ms": floor_ms,
-        "floor_note": "sum of the medians of posenet_predict (when --model), resample_gray, orb, matching and pnp; decode and choosing the keyframes excluded",
+        "floor_note": "sum of the medians of posenet_predict (when --model), resample_gray, features (orb or sift), matching and solve (PnP + guided re-matching); decode and choosing the keyframes excluded",
     });
     if let Some(out) = arg_str(args, "--out") {
         let out = Path::new(out);

@@ -30,6 +30,7 @@ pub async fn import(args: ImportArgs) -> anyhow::Result<()> {
     }
     let mut options = ImportOptions {
         force: args.force,
+        features: crate::keyframes::FeatureConfig::of_kind(args.features),
         ..Default::default()
     };
     options.archive_limits.max_bytes = args.max_archive_expanded_bytes;

@@ -7,6 +7,9 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+use crate::localize::LocalizeConfig;
+pub use crate::vision::FeatureKind;
+
 /// bimloc: visual localization of photos in a building's BIM model.
 #[derive(Debug, Parser)]
 #[command(name = "bimloc", version, about)]
@@ -51,6 +54,10 @@ pub struct ImportArgs {
     /// Most bytes an archive may expand to.
     #[arg(long, env = "BIMLOC_MAX_ARCHIVE_EXPANDED_BYTES", default_value_t = 8 << 30)]
     pub max_archive_expanded_bytes: u64,
+
+    /// The feature kind to extract: `orb` or `sift` (RootSIFT).
+    #[arg(long, env = "BIMLOC_FEATURES", default_value_t = FeatureKind::default_kind())]
+    pub features: FeatureKind,
 
     /// The dataset: a directory, or a .zip / .tar / .tar.gz archive.
     pub path: PathBuf,
@@ -158,6 +165,105 @@ pub struct Config {
     /// threads on few cores made latency worse, not better.
     #[arg(long, env = "BIMLOC_ONNX_THREADS", default_value_t = 1)]
     pub onnx_threads: usize,
+
+    /// Feature kind of keyframe imports that do not name one (`features` field): `orb` or
+    /// `sift` (RootSIFT).
+    #[arg(long, env = "BIMLOC_FEATURES", default_value_t = FeatureKind::default_kind())]
+    pub features: FeatureKind,
+
+    #[command(flatten)]
+    pub localize: LocalizeArgs,
+}
+
+/// The documented knobs of localize (`LocalizeConfig`); each request's `options` may override
+/// `top_k`, `retrieval_k` and `max_features`.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct LocalizeArgs {
+    /// Keyframes matched against, nearest to the coarse pose first.
+    #[arg(long, env = "BIMLOC_TOP_K", default_value_t = 6)]
+    pub top_k: usize,
+
+    /// Keyframes added by retrieval for PoseNet's coarse poses (0 turns it off; requests with
+    /// a prior default to 0).
+    #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 6)]
+    pub retrieval_k: usize,
+
+    /// Features extracted from a photo, at most.
+    #[arg(long, env = "BIMLOC_MAX_FEATURES", default_value_t = 2000)]
+    pub max_features: usize,
+
+    /// Lowe's ratio test of descriptor matching (best < ratio x second best).
+    #[arg(long, env = "BIMLOC_MATCH_RATIO", default_value_t = 0.8)]
+    pub match_ratio: f32,
+
+    /// PnP-RANSAC inlier threshold, pixels (of the photo resampled to the keyframes' focal
+    /// length).
+    #[arg(long, env = "BIMLOC_PNP_THRESHOLD_PX", default_value_t = 2.0)]
+    pub pnp_threshold_px: f32,
+
+    /// PnP-RANSAC iterations at most.
+    #[arg(long, env = "BIMLOC_PNP_ITERATIONS", default_value_t = 10_000)]
+    pub pnp_iterations: i32,
+
+    /// Inliers a refined pose needs.
+    #[arg(long, env = "BIMLOC_MIN_INLIERS", default_value_t = 20)]
+    pub min_inliers: usize,
+
+    /// Guided re-matching after the first pose (`true` or `false`).
+    #[arg(long, env = "BIMLOC_GUIDED", default_value_t = true, action = clap::ArgAction::Set)]
+    pub guided: bool,
+
+    /// Guided re-matching: search radius around each projected keyframe point, pixels.
+    #[arg(long, env = "BIMLOC_GUIDED_RADIUS_PX", default_value_t = 4.0)]
+    pub guided_radius_px: f64,
+
+    /// Guided re-matching: keyframes near the first pose added to the candidates.
+    #[arg(long, env = "BIMLOC_GUIDED_KEYFRAMES", default_value_t = 12)]
+    pub guided_keyframes: usize,
+
+    /// Guided re-matching: inliers the first pose needs to start it.
+    #[arg(long, env = "BIMLOC_GUIDED_MIN_FIRST_INLIERS", default_value_t = 12)]
+    pub guided_min_first_inliers: usize,
+}
+
+impl Default for LocalizeArgs {
+    fn default() -> Self {
+        let c = LocalizeConfig::default();
+        Self {
+            top_k: c.top_k,
+            retrieval_k: c.retrieval_k,
+            max_features: c.max_features,
+            match_ratio: c.matching.ratio,
+            pnp_threshold_px: c.pnp.reprojection_threshold_px,
+            pnp_iterations: c.pnp.iterations,
+            min_inliers: c.pnp.min_inliers,
+            guided: c.guided.enabled,
+            guided_radius_px: c.guided.radius_px,
+            guided_keyframes: c.guided.keyframes,
+            guided_min_first_inliers: c.guided.min_first_inliers,
+        }
+    }
+}
+
+impl LocalizeArgs {
+    /// The localize configuration these flags give.
+    pub fn config(&self) -> LocalizeConfig {
+        let mut c = LocalizeConfig {
+            top_k: self.top_k.clamp(1, 64),
+            retrieval_k: self.retrieval_k.min(64),
+            max_features: self.max_features.clamp(100, 10_000),
+            ..LocalizeConfig::default()
+        };
+        c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
+        c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);
+        c.pnp.iterations = self.pnp_iterations.max(1);
+        c.pnp.min_inliers = self.min_inliers.max(6);
+        c.guided.enabled = self.guided;
+        c.guided.radius_px = self.guided_radius_px.clamp(0.5, 50.0);
+        c.guided.keyframes = self.guided_keyframes.min(64);
+        c.guided.min_first_inliers = self.guided_min_first_inliers.max(6);
+        c
+    }
 }
 
 impl Config {
@@ -185,6 +291,8 @@ impl Config {
             import_threads: None,
             ort_dylib_path: None,
             onnx_threads: 1,
+            features: FeatureKind::default_kind(),
+            localize: LocalizeArgs::default(),
         }
     }
 
@@ -193,10 +301,16 @@ impl Config {
         self.work_dir.clone().unwrap_or_else(std::env::temp_dir)
     }
 
-    /// The import settings this configuration asks for.
-    pub fn import_options(&self, force: bool) -> crate::keyframes::import::ImportOptions {
+    /// The import settings this configuration asks for, with features of `kind` (the
+    /// configured default when `None`).
+    pub fn import_options(
+        &self,
+        force: bool,
+        kind: Option<FeatureKind>,
+    ) -> crate::keyframes::import::ImportOptions {
         let mut options = crate::keyframes::import::ImportOptions {
             force,
+            features: crate::keyframes::FeatureConfig::of_kind(kind.unwrap_or(self.features)),
             ..Default::default()
         };
         options.archive_limits.max_bytes = self.max_archive_expanded_bytes;
@@ -217,6 +331,12 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The flags' defaults are `LocalizeConfig`'s documented defaults.
+    #[test]
+    fn localize_flags_default_to_the_documented_config() {
+        assert_eq!(LocalizeArgs::default().config(), LocalizeConfig::default());
+    }
 
     /// `with_db` and clap's defaults must agree.
     #[test]

@@ -10,22 +10,18 @@ use std::path::Path;
 
 use sha2::Digest;
 
-use crate::config::Config;
+use crate::http::localize::{LocalizeJob, ModelRef, localize_and_store};
+use crate::http::state::AppState;
 use crate::keyframes::import;
-use crate::store::{self, Pool};
+use crate::store;
 
 /// The demo project's id.
 pub const PROJECT: &str = "demo";
 
 /// Imports `dir` as the project `demo` unless it exists already.
-pub async fn seed(
-    pool: &Pool,
-    dir: &Path,
-    config: &Config,
-    index: &crate::localize::IndexCache,
-    models: &crate::posenet::ModelCache,
-) {
-    match seed_inner(pool, dir, config, index, models).await {
+pub async fn seed(state: &AppState, dir: &Path) {
+    let pool = &state.pool;
+    match seed_inner(state, dir).await {
         Ok(true) => tracing::info!(dir = %dir.display(), "demo project imported"),
         Ok(false) => {}
         Err(e) => {
@@ -37,13 +33,8 @@ pub async fn seed(
     }
 }
 
-async fn seed_inner(
-    pool: &Pool,
-    dir: &Path,
-    config: &Config,
-    index: &crate::localize::IndexCache,
-    models: &crate::posenet::ModelCache,
-) -> anyhow::Result<bool> {
+async fn seed_inner(state: &AppState, dir: &Path) -> anyhow::Result<bool> {
+    let (pool, config, models) = (&state.pool, &state.config, &state.models);
     let keyframes = dir.join("keyframes");
     if !keyframes.is_dir() {
         tracing::warn!(dir = %dir.display(), "no keyframes/ in the demo directory: no demo project");
@@ -58,7 +49,7 @@ async fn seed_inner(
         description: "KIT's FZK-Haus, rendered by bimloc-pipeline (preset demo); see demo/",
     };
     store::projects::create(pool, &new).await?;
-    let options = config.import_options(false);
+    let options = config.import_options(false, None);
     let summary = import::import_path(pool, PROJECT, &keyframes, &config.work_dir(), &options)
         .await
         .map_err(|e| anyhow::anyhow!("{} ({})", e.message, e.code))?;
@@ -89,7 +80,8 @@ async fn seed_inner(
             onnx: &onnx,
         };
         store::models::put(pool, PROJECT, &new).await?;
-        let stored = localize_examples(pool, dir, index, &net, &sha256).await?;
+        drop(net);
+        let stored = localize_examples(state, dir, &sha256).await?;
         tracing::info!(photos = stored, "demo example photos localized");
     }
     Ok(true)
@@ -98,10 +90,8 @@ async fn seed_inner(
 /// Localizes the example photos of `queries/` (if any) without a prior, as an app would, and
 /// keeps them in the demo's history, so the viewer shows localized photos from the start.
 async fn localize_examples(
-    pool: &Pool,
+    state: &AppState,
     dir: &Path,
-    index: &crate::localize::IndexCache,
-    net: &crate::posenet::PoseNet,
     model_sha256: &str,
 ) -> anyhow::Result<usize> {
     let queries = dir.join("queries");
@@ -109,47 +99,32 @@ async fn localize_examples(
         return Ok(0);
     }
     let set = crate::keyframes::open(&queries).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let index = index
-        .get(pool, PROJECT)
+    let index = state
+        .index
+        .get(&state.pool, PROJECT)
         .await?
         .ok_or_else(|| anyhow::anyhow!("the demo has no keyframes"))?;
     let mut stored = 0;
     for frame in &set.frames {
-        let image = std::fs::read(&frame.rgb)?;
-        let request = crate::localize::Request {
-            image: &image,
+        let job = LocalizeJob {
+            project: PROJECT.to_string(),
+            index: Some(index.clone()),
+            image: std::fs::read(&frame.rgb)?,
             intrinsics: Some(frame.intrinsics),
             prior: None,
             options: crate::localize::Options {
                 store: true,
                 ..Default::default()
             },
-            max_pixels: crate::http::localize::MAX_PHOTO_PIXELS,
-            model_sha256: Some(model_sha256.to_string()),
+            // Loaded above: the cache has it.
+            model: Some(ModelRef {
+                sha256: model_sha256.to_string(),
+                bytes: None,
+            }),
         };
-        let coarse = |rgb: &image::RgbImage| {
-            net.predict(rgb)
-                .map(|(pose, _)| pose)
-                .map_err(|e| e.to_string())
-        };
-        let (answer, photo) = crate::localize::localize(
-            Some(&index),
-            &request,
-            Some(&coarse),
-            &crate::localize::LocalizeConfig::default(),
-        )?;
-        let thumbnail = crate::http::localize::thumbnail_jpeg(&photo.rgb);
-        let (id, _, record) = crate::http::localize::records(&answer, true)?;
-        let record = record.expect("stored");
-        store::localizations::insert(
-            pool,
-            &id,
-            PROJECT,
-            answer.refined,
-            &record,
-            thumbnail.as_deref(),
-        )
-        .await?;
+        localize_and_store(state, job)
+            .await
+            .map_err(|e| anyhow::anyhow!("localizing {}: {e}", frame.rgb.display()))?;
         stored += 1;
     }
     Ok(stored)

@@ -67,7 +67,7 @@ where
     if let Some(dir) = &state.config.demo_dir {
         // Seeding localizes the example photos: with the service's own index and model caches,
         // which then serve the first requests warm.
-        demo::seed(&state.pool, dir, &state.config, &state.index, &state.models).await;
+        demo::seed(&state, dir).await;
     }
     let config = &state.config;
     tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");

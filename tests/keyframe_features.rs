@@ -44,7 +44,11 @@ async fn stored_points_reproject_and_lie_on_the_walls() {
     .await
     .unwrap()
     .unwrap();
-    let options = ImportOptions::default();
+    // ORB: the test's thresholds (>= 300 lifted features per 320x240 keyframe) are ORB's.
+    let options = ImportOptions {
+        features: bimloc::keyframes::FeatureConfig::of_kind(bimloc::vision::FeatureKind::Orb),
+        ..ImportOptions::default()
+    };
     let prepared = import::prepare(&data, dir.path(), &options).unwrap();
     let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
     let seen_c = seen.clone();
@@ -62,7 +66,9 @@ async fn stored_points_reproject_and_lie_on_the_walls() {
         .await
         .unwrap()
         .unwrap();
-    let keyframes = store::keyframes::load_features(&pool, &set).await.unwrap();
+    let keyframes = store::keyframes::load_features(&pool, &set, options.features.kind)
+        .await
+        .unwrap();
     assert_eq!(keyframes.len(), 12);
     let mut worst_px: f64 = 0.0;
     let mut worst_m: f64 = 0.0;

@@ -1,16 +1,27 @@
 //! Seeded synthetic ground truth for the refinement: keyframes of a textured box room are
 //! imported; query photos are rendered at poses between the keyframes (other positions, yaw,
 //! pitch, roll, and other intrinsics and resolution), with a prior perturbed by up to 1 m and
-//! 20 degrees. At least 95 % of the queries must refine to within 5 cm and 1 degree.
+//! 20 degrees. At least 95 % of the queries must refine to within 5 cm and 1 degree, with each
+//! feature kind (ORB and RootSIFT), guided re-matching included.
 
 use bimloc::geometry::{Intrinsics, Point3};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
 use bimloc::store;
 use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
+use bimloc::vision::FeatureKind;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn refined_poses_are_within_5_cm_and_1_degree() {
+async fn orb_refined_poses_are_within_5_cm_and_1_degree() {
+    refined_poses_are_within_5_cm_and_1_degree(FeatureKind::Orb).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sift_refined_poses_are_within_5_cm_and_1_degree() {
+    refined_poses_are_within_5_cm_and_1_degree(FeatureKind::Sift).await;
+}
+
+async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
     let dir = tempfile::tempdir().unwrap();
     let room = BoxRoom::standard(11);
     let keyframe_k = Intrinsics {
@@ -45,7 +56,10 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
         "box",
         &dir.path().join("set"),
         dir.path(),
-        &ImportOptions::default(),
+        &ImportOptions {
+            features: bimloc::keyframes::FeatureConfig::of_kind(kind),
+            ..ImportOptions::default()
+        },
     )
     .await
     .unwrap();
@@ -54,6 +68,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
         .await
         .unwrap()
         .unwrap();
+    assert_eq!(index.kind(), kind);
 
     // Photos: 400x300 with a longer lens than the keyframes, at poses off the keyframe ring.
     let photo_k = Intrinsics {
@@ -96,6 +111,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
         };
         let (answer, _) =
             localize::localize(Some(&index), &request, None, &LocalizeConfig::default()).unwrap();
+        assert_eq!(answer.feature_kind, Some(kind));
         let estimate = answer.pose.to_pose();
         let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
         timings.push(answer.timings_ms.total);
@@ -113,7 +129,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
         timings[timings.len() / 2]
     );
     eprintln!(
-        "refined within 5 cm / 1 deg: {good}/{queries}; median translation error {:.4} m",
+        "{kind}: refined within 5 cm / 1 deg: {good}/{queries}; median translation error {:.4} m",
         median
     );
     for e in errors
@@ -127,6 +143,6 @@ async fn refined_poses_are_within_5_cm_and_1_degree() {
     }
     assert!(
         good * 100 >= queries * 95,
-        "only {good} of {queries} queries within 5 cm and 1 degree"
+        "{kind}: only {good} of {queries} queries within 5 cm and 1 degree"
     );
 }

@@ -9,12 +9,22 @@ use bimloc::synthetic::BoxRoom;
 use serde_json::{Value, json};
 use support::{TestServer, assert_matches_schema, expect_error, expect_json, posenet_fixtures};
 
-/// A project `box` with 48 keyframes (320x240) of the standard room and its space.
+/// A project `box` with 48 keyframes (320x240) of the standard room and its space, with the
+/// service's default feature kind.
 async fn project_with_keyframes(server: &TestServer, room: &BoxRoom) {
+    project_with_keyframes_of(server, room, None).await;
+}
+
+/// [`project_with_keyframes`] with features of `kind` (`orb`, `sift`); the import job.
+async fn project_with_keyframes_of(
+    server: &TestServer,
+    room: &BoxRoom,
+    kind: Option<&str>,
+) -> Value {
     server.create_project("box").await;
     let spaces = json!({"spaces": [{"number": "R1", "name": "Box room", "storey": "EG", "elevation": 0.0,
         "z_min": 0.0, "z_max": 3.0, "footprint": [[0, 0], [6, 0], [6, 4], [0, 4]]}]});
-    support::import_box_room(server, "box", room, &spaces).await;
+    support::import_box_room_with(server, "box", room, &spaces, kind).await
 }
 
 fn png(rgb: &image::RgbImage) -> Vec<u8> {
@@ -126,7 +136,10 @@ async fn a_photo_with_a_prior_is_refined_stored_and_listed() {
     );
     assert!(estimate.angle_to_deg(&truth) < 1.0);
     assert!(pose_of(&answer["coarse_pose"]).distance_to(&prior) < 1e-9);
-    for stage in ["decode", "coarse", "features", "matching", "pnp", "total"] {
+    assert_eq!(answer["feature_kind"], "sift", "the service's default kind");
+    for stage in [
+        "decode", "coarse", "features", "matching", "pnp", "guided", "total",
+    ] {
         assert!(answer["timings_ms"][stage].as_f64().unwrap() >= 0.0);
     }
     let used: u64 = answer["keyframes"]
@@ -199,6 +212,123 @@ async fn a_photo_with_a_prior_is_refined_stored_and_listed() {
         "localization_not_found",
     )
     .await;
+}
+
+/// Each feature kind, chosen at import: shown in the job's result, the project and the keyframe
+/// listing, and used for the photo (a refined pose within 5 cm / 1 deg).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_feature_kind_imports_and_localizes_over_http() {
+    for kind in ["orb", "sift"] {
+        let server = TestServer::start().await;
+        let room = BoxRoom::standard(23);
+        let job = project_with_keyframes_of(&server, &room, Some(kind)).await;
+        assert_eq!(job["result"]["feature_kind"], kind, "{job}");
+        assert!(
+            job["result"]["feature_config"]
+                .as_str()
+                .unwrap()
+                .starts_with(kind),
+            "{job}"
+        );
+        let project = server.get_json("/v1/projects/box", 200).await;
+        assert_eq!(project["feature_kind"], kind);
+        assert_matches_schema(&project, "Project");
+        let page = server
+            .get_json("/v1/projects/box/keyframes?limit=2", 200)
+            .await;
+        assert_eq!(page["feature_kind"], kind);
+        assert_matches_schema(&page, "KeyframePage");
+
+        let k = Intrinsics {
+            fx: 560.0,
+            fy: 560.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
+        let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.6), 2.3, -0.1, 0.02);
+        let prior = WorldFromCamera::new(
+            truth.position() + nalgebra::Vector3::new(-0.4, 0.3, 0.1),
+            UnitQuaternion::from_euler_angles(-0.1, 0.1, -0.12) * truth.orientation(),
+        );
+        let fields = [
+            (
+                "intrinsics",
+                json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+            ),
+            ("prior", pose_json(&prior).to_string()),
+        ];
+        let client = server.client_token.clone();
+        let answer = expect_json(
+            localize(&server, photo(&room, &truth, &k), &fields, Some(&client)).await,
+            200,
+        )
+        .await;
+        assert_matches_schema(&answer, "Localization");
+        assert_eq!(answer["feature_kind"], kind);
+        assert_eq!(answer["refined"], true, "{kind}: {answer}");
+        let estimate = pose_of(&answer["pose"]);
+        let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
+        assert!(dt < 0.05 && dr < 1.0, "{kind}: {dt} m, {dr} deg");
+    }
+}
+
+/// The `features` field takes `orb` or `sift`, nothing else; a stored feature config that does
+/// not parse makes the set unusable with a clear error (never a silent default).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_feature_kind_and_an_unreadable_stored_config_answer_clear_errors() {
+    let server = TestServer::start().await;
+    server.create_project("box").await;
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "archive",
+            reqwest::multipart::Part::bytes(vec![0u8; 16]).file_name("set.tar.gz"),
+        )
+        .text("features", "surf");
+    let res = server
+        .admin(server.client.post(server.url("/v1/projects/box/keyframes")))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let error = expect_error(res, 400, "invalid_field").await;
+    assert!(
+        error["error"]["message"].as_str().unwrap().contains("surf"),
+        "{error}"
+    );
+
+    let room = BoxRoom::standard(21);
+    support::import_box_room_with(&server, "box", &room, &json!({"spaces": []}), Some("orb")).await;
+    // Spoil the stored config before the first localize loads the set.
+    let pool = bimloc::store::open(&server.db_path()).await.unwrap();
+    sqlx::query("update keyframe_set set feature_config = '{\"kind\": \"surf\"}'")
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let k = Intrinsics {
+        fx: 560.0,
+        fy: 560.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    let truth = BoxRoom::look(Point3::new(2.4, 1.7, 1.45), 0.9, 0.1, 0.03);
+    let fields = [
+        (
+            "intrinsics",
+            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+        ),
+        ("prior", pose_json(&truth).to_string()),
+    ];
+    let client = server.client_token.clone();
+    let res = localize(&server, photo(&room, &truth, &k), &fields, Some(&client)).await;
+    let error = expect_error(res, 409, "keyframe_set_unreadable").await;
+    assert!(
+        error["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("import the keyframes again"),
+        "{error}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -88,7 +88,8 @@ async fn require_project(state: &AppState, project: &str) -> ApiResult<()> {
 }
 
 /// Streams the `archive` field to a temporary file, validates the dataset, and starts the
-/// import job: 202 with the job. Field `force` (`true`) imports despite a BIM mismatch.
+/// import job: 202 with the job. Field `force` (`true`) imports despite a BIM mismatch; field
+/// `features` (`orb` or `sift`) chooses the feature kind (default: the service's `--features`).
 async fn import_archive(
     State(state): State<AppState>,
     ApiPath(project): ApiPath<String>,
@@ -98,6 +99,7 @@ async fn import_archive(
     std::fs::create_dir_all(&work_dir).map_err(ApiError::internal)?;
     let mut archive: Option<tempfile::NamedTempFile> = None;
     let mut force = false;
+    let mut features = None;
     let limit = form.limit();
     while let Some(mut field) = form.next_field().await? {
         let name = field.name().map(str::to_owned);
@@ -117,6 +119,15 @@ async fn import_archive(
                 }
                 file.flush().map_err(ApiError::internal)?;
                 archive = Some(file);
+            }
+            Some("features") => {
+                let text = field.text(64).await?;
+                features = Some(text.parse::<crate::vision::FeatureKind>().map_err(|_| {
+                    ApiError::invalid(
+                        "invalid_field",
+                        format!("features must be orb or sift, not {:?}", text.trim()),
+                    )
+                })?);
             }
             Some("force") => {
                 let text = field.text(64).await?;
@@ -138,7 +149,7 @@ async fn import_archive(
     let archive = archive.ok_or_else(|| {
         ApiError::invalid("missing_field", "the multipart form has no `archive` field")
     })?;
-    let options = state.config.import_options(force);
+    let options = state.config.import_options(force, features);
     let prepare_options = options.clone();
     let prepared = state
         .cpu
@@ -178,6 +189,8 @@ struct ListQuery {
 
 #[derive(Debug, Serialize)]
 struct KeyframePage {
+    /// The feature kind of the active set (`orb` or `sift`); null without one.
+    feature_kind: Option<String>,
     keyframes: Vec<KeyframeSummary>,
     /// Pass as `cursor` for the next page; null on the last page.
     next_cursor: Option<String>,
@@ -212,7 +225,9 @@ async fn list(
     let next_cursor = more
         .then(|| keyframes.last().map(|k| k.id.to_string()))
         .flatten();
+    let feature_kind = kf_store::active_feature_kind(&state.pool, &project).await?;
     Ok(Json(KeyframePage {
+        feature_kind,
         keyframes,
         next_cursor,
     }))

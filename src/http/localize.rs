@@ -1,5 +1,7 @@
 //! `POST /v1/projects/{project}/localize` and the localization history.
 
+use std::sync::Arc;
+
 use axum::Json;
 use axum::body::Body;
 use axum::extract::State;
@@ -119,7 +121,11 @@ async fn localize_photo(
     let image = image.ok_or_else(|| {
         ApiError::invalid("missing_field", "the multipart form has no `image` field")
     })?;
-    let index = state.index.get(&state.pool, &project).await?;
+    let index = state
+        .index
+        .get(&state.pool, &project)
+        .await
+        .map_err(index_error)?;
     // The coarse stage: the client's prior, else the project's model.
     let model = match prior {
         Some(_) => None,
@@ -136,22 +142,81 @@ async fn localize_photo(
                     .await?
                     .map(|m| m.onnx),
             };
-            Some((sha256, bytes))
+            Some(ModelRef { sha256, bytes })
         }
     };
+    let job = LocalizeJob {
+        project,
+        index,
+        image: image.to_vec(),
+        intrinsics,
+        prior,
+        options,
+        model,
+    };
+    let (_, body) = localize_and_store(&state, job).await?;
+    Ok(Json(body).into_response())
+}
+
+/// The answer to an index that could not be had.
+pub(crate) fn index_error(e: localize::IndexError) -> ApiError {
+    match e {
+        localize::IndexError::Database(e) => e.into(),
+        e @ localize::IndexError::Unreadable { .. } => {
+            ApiError::conflict("keyframe_set_unreadable", e.to_string())
+        }
+    }
+}
+
+/// The project's PoseNet model: its sha256, and its bytes unless the cache has it.
+pub struct ModelRef {
+    pub sha256: String,
+    pub bytes: Option<Vec<u8>>,
+}
+
+/// One photo to localize in a project, with everything the work needs.
+pub struct LocalizeJob {
+    pub project: String,
+    pub index: Option<Arc<localize::ProjectIndex>>,
+    pub image: Vec<u8>,
+    pub intrinsics: Option<Intrinsics>,
+    pub prior: Option<WorldFromCamera>,
+    pub options: Options,
+    /// The coarse stage when there is no prior.
+    pub model: Option<ModelRef>,
+}
+
+/// Localizes a photo on a CPU worker with the service's localize configuration and, when its
+/// options say `store`, keeps the answer with a thumbnail in the project's history: the answer
+/// and its JSON as returned to clients. The localize route and the demo's seeding both go
+/// through here.
+pub async fn localize_and_store(
+    state: &AppState,
+    job: LocalizeJob,
+) -> ApiResult<(localize::Answer, serde_json::Value)> {
     let cache = state.models.clone();
+    let config: LocalizeConfig = *state.localize;
+    let LocalizeJob {
+        project,
+        index,
+        image,
+        intrinsics,
+        prior,
+        options,
+        model,
+    } = job;
     let store = options.store;
     let (answer, thumbnail) = state
         .cpu
         .run(move || {
             let (model_sha256, net) = match model {
-                Some((sha, bytes)) => {
+                Some(ModelRef { sha256, bytes }) => {
                     let net = cache
-                        .get_or_load(&sha, || bytes.unwrap_or_default())
+                        .get_or_load(&sha256, || bytes.unwrap_or_default())
                         .map_err(|e| {
                             ApiError::internal(anyhow::anyhow!("loading the project's model: {e}"))
                         })?;
-                    (Some(sha), Some(net))
+                    (Some(sha256), Some(net))
                 }
                 None => (None, None),
             };
@@ -172,19 +237,14 @@ async fn localize_photo(
             };
             let posenet: Option<localize::CoarseFn<'_>> =
                 coarse.as_ref().map(|f| f as localize::CoarseFn<'_>);
-            let (answer, photo) = localize::localize(
-                index.as_deref(),
-                &request,
-                posenet,
-                &LocalizeConfig::default(),
-            )
-            .map_err(|e| match e {
-                LocalizeError::Photo(p) => photo_error(p),
-                LocalizeError::NoCoarsePose => {
-                    ApiError::unprocessable("no_coarse_pose", e.to_string())
-                }
-                LocalizeError::Model(m) => ApiError::internal(anyhow::anyhow!("PoseNet: {m}")),
-            })?;
+            let (answer, photo) = localize::localize(index.as_deref(), &request, posenet, &config)
+                .map_err(|e| match e {
+                    LocalizeError::Photo(p) => photo_error(p),
+                    LocalizeError::NoCoarsePose => {
+                        ApiError::unprocessable("no_coarse_pose", e.to_string())
+                    }
+                    LocalizeError::Model(m) => ApiError::internal(anyhow::anyhow!("PoseNet: {m}")),
+                })?;
             let thumbnail = store.then(|| thumbnail_jpeg(&photo.rgb)).flatten();
             Ok((answer, thumbnail))
         })
@@ -194,6 +254,7 @@ async fn localize_photo(
         refined = answer.refined,
         reason = answer.reason,
         inliers = answer.inliers,
+        guided_rounds = answer.guided_rounds,
         keyframes = ?answer.keyframes.iter().map(|k| (k.id, k.matches, k.inliers)).collect::<Vec<_>>(),
         total_ms = answer.timings_ms.total,
         "localized"
@@ -210,7 +271,7 @@ async fn localize_photo(
         )
         .await?;
     }
-    Ok(Json(body).into_response())
+    Ok((answer, body))
 }
 
 /// A new localization's id, the answer's JSON, and with `store` the JSON kept in the history

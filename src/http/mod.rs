@@ -198,6 +198,7 @@ pub fn state(
 ) -> AppState {
     let cpu = cpu::CpuLimiter::new(config.cpu_workers());
     let config_onnx_threads = config.onnx_threads;
+    let localize = Arc::new(config.localize.config());
     AppState {
         pool,
         config: Arc::new(config),
@@ -210,5 +211,6 @@ pub fn state(
             crate::posenet::ModelCache::DEFAULT_CAPACITY,
             config_onnx_threads,
         ),
+        localize,
     }
 }

@@ -28,4 +28,6 @@ pub struct AppState {
     pub models: crate::posenet::ModelCache,
     /// Per-project keyframe indexes for localize, reloaded when the active set changes.
     pub index: crate::localize::IndexCache,
+    /// How photos are localized (from the configuration's localize flags).
+    pub localize: Arc<crate::localize::LocalizeConfig>,
 }

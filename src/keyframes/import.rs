@@ -136,6 +136,9 @@ pub struct ImportSummary {
     pub features_total: u64,
     pub features_median: u64,
     pub seconds: f64,
+    /// `orb` or `sift`.
+    pub feature_kind: crate::vision::FeatureKind,
+    /// The extractor's name with its settings, e.g. `sift-n2000-l3-c0.01-e10-s1.6-g8x6`.
     pub feature_config: String,
 }
 
@@ -151,14 +154,13 @@ pub async fn run(
     let dataset = Arc::new(prepared.dataset);
     check(pool, project_id, &dataset, options.force).await?;
     let manifest_json = serde_json::to_value(&dataset.manifest).map_err(ImportError::server)?;
-    let config_json = serde_json::to_value(options.features).map_err(ImportError::server)?;
     let set_id = store::keyframes::create_staging(
         pool,
         project_id,
         "keyframes",
         &manifest_json,
         dataset.manifest.bim_sha256().as_deref(),
-        &config_json,
+        &options.features,
     )
     .await?;
     let result = fill_and_activate(pool, project_id, &set_id, dataset, options, progress).await;
@@ -172,7 +174,8 @@ pub async fn run(
                 features_total: counts.iter().sum(),
                 features_median: counts.get(counts.len() / 2).copied().unwrap_or(0),
                 seconds: started.elapsed().as_secs_f64(),
-                feature_config: options.features.orb.name(),
+                feature_kind: options.features.kind,
+                feature_config: options.features.name(),
             })
         }
         Err(e) => {

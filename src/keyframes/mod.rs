@@ -1,5 +1,6 @@
-//! Keyframe databases: reading datasets (format v1, Isaac Sim Replicator), extracting ORB
-//! features and lifting them to 3D, and the compact form they are stored in.
+//! Keyframe databases: reading datasets (format v1, Isaac Sim Replicator), extracting features
+//! (ORB or SIFT, one kind per set) and lifting them to 3D, and the compact form they are stored
+//! in.
 
 pub mod archive;
 pub mod dataset;
@@ -13,25 +14,102 @@ use serde::{Deserialize, Serialize};
 
 pub use dataset::{Dataset, DatasetError, Frame, open};
 
-use crate::vision::{self, Descriptor, Keypoint, OrbConfig};
+use crate::vision::{self, Descriptors, FeatureKind, Features, Keypoint, OrbConfig, SiftConfig};
 
-/// Everything that decides which features a keyframe gets. Stored with each keyframe set, and
-/// applied to photos too (ORB part), so both sides see the same features.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+/// Everything that decides which features a keyframe gets. Stored with each keyframe set (JSON
+/// in `keyframe_set.feature_config`), and applied to photos too, so both sides see the same
+/// features: `kind` says which extractor runs, with its settings (`orb` or `sift`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FeatureConfig {
+    /// Absent in sets stored before SIFT existed: those are ORB.
+    #[serde(default = "stored_before_sift")]
+    pub kind: FeatureKind,
     pub orb: OrbConfig,
+    #[serde(default)]
+    pub sift: SiftConfig,
     pub lift: lift::LiftConfig,
 }
 
+fn stored_before_sift() -> FeatureKind {
+    FeatureKind::Orb
+}
+
+/// The default kind ([`FeatureKind::default_kind`]) with every extractor's defaults.
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        Self::of_kind(FeatureKind::default_kind())
+    }
+}
+
+impl FeatureConfig {
+    /// The defaults with features of `kind`.
+    pub fn of_kind(kind: FeatureKind) -> Self {
+        Self {
+            kind,
+            orb: OrbConfig::default(),
+            sift: SiftConfig::default(),
+            lift: lift::LiftConfig::default(),
+        }
+    }
+
+    /// The extractor's name with its settings, e.g. `orb-n2000-s1.2-l8-f7-p19-g8x6`.
+    pub fn name(&self) -> String {
+        match self.kind {
+            FeatureKind::Orb => self.orb.name(),
+            FeatureKind::Sift => self.sift.name(),
+        }
+    }
+
+    /// Parses a stored config; a config that does not parse is an error, never a default.
+    /// (A config without `kind`, as sets stored before SIFT have, is ORB.)
+    pub fn from_stored(json: &str) -> Result<Self, String> {
+        serde_json::from_str(json).map_err(|e| format!("stored feature config {json:?}: {e}"))
+    }
+
+    /// Extracts this config's features from a grey image, at most `max_features` of them when
+    /// given (photos), else the config's own number.
+    pub fn extract(
+        &self,
+        gray: &image::GrayImage,
+        max_features: Option<usize>,
+    ) -> Result<Features, vision::VisionError> {
+        match self.kind {
+            FeatureKind::Orb => {
+                let mut orb = self.orb;
+                if let Some(n) = max_features {
+                    orb.max_features = n;
+                }
+                vision::extract_orb(gray, &orb)
+            }
+            FeatureKind::Sift => {
+                let mut sift = self.sift;
+                if let Some(n) = max_features {
+                    sift.max_features = n;
+                }
+                vision::extract_sift(gray, &sift)
+            }
+        }
+    }
+}
+
 /// A keyframe's features that have a 3D point, index for index.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct KeyframeFeatures {
     pub keypoints: Vec<Keypoint>,
-    pub descriptors: Vec<Descriptor>,
+    pub descriptors: Descriptors,
     pub points_in_world: Vec<Point3<f64>>,
 }
 
 impl KeyframeFeatures {
+    pub fn empty(kind: FeatureKind) -> Self {
+        Self {
+            keypoints: Vec::new(),
+            descriptors: Descriptors::empty(kind),
+            points_in_world: Vec::new(),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.keypoints.len()
     }
@@ -58,8 +136,9 @@ impl KeyframeFeatures {
             .collect()
     }
 
+    /// The descriptors back to back: 32 bytes each (ORB), 128 (SIFT).
     pub fn descriptor_blob(&self) -> Vec<u8> {
-        self.descriptors.as_flattened().to_vec()
+        self.descriptors.to_bytes()
     }
 
     /// points_in_world as little-endian f64 triples.
@@ -71,8 +150,10 @@ impl KeyframeFeatures {
             .collect()
     }
 
-    /// Rebuilds features from their stored blobs; `None` when the blobs disagree in length.
+    /// Rebuilds features of `kind` from their stored blobs; `None` when the blobs disagree in
+    /// length.
     pub fn from_blobs(
+        kind: FeatureKind,
         count: usize,
         uv: &[u8],
         meta: &[u8],
@@ -81,7 +162,7 @@ impl KeyframeFeatures {
     ) -> Option<Self> {
         if uv.len() != count * 8
             || meta.len() != count * 16
-            || descriptors.len() != count * 32
+            || descriptors.len() != count * kind.descriptor_bytes()
             || points.len() != count * 24
         {
             return None;
@@ -102,10 +183,7 @@ impl KeyframeFeatures {
                 octave: meta[4 * i + 3] as i32,
             })
             .collect();
-        let descriptors = descriptors
-            .chunks_exact(32)
-            .map(|c| c.try_into().unwrap())
-            .collect();
+        let descriptors = Descriptors::from_bytes(kind, descriptors)?;
         let p: Vec<f64> = points
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
@@ -121,8 +199,8 @@ impl KeyframeFeatures {
     }
 }
 
-/// ORB on the keyframe image, each keypoint lifted with the keyframe's depth; keypoints without
-/// reliable depth are dropped.
+/// The config's features on the keyframe image, each keypoint lifted with the keyframe's depth;
+/// keypoints without reliable depth are dropped.
 pub fn extract_keyframe_features(
     rgb: &image::RgbImage,
     depth: &depth::DepthMap,
@@ -139,7 +217,7 @@ pub fn extract_keyframe_features(
         ));
     }
     let gray = vision::to_gray(rgb);
-    let features = vision::extract_orb(&gray, &config.orb).map_err(|e| e.to_string())?;
+    let features = config.extract(&gray, None).map_err(|e| e.to_string())?;
     let uv: Vec<Point2<f64>> = features
         .keypoints
         .iter()
@@ -152,20 +230,20 @@ pub fn extract_keyframe_features(
         &frame.world_from_camera,
         &config.lift,
     );
-    let mut out = KeyframeFeatures::default();
-    for ((keypoint, descriptor), point) in features
+    let keep: Vec<bool> = lifted.iter().map(Option::is_some).collect();
+    let mut descriptors = features.descriptors;
+    descriptors.retain_by(&keep);
+    let keypoints = features
         .keypoints
         .into_iter()
-        .zip(features.descriptors)
-        .zip(lifted)
-    {
-        if let Some(point_in_world) = point {
-            out.keypoints.push(keypoint);
-            out.descriptors.push(descriptor);
-            out.points_in_world.push(point_in_world);
-        }
-    }
-    Ok(out)
+        .zip(&keep)
+        .filter_map(|(k, &kept)| kept.then_some(k))
+        .collect();
+    Ok(KeyframeFeatures {
+        keypoints,
+        descriptors,
+        points_in_world: lifted.into_iter().flatten().collect(),
+    })
 }
 
 /// Decodes a frame's RGB file (PNG or JPEG; alpha dropped, grey expanded).

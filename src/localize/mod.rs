@@ -1,27 +1,95 @@
-//! One photo's way: decode -> coarse pose (PoseNet or the client's prior) -> shortlist of
-//! keyframes near it, plus (for PoseNet's coarse poses) the keyframes that look most like the
-//! photo ([`direct`]: hashed matching against the whole set, votes per keyframe) -> ORB matches
-//! against them -> PnP-RANSAC on the pooled 2D-3D correspondences -> the answer.
+//! One photo's way, as stages that can each be called alone:
 //!
-//! Pooling: the correspondences of every shortlisted keyframe go into one RANSAC. A photo's view
-//! usually overlaps several keyframes partly; pooling gives more inliers and a wider spread over
-//! the image than the best single keyframe, which conditions PnP better, and RANSAC rejects the
-//! keyframes' wrong matches as it rejects any other outlier.
+//! 1. decode ([`photo`]) and the coarse pose (PoseNet, or the client's prior);
+//! 2. [`correspondences::PhotoFeatures::extract`]: the photo's features, of the keyframe set's
+//!    kind (ORB or RootSIFT), once;
+//! 3. [`shortlist`]: the keyframes near the coarse pose, plus for PoseNet's coarse poses
+//!    [`retrieval`]: those that look most like the photo (hashed matching against the whole set,
+//!    votes per keyframe; [`direct`]);
+//! 4. [`correspondences::match_keyframes`]: descriptor matches against them, pooled into 2D-3D
+//!    correspondences;
+//! 5. [`solve`]: PnP-RANSAC, guided re-matching with the first pose until the inlier set
+//!    settles, and the checks a refined pose must pass;
+//! 6. the answer ([`answer`]: the room the pose lies in).
+//!
+//! [`localize`] runs them all; `examples/bench.rs` calls them one by one.
 
+pub mod answer;
+pub mod correspondences;
 pub mod direct;
 pub mod index;
 pub mod photo;
+pub mod retrieval;
+pub mod shortlist;
+pub mod solve;
 
 use std::time::Instant;
 
-use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{Intrinsics, WorldFromCamera, angle_between_deg};
-use crate::store::keyframes::{IndexedKeyframe, PoseJson, Space};
-use crate::vision::{self, MatchConfig, PnpConfig};
-pub use index::{IndexCache, ProjectIndex};
+use crate::geometry::{Intrinsics, WorldFromCamera};
+use crate::store::keyframes::PoseJson;
+use crate::vision::{FeatureKind, MatchConfig, PnpConfig};
+pub use answer::space_at;
+pub use correspondences::{
+    Candidate, Correspondences, KeyframeSource, PhotoFeatures, resampled_gray,
+};
+pub use index::{IndexCache, IndexError, ProjectIndex};
 pub use photo::{IntrinsicsSource, Photo, PhotoError};
+pub use shortlist::shortlist;
+pub use solve::Refinement;
+
+/// Guided re-matching after the first pose (see [`solve`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GuidedConfig {
+    pub enabled: bool,
+    /// Rounds of re-matching and re-solving at most (fewer once the pose settles).
+    pub rounds: usize,
+    /// A keyframe point re-matches photo features within this many pixels of where the pose
+    /// projects it (twice this in the first round).
+    pub radius_px: f64,
+    /// Keyframes near the first pose added to the candidates (those that see the same walls).
+    pub keyframes: usize,
+    /// The first pose needs this many inliers to start re-matching (the answer still needs
+    /// `pnp.min_inliers` after it).
+    pub min_first_inliers: usize,
+    /// ORB: a guided match is at most this many bits apart.
+    pub max_distance: f32,
+    /// RootSIFT: a guided match is at most this far apart (Euclidean, unit vectors).
+    pub max_l2: f32,
+    /// A keyframe point seen from the photo more than this away from the keyframe's view of it
+    /// is not re-matched, degrees.
+    pub max_view_angle_deg: f64,
+    /// Inliers must fall in at least this many cells of a 6 x 4 grid over the photo.
+    pub min_cells: usize,
+}
+
+impl Default for GuidedConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            rounds: 4,
+            radius_px: 4.0,
+            keyframes: 12,
+            min_first_inliers: 12,
+            max_distance: 50.0,
+            max_l2: 0.6,
+            max_view_angle_deg: 60.0,
+            min_cells: 4,
+        }
+    }
+}
+
+impl GuidedConfig {
+    /// The distance caps as a [`MatchConfig`].
+    pub fn matching(&self) -> MatchConfig {
+        MatchConfig {
+            max_distance: self.max_distance,
+            max_l2: self.max_l2,
+            ..MatchConfig::default()
+        }
+    }
+}
 
 /// How a photo is localized. `Default` is the documented configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -39,10 +107,11 @@ pub struct LocalizeConfig {
     pub max_view_angle_deg: f64,
     pub matching: MatchConfig,
     pub pnp: PnpConfig,
-    /// Resample the photo so its focal length in pixels matches the keyframes' before ORB: ORB
-    /// is only partly scale-invariant, and photos come at other resolutions than renders.
+    pub guided: GuidedConfig,
+    /// Resample the photo so its focal length in pixels matches the keyframes': features are
+    /// only partly scale-invariant, and photos come at other resolutions than renders.
     pub resample_photo: bool,
-    /// ORB features extracted from the photo, at most.
+    /// Features extracted from the photo, at most.
     pub max_features: usize,
     /// Fewer pooled correspondences than this: `too_few_matches`.
     pub min_matches: usize,
@@ -57,6 +126,7 @@ impl Default for LocalizeConfig {
             max_view_angle_deg: 100.0,
             matching: MatchConfig::default(),
             pnp: PnpConfig::default(),
+            guided: GuidedConfig::default(),
             resample_photo: true,
             max_features: 2000,
             min_matches: 20,
@@ -68,7 +138,7 @@ impl Default for LocalizeConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Options {
-    /// Refine with ORB + PnP (default true); false answers the coarse pose.
+    /// Refine with feature matching + PnP (default true); false answers the coarse pose.
     #[serde(default = "yes")]
     pub refine: bool,
     /// Keyframes to match against.
@@ -77,7 +147,7 @@ pub struct Options {
     /// Keyframes added by retrieval (0 turns retrieval off).
     #[serde(default)]
     pub retrieval_k: Option<usize>,
-    /// ORB features of the photo, at most.
+    /// Features of the photo, at most.
     #[serde(default)]
     pub max_features: Option<usize>,
     /// Keep the answer in the project's localization history.
@@ -114,6 +184,9 @@ pub enum CoarseSource {
 pub struct KeyframeUse {
     pub id: i64,
     pub name: String,
+    /// Why it was matched against: near the coarse pose, found by retrieval, or near the first
+    /// solved pose (guided re-matching).
+    pub source: KeyframeSource,
     pub matches: usize,
     pub inliers: usize,
 }
@@ -134,6 +207,8 @@ pub struct Timings {
     pub features: f64,
     pub matching: f64,
     pub pnp: f64,
+    /// Guided re-matching and its re-solves.
+    pub guided: f64,
     pub total: f64,
 }
 
@@ -176,6 +251,10 @@ pub struct Answer {
     pub reason: Option<&'static str>,
     pub coarse_pose: PoseJson,
     pub coarse_source: CoarseSource,
+    /// The keyframe set's feature kind (null without keyframes).
+    pub feature_kind: Option<FeatureKind>,
+    /// Guided re-matching rounds run (0: none).
+    pub guided_rounds: usize,
     pub inliers: usize,
     pub inlier_ratio: f64,
     /// Median reprojection error of the inliers, pixels of the uploaded photo.
@@ -193,108 +272,11 @@ pub struct Answer {
     pub matches: Vec<KeyframeMatches>,
 }
 
-/// Retrieval adds a keyframe only with at least this many votes.
-const MIN_VOTES: u32 = 4;
-
-/// The refinement's result.
-#[derive(Debug, Clone)]
-pub struct Refinement {
-    pub pose: Option<WorldFromCamera>,
-    pub reason: Option<&'static str>,
-    pub inliers: usize,
-    pub correspondences: usize,
-    pub reprojection_error_px: Option<f64>,
-    pub keyframes: Vec<KeyframeUse>,
-    pub matches: Vec<KeyframeMatches>,
-    pub features_ms: f64,
-    pub matching_ms: f64,
-    pub pnp_ms: f64,
-}
-
-impl Refinement {
-    fn failed(reason: &'static str) -> Self {
-        Self {
-            pose: None,
-            reason: Some(reason),
-            inliers: 0,
-            correspondences: 0,
-            reprojection_error_px: None,
-            keyframes: Vec::new(),
-            matches: Vec::new(),
-            features_ms: 0.0,
-            matching_ms: 0.0,
-            pnp_ms: 0.0,
-        }
-    }
-}
-
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1000.0
 }
 
-/// The `top_k` keyframes nearest to `coarse` by the shortlist score (see [`LocalizeConfig`]).
-pub fn shortlist<'a>(
-    keyframes: &'a [IndexedKeyframe],
-    coarse: &WorldFromCamera,
-    config: &LocalizeConfig,
-    top_k: usize,
-) -> Vec<&'a IndexedKeyframe> {
-    let forward = coarse.forward();
-    let mut scored: Vec<(f64, &IndexedKeyframe)> = keyframes
-        .iter()
-        .filter(|kf| {
-            let cos = kf
-                .world_from_camera
-                .forward()
-                .dot(&forward)
-                .clamp(-1.0, 1.0);
-            cos.acos().to_degrees() <= config.max_view_angle_deg
-        })
-        .map(|kf| {
-            let distance = kf.world_from_camera.distance_to(coarse);
-            let angle =
-                angle_between_deg(&kf.world_from_camera.orientation(), &coarse.orientation());
-            (distance + angle / config.degrees_per_metre, kf)
-        })
-        .collect();
-    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-    scored.into_iter().take(top_k).map(|(_, kf)| kf).collect()
-}
-
-/// The photo in grey, resampled to the keyframes' median focal length (ORB is only partly
-/// scale-invariant, and photos come at other resolutions than renders) unless within 10 % of
-/// it or `resample_photo` is off: the image, its intrinsics, and its pixels per photo pixel.
-pub fn resampled_gray(
-    index: &ProjectIndex,
-    photo: &Photo,
-    config: &LocalizeConfig,
-) -> (image::GrayImage, Intrinsics, f64) {
-    let mut scale = 1.0;
-    if config.resample_photo && index.median_fx > 0.0 {
-        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
-        if (s - 1.0).abs() > 0.1 {
-            scale = s;
-        }
-    }
-    if scale == 1.0 {
-        return (vision::to_gray(&photo.rgb), photo.intrinsics, 1.0);
-    }
-    let (w, h) = photo.rgb.dimensions();
-    let (nw, nh) = (
-        ((w as f64) * scale).round().max(1.0) as u32,
-        ((h as f64) * scale).round().max(1.0) as u32,
-    );
-    let resized =
-        image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
-    let actual = nw as f64 / w as f64;
-    (
-        vision::to_gray(&resized),
-        photo.intrinsics.scaled(actual),
-        actual,
-    )
-}
-
-/// Refines `coarse` for `photo` against the project's keyframes.
+/// Refines `coarse` for `photo` against the project's keyframes: stages 2 to 5.
 pub fn refine(
     index: &ProjectIndex,
     photo: &Photo,
@@ -305,211 +287,49 @@ pub fn refine(
         return Refinement::failed("no_keyframes");
     }
     let started = Instant::now();
-    let (gray, intrinsics, scale) = resampled_gray(index, photo, config);
-    let mut orb = index.feature_config.orb;
-    orb.max_features = config.max_features;
-    let features = match vision::extract_orb(&gray, &orb) {
+    let photo = match PhotoFeatures::extract(index, photo, config) {
         Ok(f) => f,
         Err(e) => {
-            tracing::warn!(error = %e, "ORB failed on the photo");
+            tracing::warn!(error = %e, "feature extraction failed on the photo");
             return Refinement::failed("features_failed");
         }
     };
     let features_ms = ms(started);
-
-    // The keyframes to match: those shortlisted around the coarse pose, then those that look
-    // like the photo (most votes of the hashed matching against the whole set).
-    let photo = PhotoFeatures {
-        packed: vision::pack(&features.descriptors),
-        features,
-        intrinsics,
-        scale,
-    };
     let started = Instant::now();
-    let mut candidates = shortlist(&index.keyframes, coarse, config, config.top_k);
-    if config.retrieval_k > 0 {
-        let mut votes = vec![0u32; index.keyframes.len()];
-        for m in index.direct.query(&photo.packed) {
-            votes[index.direct.owner(m.feature).0] += 1;
-        }
-        let mut ranked: Vec<usize> = (0..votes.len())
-            .filter(|&k| votes[k] >= MIN_VOTES)
-            .collect();
-        ranked.sort_by_key(|&k| (std::cmp::Reverse(votes[k]), k));
-        for k in ranked.into_iter().take(config.retrieval_k) {
-            let kf = &index.keyframes[k];
-            if !candidates.iter().any(|c| c.id == kf.id) {
-                candidates.push(kf);
-            }
-        }
-    }
-    let retrieval_ms = ms(started);
-    let mut result = match_and_solve(index, &photo, &candidates, config);
-    result.features_ms = features_ms;
-    result.matching_ms += retrieval_ms;
-    result
-}
-
-/// The photo's features, ready to match.
-struct PhotoFeatures {
-    features: vision::Features,
-    packed: Vec<vision::PackedDescriptor>,
-    /// Of the (resampled) image the features are in.
-    intrinsics: Intrinsics,
-    /// Resampled image pixels per photo pixel.
-    scale: f64,
-}
-
-/// Matches the photo against `candidates` one by one and solves PnP on the pooled
-/// correspondences (`features_ms` is left 0).
-fn match_and_solve(
-    index: &ProjectIndex,
-    photo: &PhotoFeatures,
-    candidates: &[&IndexedKeyframe],
-    config: &LocalizeConfig,
-) -> Refinement {
-    if candidates.is_empty() {
-        return Refinement::failed("no_keyframes");
-    }
-    let started = Instant::now();
-    let (features, photo_packed, intrinsics, scale) = (
-        &photo.features,
-        &photo.packed,
-        photo.intrinsics,
-        photo.scale,
-    );
-    let per_keyframe: Vec<Vec<vision::Match>> = {
-        use rayon::prelude::*;
-        candidates
-            .par_iter()
-            .map(|kf| match index.packed(kf.id) {
-                Some(train) => vision::match_packed(photo_packed, train, &config.matching),
-                None => vision::match_descriptors(
-                    &features.descriptors,
-                    &kf.features.descriptors,
-                    &config.matching,
-                ),
-            })
-            .collect()
-    };
-    let mut points_in_world: Vec<Point3<f64>> = Vec::new();
-    let mut uv_in_image: Vec<Point2<f64>> = Vec::new();
-    // For each correspondence: (keyframe position in `candidates`, photo keypoint, keyframe keypoint).
-    let mut origin: Vec<(usize, usize, usize)> = Vec::new();
-    let mut uses: Vec<KeyframeUse> = Vec::new();
-    for (k, (kf, matches)) in candidates.iter().zip(&per_keyframe).enumerate() {
-        for m in matches {
-            let [u, v] = features.keypoints[m.query].uv_in_image;
-            uv_in_image.push(Point2::new(u as f64, v as f64));
-            points_in_world.push(kf.features.points_in_world[m.train]);
-            origin.push((k, m.query, m.train));
-        }
-        uses.push(KeyframeUse {
-            id: kf.id,
-            name: kf.name.clone(),
-            matches: matches.len(),
-            inliers: 0,
-        });
-    }
+    let candidates = candidates(index, &photo, coarse, config);
+    let first = correspondences::match_keyframes(&photo, &candidates, config);
     let matching_ms = ms(started);
-    let correspondences = points_in_world.len();
-    let mut result = Refinement {
-        pose: None,
-        reason: None,
-        inliers: 0,
-        correspondences,
-        reprojection_error_px: None,
-        keyframes: uses,
-        matches: Vec::new(),
-        features_ms: 0.0,
-        matching_ms,
-        pnp_ms: 0.0,
-    };
-    if correspondences < config.min_matches {
-        result.reason = Some("too_few_matches");
-        return result;
-    }
-    let started = Instant::now();
-    let solved = vision::solve_pnp_ransac(&points_in_world, &uv_in_image, &intrinsics, &config.pnp);
-    result.pnp_ms = ms(started);
-    let solution = match solved {
-        Ok(Some(s)) => s,
-        Ok(None) => {
-            result.reason = Some("too_few_inliers");
-            return result;
-        }
-        Err(e) => {
-            tracing::warn!(error = %e, "PnP failed");
-            result.reason = Some("pnp_failed");
-            return result;
-        }
-    };
-    for &i in &solution.inliers {
-        result.keyframes[origin[i].0].inliers += 1;
-    }
-    let s = scale as f32;
-    let mut matches: Vec<KeyframeMatches> = candidates
-        .iter()
-        .map(|kf| KeyframeMatches {
-            keyframe_id: kf.id,
-            keyframe_name: kf.name.clone(),
-            inliers: Vec::new(),
-        })
-        .collect();
-    for &i in &solution.inliers {
-        let (k, q, t) = origin[i];
-        let [u, v] = features.keypoints[q].uv_in_image;
-        let p = candidates[k].features.points_in_world[t];
-        matches[k].inliers.push(InlierMatch {
-            // Back to the uploaded photo's pixels (OpenCV convention).
-            uv_in_photo: [(u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5],
-            uv_in_keyframe: candidates[k].features.keypoints[t].uv_in_image,
-            point_in_world: [p.x, p.y, p.z],
-        });
-    }
-    matches.retain(|m| !m.inliers.is_empty());
-    matches.sort_by_key(|m| std::cmp::Reverse(m.inliers.len()));
-    result.matches = matches;
-    result.inliers = solution.inliers.len();
-    result.reprojection_error_px = Some(solution.median_reprojection_error_px / scale);
-    result.pose = Some(solution.camera_from_world.inverse());
+    let mut result = solve::solve(index, &photo, candidates, first, config);
+    result.features_ms = features_ms;
+    result.matching_ms = matching_ms;
     result
 }
 
-/// The room whose footprint contains the position and whose z range (with 0.3 m of slack)
-/// holds it; the smallest such room when several do.
-pub fn space_at<'a>(spaces: &'a [Space], position: &Point3<f64>) -> Option<&'a Space> {
-    spaces
-        .iter()
-        .filter(|s| position.z >= s.z_min - 0.3 && position.z <= s.z_max + 0.3)
-        .filter(|s| contains(&s.footprint, position.x, position.y))
-        .min_by(|a, b| polygon_area(&a.footprint).total_cmp(&polygon_area(&b.footprint)))
-}
-
-fn contains(polygon: &[[f64; 2]], x: f64, y: f64) -> bool {
-    let mut inside = false;
-    let n = polygon.len();
-    for i in 0..n {
-        let [xi, yi] = polygon[i];
-        let [xj, yj] = polygon[(i + n - 1) % n];
-        if (yi > y) != (yj > y) && x < (xj - xi) * (y - yi) / (yj - yi) + xi {
-            inside = !inside;
-        }
+/// The keyframes to match first: those shortlisted around the coarse pose, then those that
+/// look like the photo (`retrieval_k` of them; 0 turns retrieval off).
+pub fn candidates<'a>(
+    index: &'a ProjectIndex,
+    photo: &PhotoFeatures,
+    coarse: &WorldFromCamera,
+    config: &LocalizeConfig,
+) -> Vec<Candidate<'a>> {
+    let mut candidates = Vec::new();
+    correspondences::add_candidates(
+        &mut candidates,
+        shortlist(&index.keyframes, coarse, config, config.top_k),
+        KeyframeSource::Shortlist,
+    );
+    if config.retrieval_k > 0
+        && let Some(codes) = retrieval::codes(&photo.set, index.sift_hasher.as_ref())
+    {
+        let found = retrieval::retrieve(index, &codes, config.retrieval_k);
+        correspondences::add_candidates(
+            &mut candidates,
+            found.into_iter().map(|k| &index.keyframes[k]),
+            KeyframeSource::Retrieval,
+        );
     }
-    inside
-}
-
-fn polygon_area(polygon: &[[f64; 2]]) -> f64 {
-    let n = polygon.len();
-    (0..n)
-        .map(|i| {
-            let [x0, y0] = polygon[i];
-            let [x1, y1] = polygon[(i + 1) % n];
-            x0 * y1 - x1 * y0
-        })
-        .sum::<f64>()
-        .abs()
-        / 2.0
+    candidates
 }
 
 /// The coarse stage: PoseNet on the upright photo.
@@ -598,6 +418,8 @@ pub fn localize(
         reason: refinement.reason,
         coarse_pose: PoseJson::from_pose(&coarse),
         coarse_source,
+        feature_kind: index.map(ProjectIndex::kind),
+        guided_rounds: refinement.guided_rounds,
         inliers: refinement.inliers,
         inlier_ratio: if refinement.correspondences > 0 {
             refinement.inliers as f64 / refinement.correspondences as f64
@@ -622,6 +444,7 @@ pub fn localize(
             features: refinement.features_ms,
             matching: refinement.matching_ms,
             pnp: refinement.pnp_ms,
+            guided: refinement.guided_ms,
             total: ms(total),
         },
         model_sha256: match coarse_source {
@@ -631,27 +454,4 @@ pub fn localize(
         matches: refinement.matches,
     };
     Ok((answer, photo))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn point_in_room() {
-        let square = vec![[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]];
-        assert!(contains(&square, 1.0, 1.0));
-        assert!(!contains(&square, 5.0, 1.0));
-        let l_shape = vec![
-            [0.0, 0.0],
-            [4.0, 0.0],
-            [4.0, 1.0],
-            [1.0, 1.0],
-            [1.0, 3.0],
-            [0.0, 3.0],
-        ];
-        assert!(contains(&l_shape, 0.5, 2.0));
-        assert!(!contains(&l_shape, 2.0, 2.0));
-        assert!((polygon_area(&l_shape) - 6.0).abs() < 1e-12);
-    }
 }

@@ -10,8 +10,8 @@ use sqlx::Row;
 
 use super::{Pool, now};
 use crate::geometry::{Intrinsics, Point3, Quaternion, UnitQuaternion, WorldFromCamera};
-use crate::keyframes::KeyframeFeatures;
 use crate::keyframes::dataset::SpaceRecord;
+use crate::keyframes::{FeatureConfig, KeyframeFeatures};
 
 /// A keyframe ready to be stored.
 pub struct NewKeyframe {
@@ -39,19 +39,22 @@ pub async fn create_staging(
     role: &str,
     manifest: &serde_json::Value,
     bim_sha256: Option<&str>,
-    feature_config: &serde_json::Value,
+    feature_config: &FeatureConfig,
 ) -> Result<String, sqlx::Error> {
     let id = uuid::Uuid::new_v4().to_string();
+    let config_json =
+        serde_json::to_string(feature_config).map_err(|e| sqlx::Error::Encode(Box::new(e)))?;
     sqlx::query(
-        "insert into keyframe_set (id, project_id, state, role, manifest, bim_sha256, feature_config, created_at)
-         values (?, ?, 'staging', ?, ?, ?, ?, ?)",
+        "insert into keyframe_set (id, project_id, state, role, manifest, bim_sha256, feature_config, feature_kind, created_at)
+         values (?, ?, 'staging', ?, ?, ?, ?, ?, ?)",
     )
     .bind(&id)
     .bind(project_id)
     .bind(role)
     .bind(manifest.to_string())
     .bind(bim_sha256)
-    .bind(feature_config.to_string())
+    .bind(config_json)
+    .bind(feature_config.kind.as_str())
     .bind(now())
     .execute(pool)
     .await?;
@@ -188,6 +191,19 @@ pub async fn active_set_id(pool: &Pool, project_id: &str) -> Result<Option<Strin
         .bind(project_id)
         .fetch_optional(pool)
         .await
+}
+
+/// The feature kind of the project's active set, if any.
+pub async fn active_feature_kind(
+    pool: &Pool,
+    project_id: &str,
+) -> Result<Option<String>, sqlx::Error> {
+    sqlx::query_scalar(
+        "select feature_kind from keyframe_set where project_id = ? and state = 'active'",
+    )
+    .bind(project_id)
+    .fetch_optional(pool)
+    .await
 }
 
 /// A stored keyframe as the API lists it.
@@ -350,8 +366,26 @@ pub struct IndexedKeyframe {
     pub features: KeyframeFeatures,
 }
 
-/// Loads every keyframe of a set with its features (no images).
-pub async fn load_features(pool: &Pool, set_id: &str) -> Result<Vec<IndexedKeyframe>, sqlx::Error> {
+/// The stored feature config of a set: `None` when there is no such set, `Some(Err(..))` when
+/// the stored JSON does not parse (the set cannot be used; never read as a default).
+pub async fn feature_config(
+    pool: &Pool,
+    set_id: &str,
+) -> Result<Option<Result<FeatureConfig, String>>, sqlx::Error> {
+    let json: Option<String> =
+        sqlx::query_scalar("select feature_config from keyframe_set where id = ?")
+            .bind(set_id)
+            .fetch_optional(pool)
+            .await?;
+    Ok(json.map(|j| FeatureConfig::from_stored(&j)))
+}
+
+/// Loads every keyframe of a set with its features (no images); the descriptors are of `kind`.
+pub async fn load_features(
+    pool: &Pool,
+    set_id: &str,
+    kind: crate::vision::FeatureKind,
+) -> Result<Vec<IndexedKeyframe>, sqlx::Error> {
     let rows = sqlx::query(
         "select k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.fx, k.fy, k.cx, k.cy,
                 f.feature_count, f.uv_in_image, f.keypoint_meta, f.descriptors, f.points_in_world
@@ -365,6 +399,7 @@ pub async fn load_features(pool: &Pool, set_id: &str) -> Result<Vec<IndexedKeyfr
     for row in rows {
         let count = row.get::<i64, _>("feature_count") as usize;
         let features = KeyframeFeatures::from_blobs(
+            kind,
             count,
             row.get::<&[u8], _>("uv_in_image"),
             row.get::<&[u8], _>("keypoint_meta"),

@@ -49,6 +49,8 @@ pub struct Project {
     pub created_at: String,
     pub updated_at: String,
     pub counts: Counts,
+    /// The feature kind of the active keyframe set (`orb` or `sift`); null without one.
+    pub feature_kind: Option<String>,
     pub bim: Option<BimSummary>,
     pub model: Option<ModelSummary>,
 }
@@ -63,6 +65,7 @@ struct ProjectRow {
     keyframes: i64,
     spaces: i64,
     localizations: i64,
+    feature_kind: Option<String>,
     bim_file_name: Option<String>,
     bim_sha256: Option<String>,
     bim_size_bytes: Option<i64>,
@@ -112,6 +115,7 @@ impl From<ProjectRow> for Project {
                 spaces: r.spaces.max(0) as u64,
                 localizations: r.localizations.max(0) as u64,
             },
+            feature_kind: r.feature_kind,
             bim,
             model,
         }
@@ -122,6 +126,8 @@ const SELECT: &str = "
 select p.id, p.name, p.description, p.created_at, p.updated_at,
        coalesce((select ks.keyframe_count from keyframe_set ks
                  where ks.project_id = p.id and ks.state = 'active'), 0) as keyframes,
+       (select ks.feature_kind from keyframe_set ks
+         where ks.project_id = p.id and ks.state = 'active') as feature_kind,
        (select count(*) from space s where s.project_id = p.id) as spaces,
        (select count(*) from localization l where l.project_id = p.id) as localizations,
        b.file_name as bim_file_name, b.sha256 as bim_sha256, b.size_bytes as bim_size_bytes,

@@ -1,16 +1,23 @@
-//! The OpenCV adapter: ORB features, descriptor matching, PnP-RANSAC.
+//! The OpenCV adapter: ORB and SIFT features, descriptor matching, PnP-RANSAC.
 //!
 //! Nothing opencv-typed leaves this module: callers pass and receive the project's own types
 //! ([`image::GrayImage`], [`Keypoint`], [`Descriptor`], [`geometry`](crate::geometry) types).
 //! Every OpenCV error becomes a [`VisionError`].
 
+mod features;
 mod matching;
 mod orb;
 mod pnp;
+mod sift;
 
-pub use matching::{Match, MatchConfig, PackedDescriptor, match_descriptors, match_packed, pack};
-pub use orb::{Descriptor, Features, Keypoint, OrbConfig, extract_orb};
+pub use features::{Descriptor, Descriptors, FeatureKind, Features, Keypoint, SiftDescriptor};
+pub use matching::{
+    Match, MatchConfig, MatchSet, PackedDescriptor, RootSift, SIFT_DIM, match_descriptors,
+    match_packed, match_root_sift, match_sets, pack,
+};
+pub use orb::{OrbConfig, extract_orb};
 pub use pnp::{PnpConfig, PnpSolution, PnpSolver, reprojection_errors, solve_pnp_ransac};
+pub use sift::{SiftConfig, extract_sift};
 
 /// An error from OpenCV, with its message.
 #[derive(Debug, thiserror::Error)]

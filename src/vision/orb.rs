@@ -11,39 +11,7 @@ use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::VisionError;
-
-/// A 256-bit ORB descriptor.
-pub type Descriptor = [u8; 32];
-
-/// A keypoint in image pixels (OpenCV convention), with its scale and orientation.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Keypoint {
-    pub uv_in_image: [f32; 2],
-    /// Diameter of the described patch, pixels.
-    pub size: f32,
-    /// Orientation, degrees.
-    pub angle: f32,
-    pub response: f32,
-    /// Pyramid level.
-    pub octave: i32,
-}
-
-/// Keypoints with their descriptors, index for index.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Features {
-    pub keypoints: Vec<Keypoint>,
-    pub descriptors: Vec<Descriptor>,
-}
-
-impl Features {
-    pub fn len(&self) -> usize {
-        self.keypoints.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.keypoints.is_empty()
-    }
-}
+use super::features::{Descriptors, FeatureKind, Features, Keypoint};
 
 /// ORB extraction settings (OpenCV `ORB::create` parameters plus the grid).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -107,7 +75,7 @@ impl OrbConfig {
 pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Features, VisionError> {
     let (width, height) = gray.dimensions();
     if width < 2 * config.patch_size as u32 || height < 2 * config.patch_size as u32 {
-        return Ok(Features::default());
+        return Ok(Features::empty(FeatureKind::Orb));
     }
     let raw = Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?;
     let image = if config.clahe_clip > 0.0 {
@@ -133,59 +101,59 @@ pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Featur
     )?;
     let mut detected: Vector<KeyPoint> = Vector::new();
     orb.detect_def(&image, &mut detected)?;
-    let kept = spread_over_grid(&detected, width, height, config)?;
+    let kept = spread_over_grid(
+        &detected,
+        width,
+        height,
+        config.max_features,
+        (config.grid_cols, config.grid_rows),
+    );
     let mut keypoints: Vector<KeyPoint> = kept.into_iter().collect();
     let mut descriptors = Mat::default();
     orb.compute(&image, &mut keypoints, &mut descriptors)?;
-    let mut features = Features::default();
-    for (i, kp) in keypoints.iter().enumerate() {
+    let mut out = Vec::with_capacity(keypoints.len());
+    for i in 0..keypoints.len() {
         let row = descriptors.at_row::<u8>(i as i32)?;
         let mut descriptor = [0u8; 32];
         descriptor.copy_from_slice(&row[..32]);
-        let pt = kp.pt();
-        features.keypoints.push(Keypoint {
-            uv_in_image: [pt.x, pt.y],
-            size: kp.size(),
-            angle: kp.angle(),
-            response: kp.response(),
-            octave: kp.octave(),
-        });
-        features.descriptors.push(descriptor);
+        out.push(descriptor);
     }
-    Ok(features)
+    Ok(Features {
+        keypoints: keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
+        descriptors: Descriptors::Orb(out),
+    })
 }
 
-/// Keeps at most `max_features` keypoints, an equal share per grid cell by response, handing the
-/// share of sparse cells to the others.
-fn spread_over_grid(
+/// Keeps at most `max_features` keypoints, an equal share per cell of a `cols x rows` grid by
+/// response, handing the share of sparse cells to the others.
+pub(super) fn spread_over_grid(
     detected: &Vector<KeyPoint>,
     width: u32,
     height: u32,
-    config: &OrbConfig,
-) -> Result<Vec<KeyPoint>, VisionError> {
-    let cells = (config.grid_cols * config.grid_rows).max(1) as usize;
-    let mut buckets: Vec<Vec<KeyPoint>> = vec![Vec::new(); cells];
+    max_features: usize,
+    (cols, rows): (u32, u32),
+) -> Vec<KeyPoint> {
+    let (cols, rows) = (cols.max(1), rows.max(1));
+    let mut buckets: Vec<Vec<KeyPoint>> = vec![Vec::new(); (cols * rows) as usize];
     for kp in detected.iter() {
         let pt = kp.pt();
-        let col =
-            ((pt.x / width as f32 * config.grid_cols as f32) as u32).min(config.grid_cols - 1);
-        let row =
-            ((pt.y / height as f32 * config.grid_rows as f32) as u32).min(config.grid_rows - 1);
-        buckets[(row * config.grid_cols + col) as usize].push(kp);
+        let col = ((pt.x / width as f32 * cols as f32).max(0.0) as u32).min(cols - 1);
+        let row = ((pt.y / height as f32 * rows as f32).max(0.0) as u32).min(rows - 1);
+        buckets[(row * cols + col) as usize].push(kp);
     }
     for bucket in &mut buckets {
         bucket.sort_by(|a, b| b.response().total_cmp(&a.response()));
     }
     // Round-robin by rank: every cell's best first, then every cell's second, ...
-    let mut kept = Vec::with_capacity(config.max_features);
+    let mut kept = Vec::with_capacity(max_features);
     let mut rank = 0;
-    while kept.len() < config.max_features {
+    while kept.len() < max_features {
         let mut any = false;
         for bucket in &buckets {
             if let Some(kp) = bucket.get(rank) {
                 any = true;
                 kept.push(kp.clone());
-                if kept.len() == config.max_features {
+                if kept.len() == max_features {
                     break;
                 }
             }
@@ -195,5 +163,5 @@ fn spread_over_grid(
         }
         rank += 1;
     }
-    Ok(kept)
+    kept
 }

@@ -19,6 +19,7 @@ from bimloc_client.api.system import healthz
 from bimloc_client.models import (
     Error,
     ImportKeyframesBody,
+    ImportKeyframesBodyFeatures,
     LocalizeBody,
     Project,
     ProjectCreate,
@@ -68,7 +69,10 @@ with open(archive_path, "rb") as f:
     job = import_keyframes.sync(
         project=created.id,
         client=admin,
-        body=ImportKeyframesBody(archive=File(payload=f.read(), file_name="set.tar.gz")),
+        body=ImportKeyframesBody(
+            archive=File(payload=f.read(), file_name="set.tar.gz"),
+            features=ImportKeyframesBodyFeatures.SIFT,
+        ),
     )
 assert not isinstance(job, Error), job.error
 for _ in range(600):
@@ -76,9 +80,9 @@ for _ in range(600):
     if job.status.value in ("succeeded", "failed"):
         break
     time.sleep(0.1)
-print("import", job.status.value, job.progress.done, job.progress.total)
+print("import", job.status.value, job.progress.done, job.progress.total, job.result["feature_kind"])
 page = list_keyframes.sync(project=created.id, client=reader, limit=1000)
-print("keyframes", len(page.keyframes), page.next_cursor)
+print("keyframes", len(page.keyframes), page.next_cursor, page.feature_kind)
 print("spaces", ",".join(s.number for s in list_spaces.sync(project=created.id, client=reader).spaces))
 with open(photo_path, "rb") as f:
     answer = localize.sync(
@@ -90,7 +94,15 @@ with open(photo_path, "rb") as f:
             options=json.dumps({"store": True}),
         ),
     )
-print("localize", answer.refined, answer.coarse_source.value, answer.frame.value, answer.space.number, answer.stored)
+print(
+    "localize",
+    answer.refined,
+    answer.coarse_source.value,
+    answer.frame.value,
+    answer.space.number,
+    answer.stored,
+    answer.feature_kind,
+)
 history = list_localizations.sync(project=created.id, client=reader)
 print("history", len(history.localizations), history.localizations[0].id == answer.id)
 

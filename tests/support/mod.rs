@@ -339,6 +339,18 @@ pub async fn import_box_room(
     room: &bimloc::synthetic::BoxRoom,
     spaces: &serde_json::Value,
 ) {
+    import_box_room_with(server, project, room, spaces, None).await;
+}
+
+/// [`import_box_room`] with the `features` field (`orb`, `sift`) when given; the finished
+/// job's JSON.
+pub async fn import_box_room_with(
+    server: &TestServer,
+    project: &str,
+    room: &bimloc::synthetic::BoxRoom,
+    spaces: &serde_json::Value,
+    features: Option<&str>,
+) -> serde_json::Value {
     let work = tempfile::tempdir().expect("temp dir");
     let dir = work.path().join("set");
     let k = bimloc::geometry::Intrinsics {
@@ -350,10 +362,13 @@ pub async fn import_box_room(
     let frames = bimloc::synthetic::ring_keyframes(room, 8, 6, k);
     bimloc::synthetic::write_dataset(&dir, room, &frames, 320, 240, "keyframes").expect("dataset");
     std::fs::write(dir.join("spaces.json"), spaces.to_string()).expect("spaces.json");
-    let form = reqwest::multipart::Form::new().part(
+    let mut form = reqwest::multipart::Form::new().part(
         "archive",
         reqwest::multipart::Part::bytes(tar_gz_dir(&dir)).file_name("set.tar.gz"),
     );
+    if let Some(kind) = features {
+        form = form.text("features", kind.to_string());
+    }
     let url = server.url(&format!("/v1/projects/{project}/keyframes"));
     let res = server
         .admin(server.client.post(url))
@@ -371,7 +386,7 @@ pub async fn import_box_room(
             )
             .await;
         match job["status"].as_str() {
-            Some("succeeded") => return,
+            Some("succeeded") => return job,
             Some("failed") => panic!("import failed: {job}"),
             _ => {}
         }

@@ -1,0 +1,339 @@
+//! Correspondences: the photo's features, matched against keyframes, lifted to 2D-3D pairs.
+//!
+//! - [`PhotoFeatures::extract`]: the photo in grey, resampled to the keyframes' focal length,
+//!   described with the set's feature kind and settings, once per request.
+//! - [`match_keyframes`]: descriptor matching (ratio test, mutual check) against each candidate
+//!   keyframe in parallel; the matches of all candidates are pooled. A photo's view usually
+//!   overlaps several keyframes partly; pooling gives more inliers and a wider spread over the
+//!   image than the best single keyframe, which conditions PnP better, and RANSAC rejects the
+//!   keyframes' wrong matches as it rejects any other outlier.
+//! - [`guided`]: re-matching once a pose is known. Each keyframe point is projected into the
+//!   photo with the pose; each photo feature takes the nearest descriptor among the points that
+//!   land within a few pixels of it, with no ratio test (the geometry has already removed the
+//!   competitors that make the ratio test necessary) but with a strict distance cap.
+
+use nalgebra::{Point2, Point3};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::index::ProjectIndex;
+use super::{LocalizeConfig, Photo};
+use crate::geometry::{CameraFromWorld, Intrinsics};
+use crate::store::keyframes::IndexedKeyframe;
+use crate::vision::{self, Features, MatchSet};
+
+/// How a keyframe came to be matched against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KeyframeSource {
+    /// Near the coarse pose (PoseNet's or the client's prior).
+    Shortlist,
+    /// Among those whose features vote most for the photo (hashed matching over the whole set).
+    Retrieval,
+    /// Near the first solved pose, added for guided re-matching.
+    Guided,
+}
+
+/// A keyframe to match against, and why.
+#[derive(Debug, Clone, Copy)]
+pub struct Candidate<'a> {
+    pub keyframe: &'a IndexedKeyframe,
+    pub source: KeyframeSource,
+}
+
+/// Adds `keyframes` to `candidates` as `source`, skipping those already there.
+pub fn add_candidates<'a>(
+    candidates: &mut Vec<Candidate<'a>>,
+    keyframes: impl IntoIterator<Item = &'a IndexedKeyframe>,
+    source: KeyframeSource,
+) {
+    for keyframe in keyframes {
+        if !candidates.iter().any(|c| c.keyframe.id == keyframe.id) {
+            candidates.push(Candidate { keyframe, source });
+        }
+    }
+}
+
+/// The photo's features, ready to match.
+pub struct PhotoFeatures {
+    pub features: Features,
+    pub set: MatchSet,
+    /// Of the (resampled) image the features are in.
+    pub intrinsics: Intrinsics,
+    /// Size of the (resampled) image, pixels.
+    pub width: u32,
+    pub height: u32,
+    /// Resampled image pixels per photo pixel.
+    pub scale: f64,
+}
+
+impl PhotoFeatures {
+    /// The photo resampled as [`resampled_gray`] says, described with the set's features
+    /// (`config.max_features` at most).
+    pub fn extract(
+        index: &ProjectIndex,
+        photo: &Photo,
+        config: &LocalizeConfig,
+    ) -> Result<Self, vision::VisionError> {
+        let (gray, intrinsics, scale) = resampled_gray(index, photo, config);
+        let features = index
+            .feature_config
+            .extract(&gray, Some(config.max_features))?;
+        let set = MatchSet::new(&features.descriptors);
+        Ok(Self {
+            features,
+            set,
+            intrinsics,
+            width: gray.width(),
+            height: gray.height(),
+            scale,
+        })
+    }
+
+    /// A photo keypoint in the uploaded photo's pixels (OpenCV convention).
+    pub fn uv_in_photo(&self, query: usize) -> [f32; 2] {
+        let [u, v] = self.features.keypoints[query].uv_in_image;
+        let s = self.scale as f32;
+        [(u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5]
+    }
+}
+
+/// The photo in grey, resampled to the keyframes' median focal length (features are only
+/// partly scale-invariant, and photos come at other resolutions than renders) unless within
+/// 10 % of it or `resample_photo` is off: the image, its intrinsics, and its pixels per photo
+/// pixel.
+pub fn resampled_gray(
+    index: &ProjectIndex,
+    photo: &Photo,
+    config: &LocalizeConfig,
+) -> (image::GrayImage, Intrinsics, f64) {
+    let mut scale = 1.0;
+    if config.resample_photo && index.median_fx > 0.0 {
+        let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
+        if (s - 1.0).abs() > 0.1 {
+            scale = s;
+        }
+    }
+    if scale == 1.0 {
+        return (vision::to_gray(&photo.rgb), photo.intrinsics, 1.0);
+    }
+    let (w, h) = photo.rgb.dimensions();
+    let (nw, nh) = (
+        ((w as f64) * scale).round().max(1.0) as u32,
+        ((h as f64) * scale).round().max(1.0) as u32,
+    );
+    let resized =
+        image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
+    let actual = nw as f64 / w as f64;
+    (
+        vision::to_gray(&resized),
+        photo.intrinsics.scaled(actual),
+        actual,
+    )
+}
+
+/// Where a correspondence came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Origin {
+    /// Position of the keyframe in the candidates.
+    pub candidate: usize,
+    /// The photo keypoint.
+    pub query: usize,
+    /// The keyframe's feature.
+    pub train: usize,
+}
+
+/// Pooled 2D-3D correspondences, index for index, with the matches per candidate.
+#[derive(Debug, Clone, Default)]
+pub struct Correspondences {
+    pub points_in_world: Vec<Point3<f64>>,
+    /// In the resampled photo's pixels.
+    pub uv_in_image: Vec<Point2<f64>>,
+    pub origin: Vec<Origin>,
+    /// Matches per candidate, in candidate order.
+    pub matches_per_candidate: Vec<usize>,
+}
+
+impl Correspondences {
+    pub fn len(&self) -> usize {
+        self.points_in_world.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points_in_world.is_empty()
+    }
+
+    fn push(&mut self, photo: &PhotoFeatures, kf: &IndexedKeyframe, origin: Origin) {
+        let [u, v] = photo.features.keypoints[origin.query].uv_in_image;
+        self.uv_in_image.push(Point2::new(u as f64, v as f64));
+        self.points_in_world
+            .push(kf.features.points_in_world[origin.train]);
+        self.origin.push(origin);
+    }
+}
+
+/// Matches the photo against each candidate (in parallel) and pools the correspondences.
+pub fn match_keyframes(
+    photo: &PhotoFeatures,
+    candidates: &[Candidate<'_>],
+    config: &LocalizeConfig,
+) -> Correspondences {
+    let per_candidate: Vec<Vec<vision::Match>> = candidates
+        .par_iter()
+        .map(|c| {
+            let train = MatchSet::new(&c.keyframe.features.descriptors);
+            vision::match_sets(&photo.set, &train, &config.matching)
+        })
+        .collect();
+    let mut out = Correspondences::default();
+    for (k, (c, matches)) in candidates.iter().zip(&per_candidate).enumerate() {
+        for m in matches {
+            let origin = Origin {
+                candidate: k,
+                query: m.query,
+                train: m.train,
+            };
+            out.push(photo, c.keyframe, origin);
+        }
+        out.matches_per_candidate.push(matches.len());
+    }
+    out
+}
+
+/// Photo keypoints bucketed by a square grid of `cell` pixels.
+struct Grid {
+    cell: f64,
+    cols: usize,
+    rows: usize,
+    starts: Vec<u32>,
+    order: Vec<u32>,
+}
+
+impl Grid {
+    fn new(photo: &PhotoFeatures, cell: f64) -> Self {
+        let cols = ((photo.width as f64 / cell).ceil() as usize).max(1);
+        let rows = ((photo.height as f64 / cell).ceil() as usize).max(1);
+        let cell_of = |uv: [f32; 2]| {
+            let c = ((uv[0] as f64 / cell).max(0.0) as usize).min(cols - 1);
+            let r = ((uv[1] as f64 / cell).max(0.0) as usize).min(rows - 1);
+            r * cols + c
+        };
+        let mut starts = vec![0u32; cols * rows + 1];
+        for k in &photo.features.keypoints {
+            starts[cell_of(k.uv_in_image) + 1] += 1;
+        }
+        for i in 0..cols * rows {
+            starts[i + 1] += starts[i];
+        }
+        let mut fill = starts.clone();
+        let mut order = vec![0u32; photo.features.keypoints.len()];
+        for (i, k) in photo.features.keypoints.iter().enumerate() {
+            let c = cell_of(k.uv_in_image);
+            order[fill[c] as usize] = i as u32;
+            fill[c] += 1;
+        }
+        Self {
+            cell,
+            cols,
+            rows,
+            starts,
+            order,
+        }
+    }
+
+    /// The keypoints of the cells that a disc of `radius` around `uv` touches.
+    fn near(&self, uv: &Point2<f64>, radius: f64) -> impl Iterator<Item = usize> + '_ {
+        let lo_c = ((uv.x - radius) / self.cell).floor().max(0.0) as usize;
+        let hi_c = (((uv.x + radius) / self.cell).floor().max(0.0) as usize).min(self.cols - 1);
+        let lo_r = ((uv.y - radius) / self.cell).floor().max(0.0) as usize;
+        let hi_r = (((uv.y + radius) / self.cell).floor().max(0.0) as usize).min(self.rows - 1);
+        (lo_r..=hi_r).flat_map(move |r| {
+            (lo_c..=hi_c).flat_map(move |c| {
+                let cell = r * self.cols + c;
+                self.order[self.starts[cell] as usize..self.starts[cell + 1] as usize]
+                    .iter()
+                    .map(|&i| i as usize)
+            })
+        })
+    }
+}
+
+/// Guided matching with the pose `camera_from_world` (see the module docs): per photo feature
+/// the nearest descriptor among the candidates' points that project within `radius_px` of it,
+/// seen from the photo at most `max_view_angle_deg` away from the keyframe's view of them, and
+/// closer than the guided distance cap.
+pub fn guided(
+    photo: &PhotoFeatures,
+    candidates: &[Candidate<'_>],
+    camera_from_world: &CameraFromWorld,
+    radius_px: f64,
+    config: &LocalizeConfig,
+) -> Correspondences {
+    let grid = Grid::new(photo, radius_px.max(1.0));
+    let k = &photo.intrinsics;
+    let photo_centre = camera_from_world.inverse().position();
+    let cos_max = config.guided.max_view_angle_deg.to_radians().cos();
+    let (w, h) = (photo.width as f64, photo.height as f64);
+    let cap = photo.set.max_distance(&config.guided.matching());
+    let radius2 = radius_px * radius_px;
+    // Per candidate: (photo keypoint, keyframe feature, distance) of every accepted pair.
+    let per_candidate: Vec<Vec<(usize, usize, f32)>> = candidates
+        .par_iter()
+        .map(|c| {
+            let kf = c.keyframe;
+            let train = MatchSet::new(&kf.features.descriptors);
+            let kf_centre = kf.world_from_camera.position();
+            let mut pairs = Vec::new();
+            for (j, p) in kf.features.points_in_world.iter().enumerate() {
+                let Some(uv) = k.project(&camera_from_world.point_in_camera(p)) else {
+                    continue;
+                };
+                if uv.x < -0.5 || uv.y < -0.5 || uv.x > w - 0.5 || uv.y > h - 0.5 {
+                    continue;
+                }
+                let (to_photo, to_kf) =
+                    ((photo_centre - p).normalize(), (kf_centre - p).normalize());
+                if to_photo.dot(&to_kf) < cos_max {
+                    continue;
+                }
+                for q in grid.near(&uv, radius_px) {
+                    let [u, v] = photo.features.keypoints[q].uv_in_image;
+                    let (du, dv) = (u as f64 - uv.x, v as f64 - uv.y);
+                    if du * du + dv * dv > radius2 {
+                        continue;
+                    }
+                    let d = photo.set.distance(q, &train, j);
+                    if d <= cap {
+                        pairs.push((q, j, d));
+                    }
+                }
+            }
+            pairs
+        })
+        .collect();
+    // Each photo keypoint keeps its nearest descriptor over all candidates.
+    let mut best: Vec<Option<(f32, usize, usize)>> = vec![None; photo.features.len()];
+    for (ci, pairs) in per_candidate.iter().enumerate() {
+        for &(q, j, d) in pairs {
+            if best[q].is_none_or(|(bd, _, _)| d < bd) {
+                best[q] = Some((d, ci, j));
+            }
+        }
+    }
+    let mut out = Correspondences {
+        matches_per_candidate: vec![0; candidates.len()],
+        ..Default::default()
+    };
+    for (q, b) in best.into_iter().enumerate() {
+        if let Some((_, ci, j)) = b {
+            out.matches_per_candidate[ci] += 1;
+            let origin = Origin {
+                candidate: ci,
+                query: q,
+                train: j,
+            };
+            out.push(photo, candidates[ci].keyframe, origin);
+        }
+    }
+    out
+}

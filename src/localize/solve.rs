@@ -1,0 +1,234 @@
+//! Solving: PnP-RANSAC on the pooled correspondences, then guided re-matching with the pose
+//! until the inlier set settles, then the checks a pose must pass to be answered as refined.
+//!
+//! A first pose may rest on fewer inliers than an answer needs (`guided.min_first_inliers`):
+//! it only seeds the re-matching. Guided matches lie within a few pixels of where the first
+//! pose projects the keyframes' points, so re-matching cannot move a wrong first pose far; what
+//! it can do is confirm it, and only descriptor-verified matches (the guided distance cap)
+//! count. The answer is refined only with `pnp.min_inliers` inliers after re-matching, spread
+//! over at least `guided.min_cells` cells of a 6 x 4 grid over the photo: a wrong pose answered
+//! as refined is worse than `refined: false`.
+
+use std::time::Instant;
+
+use super::correspondences::{self, Candidate, Correspondences, KeyframeSource, PhotoFeatures};
+use super::index::ProjectIndex;
+use super::shortlist::shortlist;
+use super::{InlierMatch, KeyframeMatches, KeyframeUse, LocalizeConfig};
+use crate::geometry::WorldFromCamera;
+use crate::vision::{self, PnpConfig, PnpSolution};
+
+/// The refinement's result.
+#[derive(Debug, Clone, Default)]
+pub struct Refinement {
+    pub pose: Option<WorldFromCamera>,
+    pub reason: Option<&'static str>,
+    pub inliers: usize,
+    pub correspondences: usize,
+    pub reprojection_error_px: Option<f64>,
+    pub keyframes: Vec<KeyframeUse>,
+    pub matches: Vec<KeyframeMatches>,
+    /// Guided re-matching rounds run (0: none).
+    pub guided_rounds: usize,
+    pub features_ms: f64,
+    pub matching_ms: f64,
+    pub pnp_ms: f64,
+    pub guided_ms: f64,
+}
+
+impl Refinement {
+    pub fn failed(reason: &'static str) -> Self {
+        Self {
+            reason: Some(reason),
+            ..Self::default()
+        }
+    }
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1000.0
+}
+
+/// Grid over the photo for the spread check: columns x rows.
+const SPREAD_GRID: (usize, usize) = (6, 4);
+
+/// Cells of the spread grid holding at least one inlier.
+pub fn occupied_cells(
+    photo: &PhotoFeatures,
+    correspondences: &Correspondences,
+    inliers: &[usize],
+) -> usize {
+    let (cols, rows) = SPREAD_GRID;
+    let mut cells = vec![false; cols * rows];
+    for &i in inliers {
+        let uv = correspondences.uv_in_image[i];
+        let c = ((uv.x / photo.width as f64 * cols as f64).max(0.0) as usize).min(cols - 1);
+        let r = ((uv.y / photo.height as f64 * rows as f64).max(0.0) as usize).min(rows - 1);
+        cells[r * cols + c] = true;
+    }
+    cells.iter().filter(|&&c| c).count()
+}
+
+/// PnP on `correspondences` with at least `min_inliers`.
+fn pnp(
+    photo: &PhotoFeatures,
+    correspondences: &Correspondences,
+    config: &PnpConfig,
+    min_inliers: usize,
+) -> Result<Option<PnpSolution>, vision::VisionError> {
+    let config = PnpConfig {
+        min_inliers,
+        ..*config
+    };
+    vision::solve_pnp_ransac(
+        &correspondences.points_in_world,
+        &correspondences.uv_in_image,
+        &photo.intrinsics,
+        &config,
+    )
+}
+
+/// Solves the photo's pose from the first correspondences against `candidates`, re-matches
+/// with it (when `guided.enabled`), and checks the result (see the module docs).
+/// `features_ms` and `matching_ms` are left 0 for the caller.
+pub fn solve<'a>(
+    index: &'a ProjectIndex,
+    photo: &PhotoFeatures,
+    candidates: Vec<Candidate<'a>>,
+    first: Correspondences,
+    config: &LocalizeConfig,
+) -> Refinement {
+    let mut result = Refinement {
+        correspondences: first.len(),
+        keyframes: uses(&candidates, &first, &[]),
+        ..Refinement::default()
+    };
+    if first.len() < config.min_matches {
+        result.reason = Some("too_few_matches");
+        return result;
+    }
+    let guided = config.guided.enabled;
+    let min_first = if guided {
+        config.guided.min_first_inliers.min(config.pnp.min_inliers)
+    } else {
+        config.pnp.min_inliers
+    };
+    let started = Instant::now();
+    let solved = pnp(photo, &first, &config.pnp, min_first);
+    result.pnp_ms = ms(started);
+    let mut solution = match solved {
+        Ok(Some(s)) => s,
+        Ok(None) => {
+            result.reason = Some("too_few_inliers");
+            return result;
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "PnP failed");
+            result.reason = Some("pnp_failed");
+            return result;
+        }
+    };
+    let (mut correspondences, mut candidates) = (first, candidates);
+    if guided {
+        let started = Instant::now();
+        for round in 0..config.guided.rounds {
+            let pose = solution.camera_from_world.inverse();
+            let mut around = candidates.clone();
+            correspondences::add_candidates(
+                &mut around,
+                shortlist(&index.keyframes, &pose, config, config.guided.keyframes),
+                KeyframeSource::Guided,
+            );
+            // The first pose may be a few pixels off at the image's edges: a wider search first.
+            let radius = if round == 0 {
+                2.0 * config.guided.radius_px
+            } else {
+                config.guided.radius_px
+            };
+            let rematched = correspondences::guided(
+                photo,
+                &around,
+                &solution.camera_from_world,
+                radius,
+                config,
+            );
+            result.guided_rounds = round + 1;
+            let Ok(Some(next)) = pnp(photo, &rematched, &config.pnp, config.pnp.min_inliers) else {
+                break;
+            };
+            let previous = solution.camera_from_world.inverse();
+            let moved = next.camera_from_world.inverse();
+            let settled =
+                moved.distance_to(&previous) < 1e-3 && moved.angle_to_deg(&previous) < 0.01;
+            // Keep the re-matched pose only when it is supported by more inliers.
+            if next.inliers.len() < solution.inliers.len() {
+                break;
+            }
+            (solution, correspondences, candidates) = (next, rematched, around);
+            if settled {
+                break;
+            }
+        }
+        result.guided_ms = ms(started);
+    }
+    result.correspondences = correspondences.len();
+    result.keyframes = uses(&candidates, &correspondences, &solution.inliers);
+    result.inliers = solution.inliers.len();
+    if solution.inliers.len() < config.pnp.min_inliers {
+        result.reason = Some("too_few_inliers");
+        return result;
+    }
+    if guided
+        && occupied_cells(photo, &correspondences, &solution.inliers) < config.guided.min_cells
+    {
+        result.reason = Some("inliers_clustered");
+        return result;
+    }
+    let mut matches: Vec<KeyframeMatches> = candidates
+        .iter()
+        .map(|c| KeyframeMatches {
+            keyframe_id: c.keyframe.id,
+            keyframe_name: c.keyframe.name.clone(),
+            inliers: Vec::new(),
+        })
+        .collect();
+    for &i in &solution.inliers {
+        let o = correspondences.origin[i];
+        let kf = candidates[o.candidate].keyframe;
+        let p = kf.features.points_in_world[o.train];
+        matches[o.candidate].inliers.push(InlierMatch {
+            uv_in_photo: photo.uv_in_photo(o.query),
+            uv_in_keyframe: kf.features.keypoints[o.train].uv_in_image,
+            point_in_world: [p.x, p.y, p.z],
+        });
+    }
+    matches.retain(|m| !m.inliers.is_empty());
+    matches.sort_by_key(|m| std::cmp::Reverse(m.inliers.len()));
+    result.matches = matches;
+    result.reprojection_error_px = Some(solution.median_reprojection_error_px / photo.scale);
+    result.pose = Some(solution.camera_from_world.inverse());
+    result
+}
+
+/// How each candidate took part: its matches and inliers.
+fn uses(
+    candidates: &[Candidate<'_>],
+    correspondences: &Correspondences,
+    inliers: &[usize],
+) -> Vec<KeyframeUse> {
+    let mut out: Vec<KeyframeUse> = candidates
+        .iter()
+        .zip(&correspondences.matches_per_candidate)
+        .map(|(c, &matches)| KeyframeUse {
+            id: c.keyframe.id,
+            name: c.keyframe.name.clone(),
+            source: c.source,
+            matches,
+            inliers: 0,
+        })
+        .collect();
+    for &i in inliers {
+        out[correspondences.origin[i].candidate].inliers += 1;
+    }
+    out
+}
