@@ -687,6 +687,10 @@ def main(argv=None):
         ap.error("give KEYFRAMES QUERIES MODEL (MODEL optional with --prior-m/--prior-deg), or --smoke")
     if "peer" in against and not with_prior:
         ap.error("the peer has no PoseNet: give --prior-m/--prior-deg (or --against twin)")
+    if "twin" in against:
+        if args.features not in (None, "orb"):
+            ap.error("the twin (frozen at fcc46cd) reads ORB keyframe sets only: --features orb")
+        args.features = "orb"  # whatever the service's default kind is now
     if "peer" in against and not args.keyframes.is_dir():
         ap.error("the peer reads KEYFRAMES as a directory")
     args.name = args.name or args.keyframes.name

@@ -222,6 +222,15 @@ def load_index(conn, set_id, project):
     (feature_config,) = conn.execute(
         "select feature_config from keyframe_set where id = ?", (set_id,)
     ).fetchone()
+    # Frozen at fcc46cd, which stored ORB only; later services may store other kinds.
+    columns = {row[1] for row in conn.execute("pragma table_info(keyframe_set)")}
+    if "feature_kind" in columns:
+        (kind,) = conn.execute("select feature_kind from keyframe_set where id = ?", (set_id,)).fetchone()
+        if kind != "orb":
+            raise RuntimeError(
+                f"keyframe set {set_id} holds {kind} features: the twin (frozen at commit fcc46cd) "
+                "reads ORB sets only; import with the field features=orb"
+            )
     orb = json.loads(feature_config)["orb"]
     rows = conn.execute(
         """select k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.fx, k.fy, k.cx, k.cy,
