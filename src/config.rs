@@ -188,6 +188,10 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 6)]
     pub retrieval_k: usize,
 
+    /// Shortlist distance: height differences count this many times (floors are opaque).
+    #[arg(long, env = "BIMLOC_VERTICAL_WEIGHT", default_value_t = 3.0)]
+    pub vertical_weight: f64,
+
     /// Features extracted from a photo, at most.
     #[arg(long, env = "BIMLOC_MAX_FEATURES", default_value_t = 2000)]
     pub max_features: usize,
@@ -232,6 +236,7 @@ impl Default for LocalizeArgs {
         Self {
             top_k: c.top_k,
             retrieval_k: c.retrieval_k,
+            vertical_weight: c.vertical_weight,
             max_features: c.max_features,
             match_ratio: c.matching.ratio,
             pnp_threshold_px: c.pnp.reprojection_threshold_px,
@@ -252,6 +257,7 @@ impl LocalizeArgs {
             top_k: self.top_k.clamp(1, 64),
             retrieval_k: self.retrieval_k.min(64),
             max_features: self.max_features.clamp(100, 10_000),
+            vertical_weight: self.vertical_weight.clamp(0.0, 100.0),
             ..LocalizeConfig::default()
         };
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);

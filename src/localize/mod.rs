@@ -103,6 +103,8 @@ pub struct LocalizeConfig {
     /// Shortlist score = position distance (m) + viewing-angle difference (deg) / this: with 30,
     /// 30 degrees of rotation weigh as much as 1 m of distance.
     pub degrees_per_metre: f64,
+    /// Shortlist distance: height differences count this many times (floors are opaque).
+    pub vertical_weight: f64,
     /// Keyframes looking more than this away from the coarse pose's direction are skipped, deg.
     pub max_view_angle_deg: f64,
     pub matching: MatchConfig,
@@ -123,6 +125,7 @@ impl Default for LocalizeConfig {
             top_k: 6,
             retrieval_k: 6,
             degrees_per_metre: 30.0,
+            vertical_weight: 3.0,
             max_view_angle_deg: 100.0,
             matching: MatchConfig::default(),
             pnp: PnpConfig::default(),

@@ -6,9 +6,15 @@ use crate::store::keyframes::IndexedKeyframe;
 
 use super::LocalizeConfig;
 
-/// The `top_k` keyframes nearest to `pose` by the shortlist score (position distance in metres
-/// plus viewing-angle difference over `degrees_per_metre`), among those looking at most
-/// `max_view_angle_deg` away from its direction; nearest first.
+/// The `top_k` keyframes nearest to `pose` by the shortlist score (position distance in metres,
+/// its vertical part times `vertical_weight`, plus viewing-angle difference over
+/// `degrees_per_metre`), among those looking at most `max_view_angle_deg` away from its
+/// direction; nearest first.
+///
+/// Height weighs more than plan distance because floors are opaque: measured on the FZK demo,
+/// the six keyframes nearest (by plain distance) to both attic photos were on the ground floor
+/// 2.6-3.7 m below them and saw none of what the photos see, while the attic's own keyframes
+/// were farther along the plan.
 pub fn shortlist<'a>(
     keyframes: &'a [IndexedKeyframe],
     pose: &WorldFromCamera,
@@ -27,7 +33,11 @@ pub fn shortlist<'a>(
             cos.acos().to_degrees() <= config.max_view_angle_deg
         })
         .map(|kf| {
-            let distance = kf.world_from_camera.distance_to(pose);
+            let d = kf.world_from_camera.position() - pose.position();
+            let distance = (d.x * d.x
+                + d.y * d.y
+                + (config.vertical_weight * d.z) * (config.vertical_weight * d.z))
+                .sqrt();
             let angle = angle_between_deg(&kf.world_from_camera.orientation(), &pose.orientation());
             (distance + angle / config.degrees_per_metre, kf)
         })
