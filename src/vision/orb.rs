@@ -99,34 +99,50 @@ pub fn extract_orb(gray: &image::GrayImage, config: &OrbConfig) -> Result<Featur
         config.patch_size,
         config.fast_threshold,
     )?;
-    let mut detected: Vector<KeyPoint> = Vector::new();
-    orb.detect_def(&image, &mut detected)?;
-    let kept = spread_over_grid(
-        &detected,
-        width,
-        height,
+    let (keypoints, descriptors) = detect_spread_describe::<32>(
+        &mut orb,
+        &image,
         config.max_features,
         (config.grid_cols, config.grid_rows),
-    );
+    )?;
+    Ok(Features {
+        keypoints,
+        descriptors: Descriptors::Orb(descriptors),
+    })
+}
+
+/// Detects keypoints with `detector` on `image`, keeps at most `max_features` of them spread
+/// over a `cols x rows` grid ([`spread_over_grid`]), and describes those: keypoints and their
+/// `N`-byte descriptors (`CV_8U` rows), index for index.
+pub(super) fn detect_spread_describe<const N: usize>(
+    detector: &mut impl opencv::features2d::Feature2DTrait,
+    image: &Mat,
+    max_features: usize,
+    grid: (u32, u32),
+) -> Result<(Vec<Keypoint>, Vec<[u8; N]>), VisionError> {
+    let (width, height) = (image.cols().max(0) as u32, image.rows().max(0) as u32);
+    let mut detected: Vector<KeyPoint> = Vector::new();
+    detector.detect_def(image, &mut detected)?;
+    let kept = spread_over_grid(&detected, width, height, max_features, grid);
     let mut keypoints: Vector<KeyPoint> = kept.into_iter().collect();
     let mut descriptors = Mat::default();
-    orb.compute(&image, &mut keypoints, &mut descriptors)?;
+    detector.compute(image, &mut keypoints, &mut descriptors)?;
     let mut out = Vec::with_capacity(keypoints.len());
     for i in 0..keypoints.len() {
         let row = descriptors.at_row::<u8>(i as i32)?;
-        let mut descriptor = [0u8; 32];
-        descriptor.copy_from_slice(&row[..32]);
+        let mut descriptor = [0u8; N];
+        descriptor.copy_from_slice(&row[..N]);
         out.push(descriptor);
     }
-    Ok(Features {
-        keypoints: keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
-        descriptors: Descriptors::Orb(out),
-    })
+    Ok((
+        keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
+        out,
+    ))
 }
 
 /// Keeps at most `max_features` keypoints, an equal share per cell of a `cols x rows` grid by
 /// response, handing the share of sparse cells to the others.
-pub(super) fn spread_over_grid(
+fn spread_over_grid(
     detected: &Vector<KeyPoint>,
     width: u32,
     height: u32,

@@ -5,14 +5,14 @@
 //! OpenCV's 0.04): rendered plaster and paint are low-contrast, and at 0.04 a 320x240 render of
 //! a wall gives a few dozen keypoints.
 
-use opencv::core::{KeyPoint, Mat, Vector};
+use opencv::core::Mat;
 use opencv::features2d::SIFT;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::VisionError;
-use super::features::{Descriptors, FeatureKind, Features, Keypoint};
-use super::orb::spread_over_grid;
+use super::features::{Descriptors, FeatureKind, Features};
+use super::orb::detect_spread_describe;
 
 /// SIFT extraction settings (OpenCV `SIFT::create` parameters plus the grid).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,27 +81,14 @@ pub fn extract_sift(gray: &image::GrayImage, config: &SiftConfig) -> Result<Feat
         config.sigma,
         opencv::core::CV_8U,
     )?;
-    let mut detected: Vector<KeyPoint> = Vector::new();
-    sift.detect_def(&image, &mut detected)?;
-    let kept = spread_over_grid(
-        &detected,
-        width,
-        height,
+    let (keypoints, descriptors) = detect_spread_describe::<128>(
+        &mut sift,
+        &image,
         config.max_features,
         (config.grid_cols, config.grid_rows),
-    );
-    let mut keypoints: Vector<KeyPoint> = kept.into_iter().collect();
-    let mut descriptors = Mat::default();
-    sift.compute(&image, &mut keypoints, &mut descriptors)?;
-    let mut out = Vec::with_capacity(keypoints.len());
-    for i in 0..keypoints.len() {
-        let row = descriptors.at_row::<u8>(i as i32)?;
-        let mut descriptor = [0u8; 128];
-        descriptor.copy_from_slice(&row[..128]);
-        out.push(descriptor);
-    }
+    )?;
     Ok(Features {
-        keypoints: keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
-        descriptors: Descriptors::Sift(out),
+        keypoints,
+        descriptors: Descriptors::Sift(descriptors),
     })
 }
