@@ -1038,7 +1038,7 @@ components:
         refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
         reason:
           type: [string, 'null']
-          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
+          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `weak_support` (after guided re-matching fewer than 20 % of the re-matched correspondences agree with the pose), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
         coarse_pose: {$ref: '#/components/schemas/Pose'}
         coarse_source: {type: string, enum: [posenet, prior]}
         feature_kind:

@@ -626,7 +626,16 @@ fn photo_case(
     let chosen = candidates(index, &answer);
     let pooled = first_correspondences(&features, &chosen, config, true)?;
     // The service's own solve stage on the same correspondences must give its answer.
-    let solved = localize::solve::solve(index, &features, chosen.clone(), pooled.clone(), config);
+    let full = PhotoFeatures::extract_full_resolution(index, &photo, features.scale, config)
+        .transpose()?;
+    let solved = localize::solve::solve(
+        index,
+        &features,
+        full.as_ref(),
+        chosen.clone(),
+        pooled.clone(),
+        config,
+    );
     let reproduces = answer.correspondences == solved.correspondences
         && answer.inliers == solved.inliers
         && answer.refined == solved.pose.is_some();
@@ -957,6 +966,13 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     stages.insert(index.kind().as_str().into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
     let features = PhotoFeatures::extract(&index, &photo, &config)?;
+    let (times, full) = timed(repeat, || {
+        Ok(
+            PhotoFeatures::extract_full_resolution(&index, &photo, features.scale, &config)
+                .transpose()?,
+        )
+    })?;
+    stages.insert("features_full_resolution".into(), stats(&times));
     let (times, pooled) = timed(repeat, || {
         first_correspondences(&features, &chosen, &config, true)
     })?;
@@ -971,6 +987,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
         Ok(localize::solve::solve(
             &index,
             &features,
+            full.as_ref(),
             chosen.clone(),
             pooled.clone(),
             &config,

@@ -192,6 +192,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_VERTICAL_WEIGHT", default_value_t = 3.0)]
     pub vertical_weight: f64,
 
+    /// Resample each photo to the keyframes' median focal length before extracting features
+    /// (`true` or `false`).
+    #[arg(long, env = "BIMLOC_RESAMPLE_PHOTO", default_value_t = true, action = clap::ArgAction::Set)]
+    pub resample_photo: bool,
+
     /// Features extracted from a photo, at most.
     #[arg(long, env = "BIMLOC_MAX_FEATURES", default_value_t = 2000)]
     pub max_features: usize,
@@ -225,6 +230,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_GUIDED_KEYFRAMES", default_value_t = 12)]
     pub guided_keyframes: usize,
 
+    /// Guided re-matching against the photo's features at its own resolution when it was
+    /// resampled down (`true` or `false`).
+    #[arg(long, env = "BIMLOC_GUIDED_FULL_RESOLUTION", default_value_t = true, action = clap::ArgAction::Set)]
+    pub guided_full_resolution: bool,
+
     /// Guided re-matching: inliers the first pose needs to start it.
     #[arg(long, env = "BIMLOC_GUIDED_MIN_FIRST_INLIERS", default_value_t = 12)]
     pub guided_min_first_inliers: usize,
@@ -237,6 +247,7 @@ impl Default for LocalizeArgs {
             top_k: c.top_k,
             retrieval_k: c.retrieval_k,
             vertical_weight: c.vertical_weight,
+            resample_photo: c.resample_photo,
             max_features: c.max_features,
             match_ratio: c.matching.ratio,
             pnp_threshold_px: c.pnp.reprojection_threshold_px,
@@ -245,6 +256,7 @@ impl Default for LocalizeArgs {
             guided: c.guided.enabled,
             guided_radius_px: c.guided.radius_px,
             guided_keyframes: c.guided.keyframes,
+            guided_full_resolution: c.guided.full_resolution,
             guided_min_first_inliers: c.guided.min_first_inliers,
         }
     }
@@ -258,6 +270,7 @@ impl LocalizeArgs {
             retrieval_k: self.retrieval_k.min(64),
             max_features: self.max_features.clamp(100, 10_000),
             vertical_weight: self.vertical_weight.clamp(0.0, 100.0),
+            resample_photo: self.resample_photo,
             ..LocalizeConfig::default()
         };
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
@@ -267,6 +280,7 @@ impl LocalizeArgs {
         c.guided.enabled = self.guided;
         c.guided.radius_px = self.guided_radius_px.clamp(0.5, 50.0);
         c.guided.keyframes = self.guided_keyframes.min(64);
+        c.guided.full_resolution = self.guided_full_resolution;
         c.guided.min_first_inliers = self.guided_min_first_inliers.max(6);
         c
     }

@@ -76,9 +76,42 @@ impl PhotoFeatures {
         config: &LocalizeConfig,
     ) -> Result<Self, vision::VisionError> {
         let (gray, intrinsics, scale) = resampled_gray(index, photo, config);
-        let features = index
-            .feature_config
-            .extract(&gray, Some(config.max_features))?;
+        Self::from_gray(index, &gray, intrinsics, scale, config.max_features)
+    }
+
+    /// The photo at its own resolution, for guided re-matching of a SIFT set when
+    /// [`Self::extract`] resampled it down (`None` otherwise, for ORB sets, or when
+    /// `guided.full_resolution` is off): `max_features` grows with the pixels, up to four times.
+    pub fn extract_full_resolution(
+        index: &ProjectIndex,
+        photo: &Photo,
+        resampled_scale: f64,
+        config: &LocalizeConfig,
+    ) -> Option<Result<Self, vision::VisionError>> {
+        // SIFT only: ORB is only partly scale-invariant, and the keyframes' ORB descriptors do
+        // not match the photo's at another scale (measured on the Institute: guided ORB matches
+        // at full resolution had 15-45 % inliers, and one pose 24 cm / 6.6 deg off passed).
+        if !(config.guided.enabled && config.guided.full_resolution)
+            || resampled_scale >= 0.9
+            || index.kind() != crate::vision::FeatureKind::Sift
+        {
+            return None;
+        }
+        let budget = (config.max_features as f64 / resampled_scale.powi(2))
+            .min(4.0 * config.max_features as f64)
+            .round() as usize;
+        let gray = vision::to_gray(&photo.rgb);
+        Some(Self::from_gray(index, &gray, photo.intrinsics, 1.0, budget))
+    }
+
+    fn from_gray(
+        index: &ProjectIndex,
+        gray: &image::GrayImage,
+        intrinsics: Intrinsics,
+        scale: f64,
+        max_features: usize,
+    ) -> Result<Self, vision::VisionError> {
+        let features = index.feature_config.extract(gray, Some(max_features))?;
         let set = MatchSet::new(&features.descriptors);
         Ok(Self {
             features,

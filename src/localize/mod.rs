@@ -62,6 +62,15 @@ pub struct GuidedConfig {
     pub max_view_angle_deg: f64,
     /// Inliers must fall in at least this many cells of a 6 x 4 grid over the photo.
     pub min_cells: usize,
+    /// SIFT sets: when the photo was resampled down to the keyframes' focal length, re-match
+    /// with the features of the photo at its own resolution (finer keypoints, a more precise
+    /// pose).
+    pub full_resolution: bool,
+    /// The re-matched correspondences must agree with the pose at least this often: guided
+    /// matches already lie within a few pixels of the pose's projections and under the
+    /// distance cap, so when fewer than this share of them are inliers the descriptors do not
+    /// confirm the pose (`weak_support`).
+    pub min_inlier_ratio: f64,
 }
 
 impl Default for GuidedConfig {
@@ -76,6 +85,8 @@ impl Default for GuidedConfig {
             max_l2: 0.6,
             max_view_angle_deg: 60.0,
             min_cells: 4,
+            full_resolution: true,
+            min_inlier_ratio: 0.2,
         }
     }
 }
@@ -290,19 +301,40 @@ pub fn refine(
         return Refinement::failed("no_keyframes");
     }
     let started = Instant::now();
-    let photo = match PhotoFeatures::extract(index, photo, config) {
+    let resampled = match PhotoFeatures::extract(index, photo, config) {
         Ok(f) => f,
         Err(e) => {
             tracing::warn!(error = %e, "feature extraction failed on the photo");
             return Refinement::failed("features_failed");
         }
     };
-    let features_ms = ms(started);
-    let started = Instant::now();
-    let candidates = candidates(index, &photo, coarse, config);
-    let first = correspondences::match_keyframes(&photo, &candidates, config);
-    let matching_ms = ms(started);
-    let mut result = solve::solve(index, &photo, candidates, first, config);
+    let mut features_ms = ms(started);
+    // The full-resolution features (for guided re-matching) are extracted while the resampled
+    // ones are matched.
+    let ((full, full_ms), (candidates, first, matching_ms)) = rayon::join(
+        || {
+            let started = Instant::now();
+            let full =
+                PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config);
+            (full, ms(started))
+        },
+        || {
+            let started = Instant::now();
+            let candidates = candidates(index, &resampled, coarse, config);
+            let first = correspondences::match_keyframes(&resampled, &candidates, config);
+            (candidates, first, ms(started))
+        },
+    );
+    let full = match full {
+        Some(Ok(f)) => Some(f),
+        Some(Err(e)) => {
+            tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo");
+            None
+        }
+        None => None,
+    };
+    features_ms += full_ms;
+    let mut result = solve::solve(index, &resampled, full.as_ref(), candidates, first, config);
     result.features_ms = features_ms;
     result.matching_ms = matching_ms;
     result

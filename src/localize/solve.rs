@@ -5,9 +5,10 @@
 //! it only seeds the re-matching. Guided matches lie within a few pixels of where the first
 //! pose projects the keyframes' points, so re-matching cannot move a wrong first pose far; what
 //! it can do is confirm it, and only descriptor-verified matches (the guided distance cap)
-//! count. The answer is refined only with `pnp.min_inliers` inliers after re-matching, spread
-//! over at least `guided.min_cells` cells of a 6 x 4 grid over the photo: a wrong pose answered
-//! as refined is worse than `refined: false`.
+//! count. The answer is refined only with `pnp.min_inliers` inliers after re-matching, at
+//! least `guided.min_inlier_ratio` of the re-matched correspondences, spread over at least
+//! `guided.min_cells` cells of a 6 x 4 grid over the photo: a wrong pose answered as refined is
+//! worse than `refined: false`.
 
 use std::time::Instant;
 
@@ -88,12 +89,14 @@ fn pnp(
     )
 }
 
-/// Solves the photo's pose from the first correspondences against `candidates`, re-matches
-/// with it (when `guided.enabled`), and checks the result (see the module docs).
+/// Solves the photo's pose from the first correspondences against `candidates` (features of
+/// `photo`), re-matches with it (when `guided.enabled`; against `full`, the photo's features
+/// at its own resolution, when given), and checks the result (see the module docs).
 /// `features_ms` and `matching_ms` are left 0 for the caller.
 pub fn solve<'a>(
     index: &'a ProjectIndex,
     photo: &PhotoFeatures,
+    full: Option<&PhotoFeatures>,
     candidates: Vec<Candidate<'a>>,
     first: Correspondences,
     config: &LocalizeConfig,
@@ -129,7 +132,15 @@ pub fn solve<'a>(
         }
     };
     let (mut correspondences, mut candidates) = (first, candidates);
+    // The photo features the correspondences are in: the resampled ones, then (once a guided
+    // round has succeeded) those guided re-matching uses.
+    let mut current = photo;
+    // Whether the correspondences are re-matched ones (a guided round was kept).
+    let mut rematched_kept = false;
     if guided {
+        let rematch = full.unwrap_or(photo);
+        // Radii are in the resampled photo's pixels; the full-resolution one has more.
+        let pixels = rematch.scale / photo.scale;
         let started = Instant::now();
         for round in 0..config.guided.rounds {
             let pose = solution.camera_from_world.inverse();
@@ -144,16 +155,17 @@ pub fn solve<'a>(
                 2.0 * config.guided.radius_px
             } else {
                 config.guided.radius_px
-            };
+            } * pixels;
             let rematched = correspondences::guided(
-                photo,
+                rematch,
                 &around,
                 &solution.camera_from_world,
                 radius,
                 config,
             );
             result.guided_rounds = round + 1;
-            let Ok(Some(next)) = pnp(photo, &rematched, &config.pnp, config.pnp.min_inliers) else {
+            let Ok(Some(next)) = pnp(rematch, &rematched, &config.pnp, config.pnp.min_inliers)
+            else {
                 break;
             };
             let previous = solution.camera_from_world.inverse();
@@ -165,6 +177,8 @@ pub fn solve<'a>(
                 break;
             }
             (solution, correspondences, candidates) = (next, rematched, around);
+            current = rematch;
+            rematched_kept = true;
             if settled {
                 break;
             }
@@ -178,8 +192,15 @@ pub fn solve<'a>(
         result.reason = Some("too_few_inliers");
         return result;
     }
+    if rematched_kept
+        && (solution.inliers.len() as f64)
+            < config.guided.min_inlier_ratio * correspondences.len() as f64
+    {
+        result.reason = Some("weak_support");
+        return result;
+    }
     if guided
-        && occupied_cells(photo, &correspondences, &solution.inliers) < config.guided.min_cells
+        && occupied_cells(current, &correspondences, &solution.inliers) < config.guided.min_cells
     {
         result.reason = Some("inliers_clustered");
         return result;
@@ -197,7 +218,7 @@ pub fn solve<'a>(
         let kf = candidates[o.candidate].keyframe;
         let p = kf.features.points_in_world[o.train];
         matches[o.candidate].inliers.push(InlierMatch {
-            uv_in_photo: photo.uv_in_photo(o.query),
+            uv_in_photo: current.uv_in_photo(o.query),
             uv_in_keyframe: kf.features.keypoints[o.train].uv_in_image,
             point_in_world: [p.x, p.y, p.z],
         });
@@ -205,7 +226,7 @@ pub fn solve<'a>(
     matches.retain(|m| !m.inliers.is_empty());
     matches.sort_by_key(|m| std::cmp::Reverse(m.inliers.len()));
     result.matches = matches;
-    result.reprojection_error_px = Some(solution.median_reprojection_error_px / photo.scale);
+    result.reprojection_error_px = Some(solution.median_reprojection_error_px / current.scale);
     result.pose = Some(solution.camera_from_world.inverse());
     result
 }
