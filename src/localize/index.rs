@@ -40,24 +40,29 @@ impl ProjectIndex {
         feature_config: FeatureConfig,
         spaces: Vec<Space>,
     ) -> Self {
-        let sets: Vec<MatchSet> = keyframes
-            .iter()
-            .map(|kf| MatchSet::new(&kf.features.descriptors))
-            .collect();
+        // One keyframe's RootSIFT vectors at a time (512 bytes a feature: all of a large set's
+        // at once would be hundreds of MB), once for the mean and once for the codes.
         let sift_hasher = (feature_config.kind == FeatureKind::Sift).then(|| {
             SiftHasher::new(
-                sets.iter().filter_map(|s| match s {
-                    MatchSet::Sift(v) => Some(v),
-                    MatchSet::Orb(_) => None,
-                }),
+                keyframes
+                    .iter()
+                    .filter_map(|kf| match MatchSet::new(&kf.features.descriptors) {
+                        MatchSet::Sift(v) => Some(v),
+                        MatchSet::Orb(_) => None,
+                    }),
                 SIFT_HASH_SEED,
             )
         });
-        let codes: Vec<Vec<PackedDescriptor>> = sets
-            .iter()
-            .map(|s| retrieval::codes(s, sift_hasher.as_ref()).unwrap_or_default())
-            .collect();
-        drop(sets);
+        let codes: Vec<Vec<PackedDescriptor>> = {
+            use rayon::prelude::*;
+            keyframes
+                .par_iter()
+                .map(|kf| {
+                    let set = MatchSet::new(&kf.features.descriptors);
+                    retrieval::codes(&set, sift_hasher.as_ref()).unwrap_or_default()
+                })
+                .collect()
+        };
         let in_order: Vec<(&[PackedDescriptor], &[nalgebra::Point3<f64>])> = keyframes
             .iter()
             .zip(&codes)

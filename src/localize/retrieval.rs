@@ -27,11 +27,11 @@ pub struct SiftHasher {
 
 impl SiftHasher {
     /// A hasher centred on the mean of `sets`, with directions drawn from `seed`.
-    pub fn new<'a>(sets: impl Iterator<Item = &'a RootSift>, seed: u64) -> Self {
+    pub fn new<S: std::borrow::Borrow<RootSift>>(sets: impl Iterator<Item = S>, seed: u64) -> Self {
         let mut mean = vec![0f64; SIFT_DIM];
         let mut count = 0usize;
         for set in sets {
-            for row in set.as_slice().chunks_exact(SIFT_DIM) {
+            for row in set.borrow().as_slice().chunks_exact(SIFT_DIM) {
                 for (m, v) in mean.iter_mut().zip(row) {
                     *m += *v as f64;
                 }
