@@ -79,9 +79,9 @@ impl PhotoFeatures {
         Self::from_gray(index, &gray, intrinsics, scale, config.max_features)
     }
 
-    /// The photo at its own resolution, for guided re-matching of a SIFT set when
-    /// [`Self::extract`] resampled it down (`None` otherwise, for ORB sets, or when
-    /// `guided.full_resolution` is off): `max_features` grows with the pixels, up to four times.
+    /// The photo at its own resolution (at most twice the resampled one), for guided
+    /// re-matching of a SIFT set when [`Self::extract`] resampled it down (`None` otherwise, for
+    /// ORB sets, or when `guided.full_resolution` is off): `max_features` grows with the pixels.
     pub fn extract_full_resolution(
         index: &ProjectIndex,
         photo: &Photo,
@@ -97,11 +97,29 @@ impl PhotoFeatures {
         {
             return None;
         }
-        let budget = (config.max_features as f64 / resampled_scale.powi(2))
-            .min(4.0 * config.max_features as f64)
-            .round() as usize;
-        let gray = vision::to_gray(&photo.rgb);
-        Some(Self::from_gray(index, &gray, photo.intrinsics, 1.0, budget))
+        // At most twice the resampled resolution (four times its pixels and features): a
+        // 12-megapixel phone photo is not described whole.
+        let scale = (2.0 * resampled_scale).min(1.0);
+        let budget =
+            (config.max_features as f64 * (scale / resampled_scale).powi(2)).round() as usize;
+        if scale >= 1.0 {
+            let gray = vision::to_gray(&photo.rgb);
+            return Some(Self::from_gray(index, &gray, photo.intrinsics, 1.0, budget));
+        }
+        let (w, h) = photo.rgb.dimensions();
+        let nw = ((w as f64) * scale).round().max(1.0) as u32;
+        let nh = ((h as f64) * scale).round().max(1.0) as u32;
+        let resized =
+            image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
+        let actual = nw as f64 / w as f64;
+        let gray = vision::to_gray(&resized);
+        Some(Self::from_gray(
+            index,
+            &gray,
+            photo.intrinsics.scaled(actual),
+            actual,
+            budget,
+        ))
     }
 
     fn from_gray(
