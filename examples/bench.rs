@@ -13,8 +13,9 @@
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
 //! turned by up to `--prior-deg` degrees (seeded), and reports errors, recalls and failures.
-//! `correspondences` dumps, for every query photo, the pooled 2D-3D correspondences exactly as
-//! `localize` builds them (shortlist, resampling, ORB, matching, pooling), the intrinsics after
+//! `correspondences` dumps, for every query photo, the first pooled 2D-3D correspondences
+//! exactly as `localize` builds them (shortlist, resampling, features, matching, pooling; before
+//! guided re-matching), the intrinsics after
 //! resampling, the true pose and our solver's answer and time, for `bench/pnp/compare.py` to run
 //! other PnP solvers on. `--synthetic` does the same on the seeded box room, and adds variants
 //! of each synthetic photo with known outlier fractions. `floor` times each stage alone on one

@@ -161,7 +161,11 @@ def floor(binary: Path, tmp_path_factory) -> tuple[dict, bool]:
 
 def test_floor_stages_are_timed(floor):
     report, _ = floor
-    for stage in ("decode", "resample_gray", "orb", "matching", "matching_one_thread", "pnp"):
+    # The feature stage is named for the keyframe set's kind (orb or sift); "solve" is PnP with
+    # guided re-matching and the acceptance checks.
+    kind = report["photo"]["feature_kind"]
+    assert kind in ("orb", "sift")
+    for stage in ("decode", "resample_gray", kind, "matching", "matching_one_thread", "solve"):
         s = report["stages_ms"][stage]
         assert s["runs"] == 3 and s["median_ms"] > 0, stage
     assert report["floor_ms"] > 0
