@@ -242,70 +242,37 @@ def multipart(photo, boundary):
 
 
 def start_twin(db, tmp, workers, pnp):
-    port = free_port()
     env = dict(os.environ, BIMLOC_TWIN_DB=str(db), BIMLOC_TWIN_PNP=pnp)
-    command = [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "twin:app",
-        "--app-dir",
-        str(TWIN_DIR),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--workers",
-        str(workers),
-    ]
-    log = tmp / "twin.log"
-    with open(log, "wb") as out:  # the child keeps its own descriptor
-        process = subprocess.Popen(
-            command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-        )
-    service = Service("twin", f"http://127.0.0.1:{port}", process, log)
-    service.command = command
-    service.wait_healthy()
     # Every worker has loaded the keyframes and the model (BIMLOC_TWIN_PRELOAD) when it says so.
-    deadline = time.monotonic() + 120
-    while Path(log).read_text().count("Application startup complete") < workers:
-        if time.monotonic() > deadline or process.poll() is not None:
-            raise RuntimeError(f"the twin's workers did not all start; see {log}")
-        time.sleep(0.1)
-    return service
+    return start_uvicorn("twin", "twin:app", TWIN_DIR, env, tmp, workers, timeout=120)
 
 
 def start_peer(keyframes, features, tmp, workers):
     """bench/peer/serve.py under uvicorn with ``workers`` worker processes, each of which has
     extracted the keyframes' features when it reports its start-up complete."""
-    port = free_port()
     env = dict(os.environ, BIMLOC_PEER_KEYFRAMES=str(keyframes), BIMLOC_PEER_FEATURES=features)
-    command = [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "serve:app",
-        "--app-dir",
-        str(PEER_DIR),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--workers",
-        str(workers),
-    ]
-    log = tmp / "peer.log"
+    return start_uvicorn("peer", "serve:app", PEER_DIR, env, tmp, workers, timeout=600)
+
+
+def start_uvicorn(name, app, app_dir, env, tmp, workers, timeout):
+    """``app`` (module:attribute in ``app_dir``) under uvicorn with ``workers`` worker processes
+    on a free loopback port, once it answers /healthz and every worker has reported its start-up
+    complete (within ``timeout`` seconds)."""
+    port = free_port()
+    command = [sys.executable, "-m", "uvicorn", app, "--app-dir", str(app_dir)]
+    command += ["--host", "127.0.0.1", "--port", str(port), "--workers", str(workers)]
+    log = tmp / f"{name}.log"
     with open(log, "wb") as out:  # the child keeps its own descriptor
         process = subprocess.Popen(
             command, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
         )
-    service = Service("peer", f"http://127.0.0.1:{port}", process, log)
+    service = Service(name, f"http://127.0.0.1:{port}", process, log)
     service.command = command
-    service.wait_healthy(timeout=600)
-    deadline = time.monotonic() + 600
+    service.wait_healthy(timeout=timeout)
+    deadline = time.monotonic() + timeout
     while Path(log).read_text().count("Application startup complete") < workers:
         if time.monotonic() > deadline or process.poll() is not None:
-            raise RuntimeError(f"the peer's workers did not all start; see {log}")
+            raise RuntimeError(f"the {name}'s workers did not all start; see {log}")
         time.sleep(0.1)
     return service
 

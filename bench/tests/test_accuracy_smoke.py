@@ -3,32 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def service_binary() -> Path:
-    """$BIMLOC_BIN, else {$CARGO_TARGET_DIR or target}/{release,debug}/bimloc; skip without one."""
-    if os.environ.get("BIMLOC_BIN"):
-        path = Path(os.environ["BIMLOC_BIN"])
-        assert path.is_file(), f"BIMLOC_BIN={path} does not exist"
-        return path
-    target = Path(os.environ.get("CARGO_TARGET_DIR") or ROOT / "target")
-    for candidate in (target / "release" / "bimloc", target / "debug" / "bimloc"):
-        if candidate.is_file():
-            return candidate
-    pytest.skip("no bimloc binary: cargo build --bin bimloc (or set BIMLOC_BIN)")
-
-
-def test_accuracy_smoke_reports_every_query_and_the_controls_refine(tmp_path):
+def test_accuracy_smoke_reports_every_query_and_the_controls_refine(tmp_path, service_binary):
     out = tmp_path / "accuracy.json"
-    binary = service_binary()
+    binary = service_binary
     run = subprocess.run(
         [
             sys.executable,

@@ -35,21 +35,9 @@ TRUTH_M, TRUTH_DEG = 0.05, 1.0
 SERVICES = ("rust", "peer")
 
 
-def service_binary() -> Path:
-    if os.environ.get("BIMLOC_BIN"):
-        path = Path(os.environ["BIMLOC_BIN"])
-        assert path.is_file(), f"BIMLOC_BIN={path} does not exist"
-        return path
-    target = Path(os.environ.get("CARGO_TARGET_DIR") or ROOT / "target")
-    for candidate in (target / "release" / "bimloc", target / "debug" / "bimloc"):
-        if candidate.is_file():
-            return candidate
-    pytest.skip("no bimloc binary: cargo build --bin bimloc (or set BIMLOC_BIN)")
-
-
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    binary = service_binary()
+def smoke(tmp_path_factory, service_binary):
+    binary = service_binary
     if shutil.which("wrk") is None:
         pytest.skip("wrk is missing: run make setup")
     if not ORT_LIB.is_file():
