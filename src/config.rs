@@ -188,6 +188,19 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 6)]
     pub retrieval_k: usize,
 
+    /// Shortlist score: this many degrees of viewing-angle difference weigh as much as 1 m.
+    #[arg(long, env = "BIMLOC_DEGREES_PER_METRE", default_value_t = 30.0)]
+    pub degrees_per_metre: f64,
+
+    /// Shortlist: keyframes looking more than this away from the pose's direction are skipped,
+    /// degrees.
+    #[arg(long, env = "BIMLOC_MAX_VIEW_ANGLE_DEG", default_value_t = 100.0)]
+    pub max_view_angle_deg: f64,
+
+    /// Fewer pooled correspondences than this: `too_few_matches`.
+    #[arg(long, env = "BIMLOC_MIN_MATCHES", default_value_t = 20)]
+    pub min_matches: usize,
+
     /// Shortlist distance: height differences count this many times (floors are opaque).
     #[arg(long, env = "BIMLOC_VERTICAL_WEIGHT", default_value_t = 3.0)]
     pub vertical_weight: f64,
@@ -235,6 +248,27 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_GUIDED_FULL_RESOLUTION", default_value_t = true, action = clap::ArgAction::Set)]
     pub guided_full_resolution: bool,
 
+    /// Guided re-matching: rounds of re-matching and re-solving at most.
+    #[arg(long, env = "BIMLOC_GUIDED_ROUNDS", default_value_t = 4)]
+    pub guided_rounds: usize,
+
+    /// Guided re-matching, ORB: largest Hamming distance of a re-match, bits.
+    #[arg(long, env = "BIMLOC_GUIDED_MAX_DISTANCE_BITS", default_value_t = 50.0)]
+    pub guided_max_distance_bits: f32,
+
+    /// Guided re-matching, RootSIFT: largest Euclidean distance of a re-match.
+    #[arg(long, env = "BIMLOC_GUIDED_MAX_L2", default_value_t = 0.6)]
+    pub guided_max_l2: f32,
+
+    /// Refined poses need inliers in at least this many cells of a 6 x 4 grid over the photo.
+    #[arg(long, env = "BIMLOC_GUIDED_MIN_CELLS", default_value_t = 4)]
+    pub guided_min_cells: usize,
+
+    /// Refined re-matched poses need at least this share of the re-matched correspondences as
+    /// inliers (`weak_support`).
+    #[arg(long, env = "BIMLOC_GUIDED_MIN_INLIER_RATIO", default_value_t = 0.2)]
+    pub guided_min_inlier_ratio: f64,
+
     /// Guided re-matching: inliers the first pose needs to start it.
     #[arg(long, env = "BIMLOC_GUIDED_MIN_FIRST_INLIERS", default_value_t = 12)]
     pub guided_min_first_inliers: usize,
@@ -246,6 +280,9 @@ impl Default for LocalizeArgs {
         Self {
             top_k: c.top_k,
             retrieval_k: c.retrieval_k,
+            degrees_per_metre: c.degrees_per_metre,
+            max_view_angle_deg: c.max_view_angle_deg,
+            min_matches: c.min_matches,
             vertical_weight: c.vertical_weight,
             resample_photo: c.resample_photo,
             max_features: c.max_features,
@@ -257,6 +294,11 @@ impl Default for LocalizeArgs {
             guided_radius_px: c.guided.radius_px,
             guided_keyframes: c.guided.keyframes,
             guided_full_resolution: c.guided.full_resolution,
+            guided_rounds: c.guided.rounds,
+            guided_max_distance_bits: c.guided.max_distance,
+            guided_max_l2: c.guided.max_l2,
+            guided_min_cells: c.guided.min_cells,
+            guided_min_inlier_ratio: c.guided.min_inlier_ratio,
             guided_min_first_inliers: c.guided.min_first_inliers,
         }
     }
@@ -270,6 +312,9 @@ impl LocalizeArgs {
             retrieval_k: self.retrieval_k.min(64),
             max_features: self.max_features.clamp(100, 10_000),
             vertical_weight: self.vertical_weight.clamp(0.0, 100.0),
+            degrees_per_metre: self.degrees_per_metre.max(1e-3),
+            max_view_angle_deg: self.max_view_angle_deg.clamp(0.0, 180.0),
+            min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
             ..LocalizeConfig::default()
         };
@@ -281,6 +326,11 @@ impl LocalizeArgs {
         c.guided.radius_px = self.guided_radius_px.clamp(0.5, 50.0);
         c.guided.keyframes = self.guided_keyframes.min(64);
         c.guided.full_resolution = self.guided_full_resolution;
+        c.guided.rounds = self.guided_rounds.min(20);
+        c.guided.max_distance = self.guided_max_distance_bits.clamp(0.0, 256.0);
+        c.guided.max_l2 = self.guided_max_l2.clamp(0.0, 2.0);
+        c.guided.min_cells = self.guided_min_cells.min(24);
+        c.guided.min_inlier_ratio = self.guided_min_inlier_ratio.clamp(0.0, 1.0);
         c.guided.min_first_inliers = self.guided_min_first_inliers.max(6);
         c
     }
