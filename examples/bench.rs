@@ -452,10 +452,9 @@ fn candidates<'a>(index: &'a ProjectIndex, answer: &localize::Answer) -> Vec<Can
         .iter()
         .filter(|used| used.source != KeyframeSource::Guided)
         .filter_map(|used| {
-            index.keyframe(used.id).map(|keyframe| Candidate {
-                keyframe,
-                source: used.source,
-            })
+            index
+                .keyframe(used.id)
+                .map(|keyframe| Candidate::new(keyframe, used.source))
         })
         .collect()
 }

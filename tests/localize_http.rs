@@ -43,6 +43,25 @@ fn photo(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8> {
     png(&image::RgbImage::from_raw(640, 480, r.rgb).unwrap())
 }
 
+/// The photos' camera: 640x480 at a focal length of 560 pixels.
+const PHOTO_K: Intrinsics = Intrinsics {
+    fx: 560.0,
+    fy: 560.0,
+    cx: 319.5,
+    cy: 239.5,
+};
+
+/// The `intrinsics` and `prior` form fields of a localize request.
+fn intrinsics_and_prior(k: &Intrinsics, prior: &WorldFromCamera) -> Vec<(&'static str, String)> {
+    vec![
+        (
+            "intrinsics",
+            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+        ),
+        ("prior", pose_json(prior).to_string()),
+    ]
+}
+
 fn pose_json(p: &WorldFromCamera) -> Value {
     let q = p.orientation();
     let c = p.position();
@@ -93,25 +112,14 @@ async fn a_photo_with_a_prior_is_refined_stored_and_listed() {
     let room = BoxRoom::standard(21);
     project_with_keyframes(&server, &room).await;
 
-    let k = Intrinsics {
-        fx: 560.0,
-        fy: 560.0,
-        cx: 319.5,
-        cy: 239.5,
-    };
+    let k = PHOTO_K;
     let truth = BoxRoom::look(Point3::new(2.4, 1.7, 1.45), 0.9, 0.1, 0.03);
     let prior = WorldFromCamera::new(
         truth.position() + nalgebra::Vector3::new(0.5, -0.4, 0.2),
         UnitQuaternion::from_euler_angles(0.1, -0.15, 0.2) * truth.orientation(),
     );
-    let fields = [
-        (
-            "intrinsics",
-            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
-        ),
-        ("prior", pose_json(&prior).to_string()),
-        ("options", json!({"store": true}).to_string()),
-    ];
+    let mut fields = intrinsics_and_prior(&k, &prior);
+    fields.push(("options", json!({"store": true}).to_string()));
     // A client token may localize.
     let client = server.client_token.clone();
     let answer = expect_json(
@@ -239,24 +247,13 @@ async fn each_feature_kind_imports_and_localizes_over_http() {
         assert_eq!(page["feature_kind"], kind);
         assert_matches_schema(&page, "KeyframePage");
 
-        let k = Intrinsics {
-            fx: 560.0,
-            fy: 560.0,
-            cx: 319.5,
-            cy: 239.5,
-        };
+        let k = PHOTO_K;
         let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.6), 2.3, -0.1, 0.02);
         let prior = WorldFromCamera::new(
             truth.position() + nalgebra::Vector3::new(-0.4, 0.3, 0.1),
             UnitQuaternion::from_euler_angles(-0.1, 0.1, -0.12) * truth.orientation(),
         );
-        let fields = [
-            (
-                "intrinsics",
-                json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
-            ),
-            ("prior", pose_json(&prior).to_string()),
-        ];
+        let fields = intrinsics_and_prior(&k, &prior);
         let client = server.client_token.clone();
         let answer = expect_json(
             localize(&server, photo(&room, &truth, &k), &fields, Some(&client)).await,
@@ -305,20 +302,9 @@ async fn a_bad_feature_kind_and_an_unreadable_stored_config_answer_clear_errors(
         .await
         .unwrap();
     pool.close().await;
-    let k = Intrinsics {
-        fx: 560.0,
-        fy: 560.0,
-        cx: 319.5,
-        cy: 239.5,
-    };
+    let k = PHOTO_K;
     let truth = BoxRoom::look(Point3::new(2.4, 1.7, 1.45), 0.9, 0.1, 0.03);
-    let fields = [
-        (
-            "intrinsics",
-            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
-        ),
-        ("prior", pose_json(&truth).to_string()),
-    ];
+    let fields = intrinsics_and_prior(&k, &truth);
     let client = server.client_token.clone();
     let res = localize(&server, photo(&room, &truth, &k), &fields, Some(&client)).await;
     let error = expect_error(res, 409, "keyframe_set_unreadable").await;
@@ -500,12 +486,7 @@ async fn without_a_prior_the_model_gives_the_coarse_pose() {
     )
     .await;
 
-    let k = Intrinsics {
-        fx: 560.0,
-        fy: 560.0,
-        cx: 319.5,
-        cy: 239.5,
-    };
+    let k = PHOTO_K;
     let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.5), -2.0, 0.0, 0.0);
     let bytes = photo(&room, &truth, &k);
     let admin = server.admin_token.clone();

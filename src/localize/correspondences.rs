@@ -12,6 +12,8 @@
 //!   land within a few pixels of it, with no ratio test (the geometry has already removed the
 //!   competitors that make the ratio test necessary) but with a strict distance cap.
 
+use std::sync::{Arc, OnceLock};
+
 use nalgebra::{Point2, Point3};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -35,10 +37,29 @@ pub enum KeyframeSource {
 }
 
 /// A keyframe to match against, and why.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Candidate<'a> {
     pub keyframe: &'a IndexedKeyframe,
     pub source: KeyframeSource,
+    /// Its descriptors prepared for matching, once per request: the first matching and every
+    /// guided round share them (clones of a candidate share them too).
+    train: Arc<OnceLock<MatchSet>>,
+}
+
+impl<'a> Candidate<'a> {
+    pub fn new(keyframe: &'a IndexedKeyframe, source: KeyframeSource) -> Self {
+        Self {
+            keyframe,
+            source,
+            train: Arc::default(),
+        }
+    }
+
+    /// The keyframe's descriptors as the matcher takes them (packed bits, RootSIFT vectors).
+    pub fn train(&self) -> &MatchSet {
+        self.train
+            .get_or_init(|| MatchSet::new(&self.keyframe.features.descriptors))
+    }
 }
 
 /// Adds `keyframes` to `candidates` as `source`, skipping those already there.
@@ -49,7 +70,7 @@ pub fn add_candidates<'a>(
 ) {
     for keyframe in keyframes {
         if !candidates.iter().any(|c| c.keyframe.id == keyframe.id) {
-            candidates.push(Candidate { keyframe, source });
+            candidates.push(Candidate::new(keyframe, source));
         }
     }
 }
@@ -88,12 +109,10 @@ impl PhotoFeatures {
         resampled_scale: f64,
         config: &LocalizeConfig,
     ) -> Option<Result<Self, vision::VisionError>> {
-        // SIFT only: ORB is only partly scale-invariant, and the keyframes' ORB descriptors do
-        // not match the photo's at another scale (measured on the Institute: guided ORB matches
-        // at full resolution had 15-45 % inliers, and one pose 24 cm / 6.6 deg off passed).
+        // Scale-invariant descriptors only (SIFT; see `FeatureKind::is_scale_invariant`).
         if !(config.guided.enabled && config.guided.full_resolution)
             || resampled_scale >= 0.9
-            || index.kind() != crate::vision::FeatureKind::Sift
+            || !index.kind().is_scale_invariant()
         {
             return None;
         }
@@ -102,24 +121,8 @@ impl PhotoFeatures {
         let scale = (2.0 * resampled_scale).min(1.0);
         let budget =
             (config.max_features as f64 * (scale / resampled_scale).powi(2)).round() as usize;
-        if scale >= 1.0 {
-            let gray = vision::to_gray(&photo.rgb);
-            return Some(Self::from_gray(index, &gray, photo.intrinsics, 1.0, budget));
-        }
-        let (w, h) = photo.rgb.dimensions();
-        let nw = ((w as f64) * scale).round().max(1.0) as u32;
-        let nh = ((h as f64) * scale).round().max(1.0) as u32;
-        let resized =
-            image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
-        let actual = nw as f64 / w as f64;
-        let gray = vision::to_gray(&resized);
-        Some(Self::from_gray(
-            index,
-            &gray,
-            photo.intrinsics.scaled(actual),
-            actual,
-            budget,
-        ))
+        let (gray, intrinsics, actual) = gray_at(photo, scale);
+        Some(Self::from_gray(index, &gray, intrinsics, actual, budget))
     }
 
     fn from_gray(
@@ -165,6 +168,12 @@ pub fn resampled_gray(
             scale = s;
         }
     }
+    gray_at(photo, scale)
+}
+
+/// The photo in grey at `scale` (its own pixels at 1): the image, its intrinsics, and the scale
+/// the rounded size gives.
+fn gray_at(photo: &Photo, scale: f64) -> (image::GrayImage, Intrinsics, f64) {
     if scale == 1.0 {
         return (vision::to_gray(&photo.rgb), photo.intrinsics, 1.0);
     }
@@ -231,10 +240,7 @@ pub fn match_keyframes(
 ) -> Correspondences {
     let per_candidate: Vec<Vec<vision::Match>> = candidates
         .par_iter()
-        .map(|c| {
-            let train = MatchSet::new(&c.keyframe.features.descriptors);
-            vision::match_sets(&photo.set, &train, &config.matching)
-        })
+        .map(|c| vision::match_sets(&photo.set, c.train(), &config.matching))
         .collect();
     let mut out = Correspondences::default();
     for (k, (c, matches)) in candidates.iter().zip(&per_candidate).enumerate() {
@@ -332,7 +338,7 @@ pub fn guided(
         .par_iter()
         .map(|c| {
             let kf = c.keyframe;
-            let train = MatchSet::new(&kf.features.descriptors);
+            let train = c.train();
             let kf_centre = kf.world_from_camera.position();
             let mut pairs = Vec::new();
             for (j, p) in kf.features.points_in_world.iter().enumerate() {
@@ -353,7 +359,7 @@ pub fn guided(
                     if du * du + dv * dv > radius2 {
                         continue;
                     }
-                    let d = photo.set.distance(q, &train, j);
+                    let d = photo.set.distance(q, train, j);
                     if d <= cap {
                         pairs.push((q, j, d));
                     }

@@ -132,11 +132,9 @@ pub fn solve<'a>(
         }
     };
     let (mut correspondences, mut candidates) = (first, candidates);
-    // The photo features the correspondences are in: the resampled ones, then (once a guided
-    // round has succeeded) those guided re-matching uses.
-    let mut current = photo;
-    // Whether the correspondences are re-matched ones (a guided round was kept).
-    let mut rematched_kept = false;
+    // The photo features of the correspondences once a guided round was kept (else the first
+    // ones, of `photo`).
+    let mut rematched: Option<&PhotoFeatures> = None;
     if guided {
         let rematch = full.unwrap_or(photo);
         // Radii are in the resampled photo's pixels; the full-resolution one has more.
@@ -156,7 +154,7 @@ pub fn solve<'a>(
             } else {
                 config.guided.radius_px
             } * pixels;
-            let rematched = correspondences::guided(
+            let found = correspondences::guided(
                 rematch,
                 &around,
                 &solution.camera_from_world,
@@ -164,8 +162,7 @@ pub fn solve<'a>(
                 config,
             );
             result.guided_rounds = round + 1;
-            let Ok(Some(next)) = pnp(rematch, &rematched, &config.pnp, config.pnp.min_inliers)
-            else {
+            let Ok(Some(next)) = pnp(rematch, &found, &config.pnp, config.pnp.min_inliers) else {
                 break;
             };
             let previous = solution.camera_from_world.inverse();
@@ -176,9 +173,8 @@ pub fn solve<'a>(
             if next.inliers.len() < solution.inliers.len() {
                 break;
             }
-            (solution, correspondences, candidates) = (next, rematched, around);
-            current = rematch;
-            rematched_kept = true;
+            (solution, correspondences, candidates) = (next, found, around);
+            rematched = Some(rematch);
             if settled {
                 break;
             }
@@ -192,7 +188,8 @@ pub fn solve<'a>(
         result.reason = Some("too_few_inliers");
         return result;
     }
-    if rematched_kept
+    let current = rematched.unwrap_or(photo);
+    if rematched.is_some()
         && (solution.inliers.len() as f64)
             < config.guided.min_inlier_ratio * correspondences.len() as f64
     {

@@ -30,6 +30,17 @@ impl FeatureKind {
         FeatureKind::Sift
     }
 
+    /// Whether descriptors of one point at different image scales still match: SIFT's do,
+    /// ORB's only partly (its pyramid is coarse), so ORB photos are matched at the keyframes'
+    /// resolution only (measured on the Institute: ORB re-matched at the photo's 640x480 against
+    /// 320x240 keyframes had 15-45 % inliers, and one pose 24 cm / 6.6 deg off passed).
+    pub fn is_scale_invariant(self) -> bool {
+        match self {
+            Self::Orb => false,
+            Self::Sift => true,
+        }
+    }
+
     /// Bytes a stored descriptor takes.
     pub fn descriptor_bytes(self) -> usize {
         match self {
