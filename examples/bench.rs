@@ -22,6 +22,7 @@
 //! photo: PoseNet (with `--model`; ORT_DYLIB_PATH), ORB, matching against the shortlist, PnP.
 //! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_FEATURES=orb`
 //! or `sift` chooses the keyframe set's feature kind (default: the service's default);
+//! the `BIMLOC_*` variables of `serve`'s localize flags apply (`BIMLOC_PNP_SPRT=false`, ...);
 //! `BENCH_CLAHE=3` imports (and so localizes) ORB with CLAHE (`OrbConfig::clahe_clip`).
 //! Every mode calls the service's own stages (`bimloc::localize::{shortlist, correspondences,
 //! solve}`), not copies of them.
@@ -39,6 +40,19 @@ use bimloc::store;
 use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
 use bimloc::vision;
 use serde_json::json;
+
+/// The service's localize configuration, with the `BIMLOC_*` variables that `serve` reads
+/// (e.g. `BIMLOC_PNP_SPRT=false`), so a benchmark measures any configuration the service can run.
+fn localize_config() -> LocalizeConfig {
+    #[derive(clap::Parser)]
+    struct FromEnvironment {
+        #[command(flatten)]
+        localize: bimloc::config::LocalizeArgs,
+    }
+    <FromEnvironment as clap::Parser>::parse_from(["bench"])
+        .localize
+        .config()
+}
 
 fn arg(args: &[String], name: &str, default: usize) -> usize {
     args.iter()
@@ -217,8 +231,7 @@ async fn synthetic(args: &[String]) -> anyhow::Result<serde_json::Value> {
             max_pixels: 80_000_000,
             model_sha256: None,
         };
-        let (answer, _) =
-            localize::localize(Some(&index), &request, None, &LocalizeConfig::default())?;
+        let (answer, _) = localize::localize(Some(&index), &request, None, &localize_config())?;
         let t = answer.timings_ms;
         for (name, v) in [
             ("decode", t.decode),
@@ -282,8 +295,7 @@ async fn queries(args: &[String]) -> anyhow::Result<serde_json::Value> {
             max_pixels: 80_000_000,
             model_sha256: None,
         };
-        let (answer, _) =
-            localize::localize(Some(&index), &request, None, &LocalizeConfig::default())?;
+        let (answer, _) = localize::localize(Some(&index), &request, None, &localize_config())?;
         totals.push(answer.timings_ms.total);
         let estimate = answer.pose.to_pose();
         let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));
@@ -323,7 +335,7 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
     let index = IndexCache::default().get(&pool, "q").await?.expect("index");
     let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
-    let config = LocalizeConfig::default();
+    let config = localize_config();
     let mut rows = Vec::new();
     for frame in &set.frames {
         let bytes = std::fs::read(&frame.rgb)?;
@@ -763,7 +775,7 @@ async fn correspondences(args: &[String]) -> anyhow::Result<serde_json::Value> {
     );
     let repeat = arg(args, "--repeat", 5).max(1);
     let threads = arg(args, "--threads", 2);
-    let config = LocalizeConfig::default();
+    let config = localize_config();
     let work = tempfile::tempdir()?;
     let mut cases = Vec::new();
     let source;
@@ -875,7 +887,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let started_on = machine();
     let repeat = arg(args, "--repeat", 50).max(1);
     let threads = arg(args, "--threads", 2);
-    let config = LocalizeConfig::default();
+    let config = localize_config();
     let work = tempfile::tempdir()?;
     let (pool, project, bytes, given, truth, prior, source) = if flag(args, "--synthetic") {
         let frames = arg(args, "--frames", 60);

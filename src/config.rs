@@ -8,6 +8,18 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::localize::LocalizeConfig;
+use crate::vision::{PnpConfig, PnpSolver};
+
+fn parse_pnp_solver(s: &str) -> Result<PnpSolver, String> {
+    match s.trim().to_ascii_lowercase().replace('-', "_").as_str() {
+        "lambda_twist" | "lambdatwist" => Ok(PnpSolver::LambdaTwist),
+        "ap3p" => Ok(PnpSolver::Ap3p),
+        "p3p" => Ok(PnpSolver::P3p),
+        other => Err(format!(
+            "unknown PnP solver {other:?}: lambda_twist, ap3p or p3p"
+        )),
+    }
+}
 pub use crate::vision::FeatureKind;
 
 /// bimloc: visual localization of photos in a building's BIM model.
@@ -231,6 +243,28 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_MIN_INLIERS", default_value_t = 20)]
     pub min_inliers: usize,
 
+    /// PnP minimal solver: `lambda_twist` (native), or OpenCV's `ap3p` or `p3p` (slower; for
+    /// comparison).
+    #[arg(long, env = "BIMLOC_PNP_SOLVER", default_value = "lambda_twist", value_parser = parse_pnp_solver)]
+    pub pnp_solver: PnpSolver,
+
+    /// PnP-RANSAC draws its samples in order of match quality (PROSAC) (`true` or `false`).
+    #[arg(long, env = "BIMLOC_PNP_PROSAC", default_value_t = true, action = clap::ArgAction::Set)]
+    pub pnp_prosac: bool,
+
+    /// PnP-RANSAC drops hypotheses by a sequential probability ratio test (`true` or `false`).
+    #[arg(long, env = "BIMLOC_PNP_SPRT", default_value_t = true, action = clap::ArgAction::Set)]
+    pub pnp_sprt: bool,
+
+    /// PnP-RANSAC gives up after this many samples (0: never) when no hypothesis has reached
+    /// `--pnp-give-up-fraction` of the inliers needed.
+    #[arg(long, env = "BIMLOC_PNP_GIVE_UP_AFTER", default_value_t = PnpConfig::default().give_up_after)]
+    pub pnp_give_up_after: usize,
+
+    /// See `--pnp-give-up-after`.
+    #[arg(long, env = "BIMLOC_PNP_GIVE_UP_FRACTION", default_value_t = PnpConfig::default().give_up_fraction)]
+    pub pnp_give_up_fraction: f64,
+
     /// Guided re-matching after the first pose (`true` or `false`).
     #[arg(long, env = "BIMLOC_GUIDED", default_value_t = true, action = clap::ArgAction::Set)]
     pub guided: bool,
@@ -290,6 +324,11 @@ impl Default for LocalizeArgs {
             pnp_threshold_px: c.pnp.reprojection_threshold_px,
             pnp_iterations: c.pnp.iterations,
             min_inliers: c.pnp.min_inliers,
+            pnp_solver: c.pnp.solver,
+            pnp_prosac: c.pnp.prosac,
+            pnp_sprt: c.pnp.sprt,
+            pnp_give_up_after: c.pnp.give_up_after,
+            pnp_give_up_fraction: c.pnp.give_up_fraction,
             guided: c.guided.enabled,
             guided_radius_px: c.guided.radius_px,
             guided_keyframes: c.guided.keyframes,
@@ -322,6 +361,11 @@ impl LocalizeArgs {
         c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);
         c.pnp.iterations = self.pnp_iterations.max(1);
         c.pnp.min_inliers = self.min_inliers.max(6);
+        c.pnp.solver = self.pnp_solver;
+        c.pnp.prosac = self.pnp_prosac;
+        c.pnp.sprt = self.pnp_sprt;
+        c.pnp.give_up_after = self.pnp_give_up_after;
+        c.pnp.give_up_fraction = self.pnp_give_up_fraction.clamp(0.0, 1.0);
         c.guided.enabled = self.guided;
         c.guided.radius_px = self.guided_radius_px.clamp(0.5, 50.0);
         c.guided.keyframes = self.guided_keyframes.min(64);

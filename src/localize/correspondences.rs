@@ -210,6 +210,9 @@ pub struct Correspondences {
     /// In the resampled photo's pixels.
     pub uv_in_image: Vec<Point2<f64>>,
     pub origin: Vec<Origin>,
+    /// How distinctive each match is, lower is better (Lowe's ratio for the first matching,
+    /// the descriptor distance over its cap for guided matches): PROSAC's order.
+    pub quality: Vec<f32>,
     /// Matches per candidate, in candidate order.
     pub matches_per_candidate: Vec<usize>,
 }
@@ -223,12 +226,13 @@ impl Correspondences {
         self.points_in_world.is_empty()
     }
 
-    fn push(&mut self, photo: &PhotoFeatures, kf: &IndexedKeyframe, origin: Origin) {
+    fn push(&mut self, photo: &PhotoFeatures, kf: &IndexedKeyframe, origin: Origin, quality: f32) {
         let [u, v] = photo.features.keypoints[origin.query].uv_in_image;
         self.uv_in_image.push(Point2::new(u as f64, v as f64));
         self.points_in_world
             .push(kf.features.points_in_world[origin.train]);
         self.origin.push(origin);
+        self.quality.push(quality);
     }
 }
 
@@ -250,7 +254,7 @@ pub fn match_keyframes(
                 query: m.query,
                 train: m.train,
             };
-            out.push(photo, c.keyframe, origin);
+            out.push(photo, c.keyframe, origin, m.ratio);
         }
         out.matches_per_candidate.push(matches.len());
     }
@@ -382,14 +386,19 @@ pub fn guided(
         ..Default::default()
     };
     for (q, b) in best.into_iter().enumerate() {
-        if let Some((_, ci, j)) = b {
+        if let Some((d, ci, j)) = b {
             out.matches_per_candidate[ci] += 1;
             let origin = Origin {
                 candidate: ci,
                 query: q,
                 train: j,
             };
-            out.push(photo, candidates[ci].keyframe, origin);
+            out.push(
+                photo,
+                candidates[ci].keyframe,
+                origin,
+                d / cap.max(f32::MIN_POSITIVE),
+            );
         }
     }
     out

@@ -81,9 +81,10 @@ fn pnp(
         min_inliers,
         ..*config
     };
-    vision::solve_pnp_ransac(
+    vision::solve_pnp_ranked(
         &correspondences.points_in_world,
         &correspondences.uv_in_image,
+        Some(&correspondences.quality),
         &photo.intrinsics,
         &config,
     )

@@ -51,6 +51,8 @@ pub struct Match {
     pub train: usize,
     /// Hamming distance in bits (ORB), Euclidean distance of RootSIFT vectors (SIFT).
     pub distance: f32,
+    /// Lowe's ratio: the distance over the second-nearest one's (lower is more distinctive).
+    pub ratio: f32,
 }
 
 /// Descriptors in the form the matcher works on: packed bits (ORB) or unit RootSIFT vectors.
@@ -253,6 +255,7 @@ pub fn match_root_sift(query: &RootSift, train: &RootSift, config: &MatchConfig)
                 query: qi,
                 train: ti as usize,
                 distance: best_l2,
+                ratio: best_l2 / second_l2.max(f32::MIN_POSITIVE),
             })
         })
         .collect()
@@ -348,6 +351,7 @@ pub fn match_packed(
                 query: qi,
                 train: ti as usize,
                 distance: best_f,
+                ratio: best_f / second_f.max(1.0),
             })
         })
         .collect()

@@ -16,7 +16,10 @@ pub use matching::{
     match_packed, match_root_sift, match_sets, pack,
 };
 pub use orb::{OrbConfig, extract_orb};
-pub use pnp::{PnpConfig, PnpSolution, PnpSolver, reprojection_errors, solve_pnp_ransac};
+pub use pnp::{
+    PnpConfig, PnpSolution, PnpSolver, PnpStop, reprojection_errors, solve_pnp_ranked,
+    solve_pnp_ransac,
+};
 pub use sift::{SiftConfig, extract_sift};
 
 /// An error from OpenCV, with its message.

@@ -1,0 +1,143 @@
+//! Levenberg-Marquardt on the reprojection error of a pose, natively: the local optimisation
+//! inside RANSAC and the final fit. The pose is updated on the left,
+//! `R <- exp([ω]x) R`, `t <- t + δt`, so that a point's camera coordinates `q = R p + t` move
+//! by `ω x (q - t) + δt`; the residual is the pixel error of the pinhole projection (OpenCV
+//! axes, no distortion).
+
+use nalgebra::{Matrix3, Matrix6, Point2, Point3, Rotation3, Vector3, Vector6};
+
+use crate::geometry::Intrinsics;
+
+/// Sum of squared pixel errors of `subset`, and whether every point is in front.
+fn cost(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    k: &Intrinsics,
+    points: &[Point3<f64>],
+    uv: &[Point2<f64>],
+    subset: &[usize],
+) -> f64 {
+    let mut sum = 0.0;
+    for &i in subset {
+        let q = rotation * points[i].coords + translation;
+        if q.z <= 1e-9 {
+            return f64::INFINITY;
+        }
+        let du = k.fx * q.x / q.z + k.cx - uv[i].x;
+        let dv = k.fy * q.y / q.z + k.cy - uv[i].y;
+        sum += du * du + dv * dv;
+    }
+    sum
+}
+
+/// Refines `(rotation, translation)` on the correspondences `subset` by Levenberg-Marquardt,
+/// at most `iterations` steps; returns the input when it cannot improve it.
+pub fn refine_lm(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    k: &Intrinsics,
+    points: &[Point3<f64>],
+    uv: &[Point2<f64>],
+    subset: &[usize],
+    iterations: usize,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    let (mut r, mut t) = (*rotation, *translation);
+    if subset.len() < 3 {
+        return (r, t);
+    }
+    let mut current = cost(&r, &t, k, points, uv, subset);
+    if !current.is_finite() {
+        return (r, t);
+    }
+    let mut damping = 1e-4;
+    for _ in 0..iterations {
+        let mut jtj = Matrix6::<f64>::zeros();
+        let mut jtr = Vector6::<f64>::zeros();
+        for &i in subset {
+            let rp = r * points[i].coords;
+            let q = rp + t;
+            let iz = 1.0 / q.z;
+            let (x, y) = (q.x * iz, q.y * iz);
+            let ru = k.fx * x + k.cx - uv[i].x;
+            let rv = k.fy * y + k.cy - uv[i].y;
+            // d(u, v) / dq
+            let du = Vector3::new(k.fx * iz, 0.0, -k.fx * x * iz);
+            let dv = Vector3::new(0.0, k.fy * iz, -k.fy * y * iz);
+            // dq/dω = -[rp]x, so d/dω = rp x d(u,v)/dq; dq/dδt = I.
+            let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
+            let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
+            jtj += ju * ju.transpose() + jv * jv.transpose();
+            jtr += ju * ru + jv * rv;
+        }
+        let mut improved = false;
+        for _ in 0..8 {
+            let mut a = jtj;
+            for d in 0..6 {
+                a[(d, d)] += damping * (jtj[(d, d)] + 1e-9);
+            }
+            let Some(step) = a.cholesky().map(|c| c.solve(&(-jtr))) else {
+                damping *= 10.0;
+                continue;
+            };
+            let omega = Vector3::new(step[0], step[1], step[2]);
+            let dt = Vector3::new(step[3], step[4], step[5]);
+            let r_next = Rotation3::from_scaled_axis(omega).into_inner() * r;
+            let t_next = t + dt;
+            let next = cost(&r_next, &t_next, k, points, uv, subset);
+            if next < current {
+                let converged = (current - next) <= 1e-12 * current || step.amax() < 1e-12;
+                (r, t, current) = (r_next, t_next, next);
+                damping = (damping * 0.1).max(1e-10);
+                improved = !converged;
+                break;
+            }
+            damping *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    // Keep the rotation orthonormal after many small updates.
+    let r = Rotation3::from_matrix(&r).into_inner();
+    (r, t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::Rng;
+
+    /// From a pose 5 cm / 2 deg off, LM on 100 noise-free points converges to the truth.
+    #[test]
+    fn converges_to_the_truth_from_a_nearby_pose() {
+        let k = Intrinsics {
+            fx: 400.0,
+            fy: 400.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
+        let mut rng = Rng::new(5);
+        let rotation = Rotation3::from_euler_angles(0.3, -0.2, 1.0).into_inner();
+        let translation = Vector3::new(0.5, -0.3, 2.0);
+        let mut points = Vec::new();
+        let mut uv = Vec::new();
+        for _ in 0..100 {
+            let q = Vector3::new(
+                rng.range(-2.0, 2.0),
+                rng.range(-1.5, 1.5),
+                rng.range(2.0, 8.0),
+            );
+            points.push(Point3::from(rotation.transpose() * (q - translation)));
+            uv.push(Point2::new(
+                k.fx * q.x / q.z + k.cx,
+                k.fy * q.y / q.z + k.cy,
+            ));
+        }
+        let subset: Vec<usize> = (0..100).collect();
+        let off_r = Rotation3::from_euler_angles(0.02, 0.01, -0.03).into_inner() * rotation;
+        let off_t = translation + Vector3::new(0.05, -0.02, 0.03);
+        let (r, t) = refine_lm(&off_r, &off_t, &k, &points, &uv, &subset, 30);
+        assert!((r - rotation).amax() < 1e-9, "{}", (r - rotation).amax());
+        assert!((t - translation).amax() < 1e-9);
+    }
+}
