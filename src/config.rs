@@ -256,6 +256,10 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PNP_SPRT", default_value_t = true, action = clap::ArgAction::Set)]
     pub pnp_sprt: bool,
 
+    /// PnP's final fit on the inliers: Cauchy loss with this scale, pixels (0: least squares).
+    #[arg(long, env = "BIMLOC_PNP_FINAL_LOSS_SCALE_PX", default_value_t = PnpConfig::default().final_loss_scale_px.unwrap_or(0.0))]
+    pub pnp_final_loss_scale_px: f64,
+
     /// PnP-RANSAC gives up after this many samples (0: never) when no hypothesis has reached
     /// `--pnp-give-up-fraction` of the inliers needed.
     #[arg(long, env = "BIMLOC_PNP_GIVE_UP_AFTER", default_value_t = PnpConfig::default().give_up_after)]
@@ -327,6 +331,7 @@ impl Default for LocalizeArgs {
             pnp_solver: c.pnp.solver,
             pnp_prosac: c.pnp.prosac,
             pnp_sprt: c.pnp.sprt,
+            pnp_final_loss_scale_px: c.pnp.final_loss_scale_px.unwrap_or(0.0),
             pnp_give_up_after: c.pnp.give_up_after,
             pnp_give_up_fraction: c.pnp.give_up_fraction,
             guided: c.guided.enabled,
@@ -364,6 +369,8 @@ impl LocalizeArgs {
         c.pnp.solver = self.pnp_solver;
         c.pnp.prosac = self.pnp_prosac;
         c.pnp.sprt = self.pnp_sprt;
+        c.pnp.final_loss_scale_px =
+            (self.pnp_final_loss_scale_px > 0.0).then(|| self.pnp_final_loss_scale_px.min(50.0));
         c.pnp.give_up_after = self.pnp_give_up_after;
         c.pnp.give_up_fraction = self.pnp_give_up_fraction.clamp(0.0, 1.0);
         c.guided.enabled = self.guided;

@@ -308,24 +308,20 @@ pub fn refine(
             return Refinement::failed("features_failed");
         }
     };
-    let mut features_ms = ms(started);
-    // The full-resolution features (for guided re-matching) are extracted while the resampled
-    // ones are matched.
-    let ((full, full_ms), (candidates, first, matching_ms)) = rayon::join(
-        || {
-            let started = Instant::now();
-            let full =
-                PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config);
-            (full, ms(started))
-        },
-        || {
-            let started = Instant::now();
-            let candidates = candidates(index, &resampled, coarse, config);
-            let first = correspondences::match_keyframes(&resampled, &candidates, config);
-            (candidates, first, ms(started))
-        },
-    );
-    let full = match full {
+    let features_ms = ms(started);
+    let started = Instant::now();
+    let candidates = candidates(index, &resampled, coarse, config);
+    let first = correspondences::match_keyframes(&resampled, &candidates, config);
+    let matching_ms = ms(started);
+    // The full-resolution features (for guided re-matching of SIFT sets) only once a first pose
+    // is found: a photo that will not localize does not pay for them. OpenCV's SIFT uses both
+    // cores, so extracting them beside the matching gained nothing on 2 cores.
+    let full = || match PhotoFeatures::extract_full_resolution(
+        index,
+        photo,
+        resampled.scale,
+        config,
+    ) {
         Some(Ok(f)) => Some(f),
         Some(Err(e)) => {
             tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo");
@@ -333,9 +329,8 @@ pub fn refine(
         }
         None => None,
     };
-    features_ms += full_ms;
-    let mut result = solve::solve(index, &resampled, full.as_ref(), candidates, first, config);
-    result.features_ms = features_ms;
+    let mut result = solve::solve(index, &resampled, full, candidates, first, config);
+    result.features_ms += features_ms;
     result.matching_ms = matching_ms;
     result
 }

@@ -91,13 +91,14 @@ fn pnp(
 }
 
 /// Solves the photo's pose from the first correspondences against `candidates` (features of
-/// `photo`), re-matches with it (when `guided.enabled`; against `full`, the photo's features
-/// at its own resolution, when given), and checks the result (see the module docs).
-/// `features_ms` and `matching_ms` are left 0 for the caller.
+/// `photo`), re-matches with it (when `guided.enabled`; against the photo's features at its own
+/// resolution when `full` gives them: it is called once, after a first pose is found), and
+/// checks the result (see the module docs). `features_ms` counts only `full`'s time, and
+/// `matching_ms` is left 0, for the caller.
 pub fn solve<'a>(
     index: &'a ProjectIndex,
     photo: &PhotoFeatures,
-    full: Option<&PhotoFeatures>,
+    full: impl FnOnce() -> Option<PhotoFeatures>,
     candidates: Vec<Candidate<'a>>,
     first: Correspondences,
     config: &LocalizeConfig,
@@ -136,8 +137,16 @@ pub fn solve<'a>(
     // The photo features of the correspondences once a guided round was kept (else the first
     // ones, of `photo`).
     let mut rematched: Option<&PhotoFeatures> = None;
+    let full = if guided {
+        let started = Instant::now();
+        let full = full();
+        result.features_ms = ms(started);
+        full
+    } else {
+        None
+    };
     if guided {
-        let rematch = full.unwrap_or(photo);
+        let rematch = full.as_ref().unwrap_or(photo);
         // Radii are in the resampled photo's pixels; the full-resolution one has more.
         let pixels = rematch.scale / photo.scale;
         let started = Instant::now();

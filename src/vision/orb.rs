@@ -124,41 +124,80 @@ pub(super) fn detect_spread_describe<const N: usize>(
     let mut detected: Vector<KeyPoint> = Vector::new();
     detector.detect_def(image, &mut detected)?;
     let kept = spread_over_grid(&detected, width, height, max_features, grid);
-    let mut keypoints: Vector<KeyPoint> = kept.into_iter().collect();
+    let mut keypoints: Vector<KeyPoint> = kept
+        .iter()
+        .map(|&i| detected.get(i))
+        .collect::<Result<_, _>>()?;
     let mut descriptors = Mat::default();
     detector.compute(image, &mut keypoints, &mut descriptors)?;
-    let mut out = Vec::with_capacity(keypoints.len());
-    for i in 0..keypoints.len() {
+    let rows: Vec<usize> = (0..keypoints.len()).collect();
+    Ok((
+        keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
+        descriptor_rows::<N>(&descriptors, &rows)?,
+    ))
+}
+
+/// As [`detect_spread_describe`], but detecting and describing in one pass (one scale space
+/// instead of two: SIFT's `compute` builds its Gaussian pyramid again), then keeping the spread
+/// keypoints' descriptors. Cheaper when most detected keypoints are kept.
+pub(super) fn detect_describe_spread<const N: usize>(
+    detector: &mut impl opencv::features2d::Feature2DTrait,
+    image: &Mat,
+    max_features: usize,
+    grid: (u32, u32),
+) -> Result<(Vec<Keypoint>, Vec<[u8; N]>), VisionError> {
+    let (width, height) = (image.cols().max(0) as u32, image.rows().max(0) as u32);
+    let mut detected: Vector<KeyPoint> = Vector::new();
+    let mut descriptors = Mat::default();
+    detector.detect_and_compute(
+        image,
+        &Mat::default(),
+        &mut detected,
+        &mut descriptors,
+        false,
+    )?;
+    let kept = spread_over_grid(&detected, width, height, max_features, grid);
+    let keypoints = kept
+        .iter()
+        .map(|&i| detected.get(i).map(|kp| Keypoint::from_cv(&kp)))
+        .collect::<Result<_, _>>()?;
+    Ok((keypoints, descriptor_rows::<N>(&descriptors, &kept)?))
+}
+
+/// The `rows` of a `CV_8U` descriptor matrix as arrays.
+fn descriptor_rows<const N: usize>(
+    descriptors: &Mat,
+    rows: &[usize],
+) -> Result<Vec<[u8; N]>, VisionError> {
+    let mut out = Vec::with_capacity(rows.len());
+    for &i in rows {
         let row = descriptors.at_row::<u8>(i as i32)?;
         let mut descriptor = [0u8; N];
         descriptor.copy_from_slice(&row[..N]);
         out.push(descriptor);
     }
-    Ok((
-        keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
-        out,
-    ))
+    Ok(out)
 }
 
 /// Keeps at most `max_features` keypoints, an equal share per cell of a `cols x rows` grid by
-/// response, handing the share of sparse cells to the others.
+/// response, handing the share of sparse cells to the others: their indices in `detected`.
 fn spread_over_grid(
     detected: &Vector<KeyPoint>,
     width: u32,
     height: u32,
     max_features: usize,
     (cols, rows): (u32, u32),
-) -> Vec<KeyPoint> {
+) -> Vec<usize> {
     let (cols, rows) = (cols.max(1), rows.max(1));
-    let mut buckets: Vec<Vec<KeyPoint>> = vec![Vec::new(); (cols * rows) as usize];
-    for kp in detected.iter() {
+    let mut buckets: Vec<Vec<(f32, usize)>> = vec![Vec::new(); (cols * rows) as usize];
+    for (i, kp) in detected.iter().enumerate() {
         let pt = kp.pt();
         let col = ((pt.x / width as f32 * cols as f32).max(0.0) as u32).min(cols - 1);
         let row = ((pt.y / height as f32 * rows as f32).max(0.0) as u32).min(rows - 1);
-        buckets[(row * cols + col) as usize].push(kp);
+        buckets[(row * cols + col) as usize].push((kp.response(), i));
     }
     for bucket in &mut buckets {
-        bucket.sort_by(|a, b| b.response().total_cmp(&a.response()));
+        bucket.sort_by(|a, b| b.0.total_cmp(&a.0));
     }
     // Round-robin by rank: every cell's best first, then every cell's second, ...
     let mut kept = Vec::with_capacity(max_features);
@@ -166,9 +205,9 @@ fn spread_over_grid(
     while kept.len() < max_features {
         let mut any = false;
         for bucket in &buckets {
-            if let Some(kp) = bucket.get(rank) {
+            if let Some(&(_, i)) = bucket.get(rank) {
                 any = true;
-                kept.push(kp.clone());
+                kept.push(i);
                 if kept.len() == max_features {
                     break;
                 }

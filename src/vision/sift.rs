@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::VisionError;
 use super::features::{Descriptors, FeatureKind, Features};
-use super::orb::detect_spread_describe;
+use super::orb::detect_describe_spread;
 
 /// SIFT extraction settings (OpenCV `SIFT::create` parameters plus the grid).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,12 +81,12 @@ pub fn extract_sift(gray: &image::GrayImage, config: &SiftConfig) -> Result<Feat
         config.sigma,
         opencv::core::CV_8U,
     )?;
-    let (keypoints, descriptors) = detect_spread_describe::<128>(
-        &mut sift,
-        &image,
-        config.max_features,
-        (config.grid_cols, config.grid_rows),
-    )?;
+    let grid = (config.grid_cols, config.grid_rows);
+    // One pass: SIFT's `compute` on given keypoints builds the whole scale space again, which
+    // costs more than describing the detected keypoints that the grid then drops (measured on
+    // an Institute photo: the same features, 20 % less time at 640x480).
+    let (keypoints, descriptors) =
+        detect_describe_spread::<128>(&mut sift, &image, config.max_features, grid)?;
     Ok(Features {
         keypoints,
         descriptors: Descriptors::Sift(descriptors),

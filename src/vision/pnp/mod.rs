@@ -67,6 +67,9 @@ pub struct PnpConfig {
     pub prosac: bool,
     /// Drop hypotheses by a sequential probability ratio test instead of scoring every point.
     pub sprt: bool,
+    /// The final fit's loss on the inliers: Cauchy with this scale, pixels, or least squares
+    /// (`None`).
+    pub final_loss_scale_px: Option<f64>,
     /// After this many samples (0: never) ...
     pub give_up_after: usize,
     /// ... without a hypothesis of `give_up_fraction * min_inliers` inliers, stop: no pose.
@@ -84,6 +87,7 @@ impl Default for PnpConfig {
             refine: true,
             prosac: true,
             sprt: true,
+            final_loss_scale_px: None,
             give_up_after: 0,
             give_up_fraction: 0.5,
         }
@@ -197,7 +201,13 @@ impl Problem<'_> {
         (0..self.len()).filter(|&i| self.is_inlier(h, i)).collect()
     }
 
-    fn refine(&self, h: &Hypothesis, subset: &[usize], iterations: usize) -> Hypothesis {
+    fn refine(
+        &self,
+        h: &Hypothesis,
+        subset: &[usize],
+        iterations: usize,
+        loss: refine::Loss,
+    ) -> Hypothesis {
         let (rotation, translation) = refine::refine_lm(
             &h.rotation,
             &h.translation,
@@ -206,6 +216,7 @@ impl Problem<'_> {
             &self.uv,
             subset,
             iterations,
+            loss,
         );
         Hypothesis {
             rotation,
@@ -631,7 +642,7 @@ fn search(
             if config.refine {
                 // Local optimisation: refit on the inliers, rescore, keep while it improves.
                 for _ in 0..3 {
-                    let refit = problem.refine(&h, &inliers, 10);
+                    let refit = problem.refine(&h, &inliers, 10, refine::Loss::Squared);
                     let more = problem.inliers(&refit);
                     if more.len() < inliers.len() {
                         break;
@@ -665,13 +676,17 @@ fn search(
     if stopped == PnpStop::GaveUp {
         return nothing(t, stopped);
     }
+    let final_loss = match config.final_loss_scale_px {
+        Some(s) if s > 0.0 => refine::Loss::Cauchy(s),
+        _ => refine::Loss::Squared,
+    };
     if config.refine {
         // The final fit: LM and rescoring until the inlier set stops changing. The local
         // optimisation above stops at three rounds while the count grows; measured on the
         // bench's pooled correspondences (bench/pnp), 7 of 120 synthetic photos then stayed
         // 5-8 cm off with fewer inliers than the truth has, and converging fixed every one.
         for _ in 0..10 {
-            let refit = problem.refine(&h, &inliers, 30);
+            let refit = problem.refine(&h, &inliers, 30, final_loss);
             let more = problem.inliers(&refit);
             if more.len() < inliers.len() {
                 break;

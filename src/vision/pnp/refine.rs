@@ -8,7 +8,34 @@ use nalgebra::{Matrix3, Matrix6, Point2, Point3, Rotation3, Vector3, Vector6};
 
 use crate::geometry::Intrinsics;
 
-/// Sum of squared pixel errors of `subset`, and whether every point is in front.
+/// The loss on a correspondence's squared pixel error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Loss {
+    /// Least squares.
+    Squared,
+    /// Cauchy, `s² ln(1 + r²/s²)` with scale `s` pixels: errors beyond `s` weigh less and less,
+    /// so a few wrong or badly lifted correspondences among the inliers pull the pose less.
+    Cauchy(f64),
+}
+
+impl Loss {
+    fn value(self, r2: f64) -> f64 {
+        match self {
+            Self::Squared => r2,
+            Self::Cauchy(s) => s * s * (r2 / (s * s)).ln_1p(),
+        }
+    }
+
+    /// The weight of iteratively reweighted least squares: d loss / d r².
+    fn weight(self, r2: f64) -> f64 {
+        match self {
+            Self::Squared => 1.0,
+            Self::Cauchy(s) => 1.0 / (1.0 + r2 / (s * s)),
+        }
+    }
+}
+
+/// The loss summed over `subset`; infinite when a point is behind the camera.
 fn cost(
     rotation: &Matrix3<f64>,
     translation: &Vector3<f64>,
@@ -16,6 +43,7 @@ fn cost(
     points: &[Point3<f64>],
     uv: &[Point2<f64>],
     subset: &[usize],
+    loss: Loss,
 ) -> f64 {
     let mut sum = 0.0;
     for &i in subset {
@@ -25,13 +53,15 @@ fn cost(
         }
         let du = k.fx * q.x / q.z + k.cx - uv[i].x;
         let dv = k.fy * q.y / q.z + k.cy - uv[i].y;
-        sum += du * du + dv * dv;
+        sum += loss.value(du * du + dv * dv);
     }
     sum
 }
 
-/// Refines `(rotation, translation)` on the correspondences `subset` by Levenberg-Marquardt,
-/// at most `iterations` steps; returns the input when it cannot improve it.
+/// Refines `(rotation, translation)` on the correspondences `subset` by Levenberg-Marquardt
+/// (reweighted for a robust `loss`), at most `iterations` steps; returns the input when it
+/// cannot improve it.
+#[allow(clippy::too_many_arguments)]
 pub fn refine_lm(
     rotation: &Matrix3<f64>,
     translation: &Vector3<f64>,
@@ -40,12 +70,13 @@ pub fn refine_lm(
     uv: &[Point2<f64>],
     subset: &[usize],
     iterations: usize,
+    loss: Loss,
 ) -> (Matrix3<f64>, Vector3<f64>) {
     let (mut r, mut t) = (*rotation, *translation);
     if subset.len() < 3 {
         return (r, t);
     }
-    let mut current = cost(&r, &t, k, points, uv, subset);
+    let mut current = cost(&r, &t, k, points, uv, subset, loss);
     if !current.is_finite() {
         return (r, t);
     }
@@ -66,8 +97,9 @@ pub fn refine_lm(
             // dq/dω = -[rp]x, so d/dω = rp x d(u,v)/dq; dq/dδt = I.
             let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
             let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
-            jtj += ju * ju.transpose() + jv * jv.transpose();
-            jtr += ju * ru + jv * rv;
+            let w = loss.weight(ru * ru + rv * rv);
+            jtj += (ju * ju.transpose() + jv * jv.transpose()) * w;
+            jtr += (ju * ru + jv * rv) * w;
         }
         let mut improved = false;
         for _ in 0..8 {
@@ -83,7 +115,7 @@ pub fn refine_lm(
             let dt = Vector3::new(step[3], step[4], step[5]);
             let r_next = Rotation3::from_scaled_axis(omega).into_inner() * r;
             let t_next = t + dt;
-            let next = cost(&r_next, &t_next, k, points, uv, subset);
+            let next = cost(&r_next, &t_next, k, points, uv, subset, loss);
             if next < current {
                 let converged = (current - next) <= 1e-12 * current || step.amax() < 1e-12;
                 (r, t, current) = (r_next, t_next, next);
@@ -136,8 +168,93 @@ mod tests {
         let subset: Vec<usize> = (0..100).collect();
         let off_r = Rotation3::from_euler_angles(0.02, 0.01, -0.03).into_inner() * rotation;
         let off_t = translation + Vector3::new(0.05, -0.02, 0.03);
-        let (r, t) = refine_lm(&off_r, &off_t, &k, &points, &uv, &subset, 30);
+        let (r, t) = refine_lm(&off_r, &off_t, &k, &points, &uv, &subset, 30, Loss::Squared);
         assert!((r - rotation).amax() < 1e-9, "{}", (r - rotation).amax());
         assert!((t - translation).amax() < 1e-9);
+    }
+
+    /// On 200 noisy points (1 px), the same least-squares minimum as OpenCV's
+    /// `solvePnPRefineLM` from the same start: within 1e-6 m and 1e-6 rad.
+    #[test]
+    fn reaches_the_same_minimum_as_opencv() {
+        use opencv::core::{Mat, Point2d, Point3d, TermCriteria, TermCriteria_Type, Vector};
+        use opencv::prelude::*;
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
+        let mut rng = Rng::new(9);
+        let rotation = Rotation3::from_euler_angles(-1.4, 0.1, 2.0).into_inner();
+        let translation = Vector3::new(1.0, 2.0, 5.0);
+        let (mut points, mut uv) = (Vec::new(), Vec::new());
+        for _ in 0..200 {
+            let q = Vector3::new(
+                rng.range(-3.0, 3.0),
+                rng.range(-2.0, 2.0),
+                rng.range(2.0, 9.0),
+            );
+            points.push(Point3::from(rotation.transpose() * (q - translation)));
+            uv.push(Point2::new(
+                k.fx * q.x / q.z + k.cx + rng.normal(),
+                k.fy * q.y / q.z + k.cy + rng.normal(),
+            ));
+        }
+        let subset: Vec<usize> = (0..200).collect();
+        let start_r = Rotation3::from_euler_angles(0.01, -0.02, 0.01).into_inner() * rotation;
+        let start_t = translation + Vector3::new(0.03, 0.02, -0.04);
+        let (r, t) = refine_lm(
+            &start_r,
+            &start_t,
+            &k,
+            &points,
+            &uv,
+            &subset,
+            50,
+            Loss::Squared,
+        );
+
+        let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
+        let image: Vector<Point2d> = uv.iter().map(|p| Point2d::new(p.x, p.y)).collect();
+        let km = Mat::from_slice_2d(&k.matrix()).unwrap();
+        let sr = Rotation3::from_matrix_unchecked(start_r).scaled_axis();
+        let mut rvec = Mat::from_slice_2d(&[[sr.x], [sr.y], [sr.z]]).unwrap();
+        let mut tvec = Mat::from_slice_2d(&[[start_t.x], [start_t.y], [start_t.z]]).unwrap();
+        let criteria = TermCriteria::new(
+            TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+            50,
+            1e-12,
+        )
+        .unwrap();
+        opencv::calib3d::solve_pnp_refine_lm(
+            &object,
+            &image,
+            &km,
+            &Mat::default(),
+            &mut rvec,
+            &mut tvec,
+            criteria,
+        )
+        .unwrap();
+        let cv_r = Rotation3::from_scaled_axis(Vector3::new(
+            *rvec.at::<f64>(0).unwrap(),
+            *rvec.at::<f64>(1).unwrap(),
+            *rvec.at::<f64>(2).unwrap(),
+        ));
+        let cv_t = Vector3::new(
+            *tvec.at::<f64>(0).unwrap(),
+            *tvec.at::<f64>(1).unwrap(),
+            *tvec.at::<f64>(2).unwrap(),
+        );
+        let angle = (Rotation3::from_matrix_unchecked(r) * cv_r.inverse()).angle();
+        assert!(angle < 1e-6, "rotation {angle} rad apart");
+        assert!(
+            (t - cv_t).norm() < 1e-6,
+            "translation {} m apart",
+            (t - cv_t).norm()
+        );
+        // Both moved off the noise-free truth by the same noise, not to it.
+        assert!((t - translation).norm() > 1e-5);
     }
 }
