@@ -286,6 +286,15 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_GUIDED_FULL_RESOLUTION", default_value_t = true, action = clap::ArgAction::Set)]
     pub guided_full_resolution: bool,
 
+    /// Guided re-matching at the photo's own resolution: at most this many times the resampled
+    /// photo's resolution.
+    #[arg(
+        long,
+        env = "BIMLOC_GUIDED_FULL_RESOLUTION_SCALE",
+        default_value_t = 2.0
+    )]
+    pub guided_full_resolution_scale: f64,
+
     /// Guided re-matching: rounds of re-matching and re-solving at most.
     #[arg(long, env = "BIMLOC_GUIDED_ROUNDS", default_value_t = 4)]
     pub guided_rounds: usize,
@@ -338,6 +347,7 @@ impl Default for LocalizeArgs {
             guided_radius_px: c.guided.radius_px,
             guided_keyframes: c.guided.keyframes,
             guided_full_resolution: c.guided.full_resolution,
+            guided_full_resolution_scale: c.guided.full_resolution_scale,
             guided_rounds: c.guided.rounds,
             guided_max_distance_bits: c.guided.max_distance,
             guided_max_l2: c.guided.max_l2,
@@ -377,6 +387,7 @@ impl LocalizeArgs {
         c.guided.radius_px = self.guided_radius_px.clamp(0.5, 50.0);
         c.guided.keyframes = self.guided_keyframes.min(64);
         c.guided.full_resolution = self.guided_full_resolution;
+        c.guided.full_resolution_scale = self.guided_full_resolution_scale.clamp(1.0, 8.0);
         c.guided.rounds = self.guided_rounds.min(20);
         c.guided.max_distance = self.guided_max_distance_bits.clamp(0.0, 256.0);
         c.guided.max_l2 = self.guided_max_l2.clamp(0.0, 2.0);

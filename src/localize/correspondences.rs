@@ -101,7 +101,8 @@ impl PhotoFeatures {
         Self::from_gray(index, &gray, intrinsics, scale, config.max_features)
     }
 
-    /// The photo at its own resolution (at most twice the resampled one), for guided
+    /// The photo at its own resolution (at most `guided.full_resolution_scale` times the
+    /// resampled one), for guided
     /// re-matching of a SIFT set when [`Self::extract`] resampled it down (`None` otherwise, for
     /// ORB sets, or when `guided.full_resolution` is off): `max_features` grows with the pixels.
     pub fn extract_full_resolution(
@@ -117,9 +118,9 @@ impl PhotoFeatures {
         {
             return None;
         }
-        // At most twice the resampled resolution (four times its pixels and features): a
-        // 12-megapixel phone photo is not described whole.
-        let scale = (2.0 * resampled_scale).min(1.0);
+        // At most `full_resolution_scale` times the resampled resolution (twice: four times its
+        // pixels and features): a 12-megapixel phone photo is not described whole.
+        let scale = (config.guided.full_resolution_scale.max(1.0) * resampled_scale).min(1.0);
         let budget =
             (config.max_features as f64 * (scale / resampled_scale).powi(2)).round() as usize;
         let (gray, intrinsics, actual) = gray_at(photo, scale);

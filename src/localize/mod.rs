@@ -66,6 +66,9 @@ pub struct GuidedConfig {
     /// with the features of the photo at its own resolution (finer keypoints, a more precise
     /// pose).
     pub full_resolution: bool,
+    /// ... at most this many times the resampled photo's resolution (pixels grow with its
+    /// square, and SIFT's time with them).
+    pub full_resolution_scale: f64,
     /// The re-matched correspondences must agree with the pose at least this often: guided
     /// matches already lie within a few pixels of the pose's projections and under the
     /// distance cap, so when fewer than this share of them are inliers the descriptors do not
@@ -86,6 +89,7 @@ impl Default for GuidedConfig {
             max_view_angle_deg: 60.0,
             min_cells: 4,
             full_resolution: true,
+            full_resolution_scale: 2.0,
             min_inlier_ratio: 0.2,
         }
     }
