@@ -72,7 +72,7 @@ async fn imported(
     dataset: &Path,
     threads: usize,
 ) -> anyhow::Result<(store::Pool, import::ImportSummary)> {
-    let pool = store::open(&dir.join("bench.db")).await?;
+    let pool = store::open(&dir.join("bench.db").into()).await?;
     store::projects::create(
         &pool,
         &store::projects::NewProject {

@@ -18,7 +18,7 @@ pub async fn import(args: ImportArgs) -> anyhow::Result<()> {
             bail!(
                 "no project {:?} in {} (pass --create to make it)",
                 args.project,
-                args.db.display()
+                args.db
             );
         }
         let new = store::projects::NewProject {

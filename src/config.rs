@@ -31,9 +31,10 @@ pub enum Command {
 /// `bimloc import`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ImportArgs {
-    /// SQLite database file (created if missing).
+    /// The database: a SQLite file (a path or `sqlite://PATH`; created if missing) or a
+    /// PostgreSQL database (`postgres://user[:password]@host[:port]/db`).
     #[arg(long, env = "BIMLOC_DB", default_value = "./bimloc.db")]
-    pub db: PathBuf,
+    pub db: crate::store::Location,
 
     /// The project to import into.
     #[arg(long)]
@@ -79,9 +80,11 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
 
-    /// SQLite database file; created (with its schema) on first start.
+    /// The database: a SQLite file (a path or `sqlite://PATH`; created, with its schema, on first
+    /// start), or a PostgreSQL database that replicas share
+    /// (`postgres://user[:password]@host[:port]/db`; the schema is created in it).
     #[arg(long, env = "BIMLOC_DB", default_value = "./bimloc.db")]
-    pub db: PathBuf,
+    pub db: crate::store::Location,
 
     /// Bearer token that may read and write everything (create/delete projects, uploads, imports).
     #[arg(long, env = "BIMLOC_ADMIN_TOKEN", hide_env_values = true)]
@@ -154,6 +157,12 @@ pub struct Config {
     /// Threads extracting features during an import. Default: the number of CPU cores.
     #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
     pub import_threads: Option<usize>,
+
+    /// Seconds a job is held without a renewal (renewed every third of it). Replicas sharing a
+    /// database end the jobs of a dead replica as `interrupted` this long after its last renewal
+    /// (they look every third of it).
+    #[arg(long, env = "BIMLOC_JOB_LEASE_SECS", default_value_t = 30)]
+    pub job_lease_secs: u64,
 
     /// The ONNX Runtime shared library (libonnxruntime.so.1.NN, NN >= 24) to load at start-up.
     /// Default: `.ort/lib/libonnxruntime.so` (where scripts/setup.sh puts it) in the current
@@ -338,7 +347,7 @@ impl LocalizeArgs {
 
 impl Config {
     /// The defaults, with `db` as given; no environment variables are read. Tests start here.
-    pub fn with_db(db: impl Into<PathBuf>) -> Self {
+    pub fn with_db(db: impl Into<crate::store::Location>) -> Self {
         Config {
             bind: "127.0.0.1:8080".parse().expect("valid address"),
             db: db.into(),
@@ -359,6 +368,7 @@ impl Config {
             max_archive_expanded_bytes: 8 << 30,
             work_dir: None,
             import_threads: None,
+            job_lease_secs: 30,
             ort_dylib_path: None,
             onnx_threads: 1,
             features: FeatureKind::default_kind(),
@@ -387,7 +397,13 @@ impl Config {
         if let Some(threads) = self.import_threads {
             options.threads = threads.max(1);
         }
+        options.job_lease = self.job_lease();
         options
+    }
+
+    /// How long a job is held without a renewal (`--job-lease-secs`).
+    pub fn job_lease(&self) -> std::time::Duration {
+        std::time::Duration::from_secs(self.job_lease_secs.max(1))
     }
 
     /// Concurrent CPU-heavy requests: `cpu_workers`, or the number of cores.

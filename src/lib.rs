@@ -33,7 +33,9 @@ use crate::config::{Config, LogFormat};
 /// Before serving: reads the tokens, refuses an open (token-less) service on a non-loopback
 /// address unless `--insecure-open`, loads ONNX Runtime (`--ort-dylib-path`; a missing library
 /// is an error naming the path tried), opens and migrates the database, and recovers from a crash
-/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted).
+/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted: on SQLite all of
+/// them, on PostgreSQL those of replicas whose job leases expired, which every replica goes on
+/// looking for while it serves).
 pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
 where
     F: Future<Output = ()> + Send + 'static,
@@ -62,6 +64,9 @@ where
             "recovered from an unclean stop"
         );
     }
+    // Replicas sharing the database end the jobs of replicas that died; this one looks every
+    // third of a lease.
+    let reaper = tokio::spawn(reap_forever(pool.clone(), config.job_lease()));
     let grace = Duration::from_secs(config.shutdown_grace_secs);
     let state = http::state(config, pool.clone(), tokens);
     if let Some(dir) = &state.config.demo_dir {
@@ -70,7 +75,7 @@ where
         demo::seed(&state, dir).await;
     }
     let config = &state.config;
-    tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");
+    tracing::info!(%addr, db = %config.db, cpu_workers = config.cpu_workers(), "serving");
     let app = http::router(state);
 
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
@@ -90,9 +95,28 @@ where
         served = server.into_future() => served.context("serving HTTP")?,
         () = bound => tracing::warn!(grace_secs = grace.as_secs(), "grace period over: dropping the remaining connections"),
     }
+    reaper.abort();
     pool.close().await;
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Runs [`store::reap`] every third of `lease`, for ever.
+async fn reap_forever(pool: store::Pool, lease: Duration) {
+    let mut every = tokio::time::interval((lease / 3).max(Duration::from_millis(100)));
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        every.tick().await;
+        match store::reap(&pool).await {
+            Ok(r) if r != store::Recovered::default() => tracing::warn!(
+                interrupted_jobs = r.interrupted_jobs,
+                staging_sets = r.staging_sets,
+                "ended the jobs of a replica that stopped"
+            ),
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = %e, "could not look for the jobs of stopped replicas"),
+        }
+    }
 }
 
 /// Sets up logging to stderr: `RUST_LOG` filters (default `info`), in the chosen format.

@@ -6,6 +6,7 @@ mod support;
 use reqwest::StatusCode;
 use reqwest::multipart::{Form, Part};
 use serde_json::json;
+use std::time::{Duration, Instant};
 use support::{TestServer, expect_error, expect_json};
 
 #[tokio::test]
@@ -471,11 +472,14 @@ async fn upload_limit_applies_to_upload_routes_only() {
         .await
         .unwrap();
     expect_error(res, 413, "payload_too_large").await;
-    // 50 kB fits the upload route, though it is far over the JSON limit.
+    // 50 kB fits the upload route, though it is far over the JSON limit. On a new connection:
+    // the server closes the one whose body it did not read, and a pooled client may not have
+    // noticed yet (seen against PostgreSQL, whose slower answers shift the timing).
     let mut small = b"ISO-10303-21;\nHEADER;FILE_DESCRIPTION((''),'2;1');FILE_NAME('a','b',(''),(''),'p','tool','');FILE_SCHEMA(('IFC2X3'));ENDSEC;\nDATA;\n".to_vec();
     small.resize(50_000, b' ');
+    let fresh = reqwest::Client::new();
     let res = s
-        .admin(s.client.put(s.url("/v1/projects/haus/bim")))
+        .admin(fresh.put(s.url("/v1/projects/haus/bim")))
         .multipart(ifc_form("ifc", "s.ifc", small))
         .send()
         .await
@@ -485,29 +489,59 @@ async fn upload_limit_applies_to_upload_routes_only() {
     assert_eq!(bim["originating_system"], "tool");
 }
 
-#[tokio::test]
-async fn restart_keeps_data_and_fails_interrupted_jobs() {
-    let s = TestServer::start().await;
-    s.create_project("kept").await;
-    // A job left running, and a staging keyframe set, as a crash mid-import leaves them.
-    let pool = bimloc::store::open(&s.db_path()).await.unwrap();
-    let job = bimloc::store::jobs::create(&pool, "keyframe_import", Some("kept"))
+/// A job left unfinished by a replica that is gone, with the staging keyframe set it was writing.
+async fn orphaned_job(pool: &bimloc::store::Pool, project: &str, lease: Duration) -> String {
+    let job = bimloc::store::jobs::create(pool, "keyframe_import", Some(project), lease)
         .await
         .unwrap();
-    bimloc::store::jobs::set_running(&pool, &job.id)
+    bimloc::store::jobs::set_running(pool, &job.id)
         .await
         .unwrap();
-    bimloc::store::jobs::set_progress(&pool, &job.id, "extracting_features", 3, 10)
+    bimloc::store::jobs::set_progress(pool, &job.id, "extracting_features", 3, 10)
         .await
         .unwrap();
     sqlx::query(
-        "insert into keyframe_set (id, project_id, state, manifest, feature_config, created_at) \
-         values ('s1', 'kept', 'staging', '{}', '{}', '2026-01-01T00:00:00.000Z')",
+        "insert into keyframe_set (id, project_id, state, manifest, feature_config, created_at, job_id) \
+         values ($1, $2, 'staging', '{}', '{}', '2026-01-01T00:00:00.000Z', $3)",
     )
-    .execute(&pool)
+    .bind(format!("staging-of-{}", job.id))
+    .bind(project)
+    .bind(&job.id)
+    .execute(pool)
     .await
     .unwrap();
-    let running = s.get_json(&format!("/v1/jobs/{}", job.id), 200).await;
+    job.id
+}
+
+/// Polls the job until it is `failed` (at most `within`); its JSON.
+async fn until_failed(s: &TestServer, job_id: &str, within: Duration) -> serde_json::Value {
+    let deadline = Instant::now() + within;
+    loop {
+        let job = s.get_json(&format!("/v1/jobs/{job_id}"), 200).await;
+        if job["status"] == "failed" {
+            return job;
+        }
+        assert!(Instant::now() < deadline, "job still {} after {within:?}", job["status"]);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn keyframe_sets(pool: &bimloc::store::Pool) -> i64 {
+    sqlx::query_scalar("select count(*) from keyframe_set")
+        .fetch_one(pool)
+        .await
+        .unwrap()
+}
+
+#[tokio::test]
+async fn restart_keeps_data_and_fails_interrupted_jobs() {
+    let s = TestServer::start_with(|c| c.job_lease_secs = 1).await;
+    s.create_project("kept").await;
+    // A job left running, and its staging keyframe set, as a crash mid-import leaves them; its
+    // lease ends 3 s from now (on PostgreSQL, a restart ends only jobs whose lease expired).
+    let pool = bimloc::store::open(&s.database()).await.unwrap();
+    let job = orphaned_job(&pool, "kept", Duration::from_secs(3)).await;
+    let running = s.get_json(&format!("/v1/jobs/{job}"), 200).await;
     assert_eq!(running["status"], "running");
     assert_eq!(
         running["progress"],
@@ -517,16 +551,11 @@ async fn restart_keeps_data_and_fails_interrupted_jobs() {
 
     let s = s.restart().await;
     assert_eq!(s.get_json("/v1/projects/kept", 200).await["id"], "kept");
-    let failed = s.get_json(&format!("/v1/jobs/{}", job.id), 200).await;
-    assert_eq!(failed["status"], "failed");
+    let failed = until_failed(&s, &job, Duration::from_secs(10)).await;
     assert_eq!(failed["error"]["code"], "interrupted");
     assert!(failed["finished_at"].is_string());
-    let pool = bimloc::store::open(&s.db_path()).await.unwrap();
-    let (sets,): (i64,) = sqlx::query_as("select count(*) from keyframe_set")
-        .fetch_one(&pool)
-        .await
-        .unwrap();
-    assert_eq!(sets, 0, "staging sets are deleted at start-up");
+    let pool = bimloc::store::open(&s.database()).await.unwrap();
+    assert_eq!(keyframe_sets(&pool).await, 0, "the staging set is deleted");
     let res = s
         .admin(s.client.get(s.url("/v1/jobs/nope")))
         .send()
@@ -535,13 +564,39 @@ async fn restart_keeps_data_and_fails_interrupted_jobs() {
     expect_error(res, 404, "job_not_found").await;
 }
 
+/// A running service ends a job whose lease expired (its replica died) within a lease and a
+/// third, and leaves a job whose lease is held alone however long it runs.
+#[tokio::test]
+async fn a_job_whose_lease_expires_fails_as_interrupted_and_a_held_one_runs_on() {
+    let s = TestServer::start_with(|c| c.job_lease_secs = 1).await;
+    s.create_project("p").await;
+    let pool = bimloc::store::open(&s.database()).await.unwrap();
+    let lease = Duration::from_secs(1);
+    let held = orphaned_job(&pool, "p", lease).await;
+    let _holding = bimloc::store::jobs::Lease::hold(pool.clone(), held.clone(), lease);
+    let orphan = orphaned_job(&pool, "p", lease).await;
+    let started = Instant::now();
+    let failed = until_failed(&s, &orphan, Duration::from_secs(5)).await;
+    assert_eq!(failed["error"]["code"], "interrupted");
+    assert!(started.elapsed() < Duration::from_millis(1700), "{:?}", started.elapsed());
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(s.get_json(&format!("/v1/jobs/{held}"), 200).await["status"], "running");
+    let staging: Vec<String> = sqlx::query_scalar("select id from keyframe_set")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    assert_eq!(staging, vec![format!("staging-of-{held}")]);
+    pool.close().await;
+}
+
 #[tokio::test]
 async fn jobs_store_lifecycle() {
     let s = TestServer::start().await;
     s.create_project("p").await;
-    let pool = bimloc::store::open(&s.db_path()).await.unwrap();
+    let pool = bimloc::store::open(&s.database()).await.unwrap();
     use bimloc::store::jobs;
-    let job = jobs::create(&pool, "keyframe_import", Some("p"))
+    let lease = Duration::from_secs(30);
+    let job = jobs::create(&pool, "keyframe_import", Some("p"), lease)
         .await
         .unwrap();
     assert_eq!(job.status, jobs::JobStatus::Queued);
@@ -556,7 +611,7 @@ async fn jobs_store_lifecycle() {
     assert_eq!(done["result"], json!({"keyframes": 12}));
     assert_eq!(done["error"], json!(null));
     assert_eq!(done["project"], "p");
-    let other = jobs::create(&pool, "keyframe_import", Some("p"))
+    let other = jobs::create(&pool, "keyframe_import", Some("p"), lease)
         .await
         .unwrap();
     jobs::fail(&pool, &other.id, "bad_archive", "manifest.json: missing")

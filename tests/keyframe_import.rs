@@ -300,7 +300,7 @@ async fn a_failed_import_leaves_the_previous_set_intact() {
     assert_eq!(keyframe_names(&server, "box").await, before);
 
     // Nothing of the failed set is left in the database (read beside the running server).
-    let pool = bimloc::store::open(&server.db_path()).await.unwrap();
+    let pool = bimloc::store::open(&server.database()).await.unwrap();
     let sets: i64 = sqlx::query_scalar("select count(*) from keyframe_set")
         .fetch_one(&pool)
         .await

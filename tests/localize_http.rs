@@ -296,7 +296,7 @@ async fn a_bad_feature_kind_and_an_unreadable_stored_config_answer_clear_errors(
     let room = BoxRoom::standard(21);
     support::import_box_room_with(&server, "box", &room, &json!({"spaces": []}), Some("orb")).await;
     // Spoil the stored config before the first localize loads the set.
-    let pool = bimloc::store::open(&server.db_path()).await.unwrap();
+    let pool = bimloc::store::open(&server.database()).await.unwrap();
     sqlx::query("update keyframe_set set feature_config = '{\"kind\": \"surf\"}'")
         .execute(&pool)
         .await

@@ -76,6 +76,9 @@ pub struct ImportOptions {
     pub threads: usize,
     /// Frames written per transaction (and per progress update).
     pub chunk: usize,
+    /// How long the import's job is held without a renewal (renewed every third of it); a
+    /// replica that dies loses its jobs this long after its last renewal.
+    pub job_lease: std::time::Duration,
 }
 
 impl Default for ImportOptions {
@@ -88,6 +91,7 @@ impl Default for ImportOptions {
                 .map(|n| n.get())
                 .unwrap_or(2),
             chunk: 16,
+            job_lease: std::time::Duration::from_secs(30),
         }
     }
 }
@@ -142,9 +146,77 @@ pub struct ImportSummary {
     pub feature_config: String,
 }
 
-/// Imports the prepared dataset into `project_id` (see the module docs).
+/// Imports the prepared dataset into `project_id` as a new job of this replica (see the module
+/// docs), recorded like an HTTP import's: for tools, benchmarks and tests.
 pub async fn run(
     pool: &Pool,
+    project_id: &str,
+    prepared: Prepared,
+    options: &ImportOptions,
+    progress: ProgressFn,
+) -> Result<ImportSummary, ImportError> {
+    let job =
+        store::jobs::create(pool, JOB_KIND, Some(project_id), options.job_lease).await?;
+    let lease = store::jobs::Lease::hold(pool.clone(), job.id.clone(), options.job_lease);
+    run_job(pool, &job.id, &lease, project_id, prepared, options, progress).await
+}
+
+/// The kind of an import's job.
+pub const JOB_KIND: &str = "keyframe_import";
+
+/// Runs the import as the job `job_id`, whose lease `lease` holds: marks it `running`, records
+/// progress, and ends it `succeeded` (in the transaction that activates the set) or `failed` with
+/// the error's code and message.
+async fn run_job(
+    pool: &Pool,
+    job_id: &str,
+    lease: &store::jobs::Lease,
+    project_id: &str,
+    prepared: Prepared,
+    options: &ImportOptions,
+    progress: ProgressFn,
+) -> Result<ImportSummary, ImportError> {
+    if let Err(e) = store::jobs::set_running(pool, job_id).await {
+        tracing::error!(%job_id, error = %e, "could not mark the import job running");
+    }
+    // Progress: the extraction threads publish the latest value, one task writes it.
+    let (tx, mut rx) = tokio::sync::watch::channel(("queued", 0u64, 0u64));
+    let report: ProgressFn = Arc::new(move |phase, done, total| {
+        progress(phase, done, total);
+        let _ = tx.send((phase, done, total));
+    });
+    let writer_pool = pool.clone();
+    let writer_job = job_id.to_string();
+    let writer = tokio::spawn(async move {
+        while rx.changed().await.is_ok() {
+            let (phase, done, total) = *rx.borrow_and_update();
+            if let Err(e) =
+                store::jobs::set_progress(&writer_pool, &writer_job, phase, done, total).await
+            {
+                tracing::warn!(job_id = %writer_job, error = %e, "could not record import progress");
+            }
+        }
+    });
+    let outcome = import(pool, job_id, lease, project_id, prepared, options, report).await;
+    let _ = writer.await; // the sender is gone with `report`: the writer ends after the last value
+    match &outcome {
+        Ok(summary) => {
+            tracing::info!(%job_id, project = %project_id, keyframes = summary.keyframes, seconds = summary.seconds, "keyframes imported");
+        }
+        Err(e) => {
+            tracing::warn!(%job_id, project = %project_id, code = e.code, error = %e.message, "keyframe import failed");
+            if let Err(e) = store::jobs::fail(pool, job_id, e.code, &e.message).await {
+                tracing::error!(%job_id, error = %e, "could not record the import job's failure");
+            }
+        }
+    }
+    outcome
+}
+
+async fn import(
+    pool: &Pool,
+    job_id: &str,
+    lease: &store::jobs::Lease,
     project_id: &str,
     prepared: Prepared,
     options: &ImportOptions,
@@ -157,44 +229,45 @@ pub async fn run(
     let set_id = store::keyframes::create_staging(
         pool,
         project_id,
+        job_id,
         "keyframes",
         &manifest_json,
         dataset.manifest.bim_sha256().as_deref(),
         &options.features,
     )
     .await?;
-    let result = fill_and_activate(pool, project_id, &set_id, dataset, options, progress).await;
-    match result {
-        Ok((keyframes, spaces, mut counts)) => {
-            counts.sort_unstable();
-            Ok(ImportSummary {
-                keyframe_set: set_id,
-                keyframes,
-                spaces,
-                features_total: counts.iter().sum(),
-                features_median: counts.get(counts.len() / 2).copied().unwrap_or(0),
-                seconds: started.elapsed().as_secs_f64(),
-                feature_kind: options.features.kind,
-                feature_config: options.features.name(),
-            })
-        }
-        Err(e) => {
-            if let Err(cleanup) = store::keyframes::delete_set(pool, &set_id).await {
-                tracing::error!(%set_id, error = %cleanup, "could not delete the staging set of a failed import");
-            }
-            Err(e)
-        }
+    let result = fill_and_activate(
+        pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
+    )
+    .await;
+    if result.is_err()
+        && let Err(cleanup) = store::keyframes::delete_set(pool, &set_id).await
+    {
+        tracing::error!(%set_id, error = %cleanup, "could not delete the staging set of a failed import");
+    }
+    result
+}
+
+fn interrupted() -> ImportError {
+    ImportError {
+        code: "interrupted",
+        message: "another replica ended this job: its lease expired while it ran".into(),
+        client: false,
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn fill_and_activate(
     pool: &Pool,
+    job_id: &str,
+    lease: &store::jobs::Lease,
     project_id: &str,
     set_id: &str,
     dataset: Arc<Dataset>,
     options: &ImportOptions,
     progress: ProgressFn,
-) -> Result<(u64, Option<usize>, Vec<u64>), ImportError> {
+    started: std::time::Instant,
+) -> Result<ImportSummary, ImportError> {
     let total = dataset.frames.len() as u64;
     progress("extracting_features", 0, total);
     let threads = Arc::new(
@@ -207,6 +280,9 @@ async fn fill_and_activate(
     let mut counts = Vec::with_capacity(dataset.frames.len());
     let chunk = options.chunk.max(1);
     for start in (0..dataset.frames.len()).step_by(chunk) {
+        if lease.is_lost() {
+            return Err(interrupted());
+        }
         let end = (start + chunk).min(dataset.frames.len());
         let (dataset_c, threads_c, features) = (dataset.clone(), threads.clone(), options.features);
         let keyframes = tokio::task::spawn_blocking(move || {
@@ -225,8 +301,22 @@ async fn fill_and_activate(
     }
     progress("activating", total, total);
     let spaces = (!dataset.spaces.is_empty()).then_some(dataset.spaces.as_slice());
-    let count = store::keyframes::activate(pool, project_id, set_id, spaces).await?;
-    Ok((count, spaces.map(|s| s.len()), counts))
+    counts.sort_unstable();
+    let summary = ImportSummary {
+        keyframe_set: set_id.to_string(),
+        keyframes: counts.len() as u64,
+        spaces: spaces.map(|s| s.len()),
+        features_total: counts.iter().sum(),
+        features_median: counts.get(counts.len() / 2).copied().unwrap_or(0),
+        seconds: started.elapsed().as_secs_f64(),
+        feature_kind: options.features.kind,
+        feature_config: options.features.name(),
+    };
+    let result = serde_json::to_value(&summary).map_err(ImportError::server)?;
+    match store::keyframes::activate(pool, project_id, set_id, spaces, job_id, &result).await? {
+        Some(_) => Ok(summary),
+        None => Err(interrupted()),
+    }
 }
 
 fn process_frame(
@@ -314,9 +404,10 @@ pub async fn check(
     Ok(())
 }
 
-/// Runs [`run`] as a background job recorded in the `job` table: `queued` until `gate` gives a
-/// permit (one import at a time), then `running` with progress, then `succeeded` with the
-/// summary or `failed` with the error's code and message. Returns the job as created.
+/// Runs the import as a background job recorded in the `job` table: `queued` until `gate` gives
+/// a permit (one import at a time), then `running` with progress, then `succeeded` with the
+/// summary or `failed` with the error's code and message. This replica holds the job's lease
+/// from now on (the prepared files are here). Returns the job as created.
 pub async fn spawn_job(
     pool: Pool,
     project_id: String,
@@ -324,50 +415,16 @@ pub async fn spawn_job(
     options: ImportOptions,
     gate: Arc<tokio::sync::Semaphore>,
 ) -> Result<store::jobs::Job, sqlx::Error> {
-    let job = store::jobs::create(&pool, "keyframe_import", Some(&project_id)).await?;
+    let job = store::jobs::create(&pool, JOB_KIND, Some(&project_id), options.job_lease).await?;
+    let lease = store::jobs::Lease::hold(pool.clone(), job.id.clone(), options.job_lease);
     let job_id = job.id.clone();
     tokio::spawn(async move {
         let _permit = gate.acquire_owned().await;
-        if let Err(e) = store::jobs::set_running(&pool, &job_id).await {
-            tracing::error!(%job_id, error = %e, "could not mark the import job running");
+        if lease.is_lost() {
+            return;
         }
-        // Progress: the extraction threads publish the latest value, one task writes it.
-        let (tx, mut rx) = tokio::sync::watch::channel(("queued", 0u64, 0u64));
-        let progress: ProgressFn = Arc::new(move |phase, done, total| {
-            let _ = tx.send((phase, done, total));
-        });
-        let writer_pool = pool.clone();
-        let writer_job = job_id.clone();
-        let writer = tokio::spawn(async move {
-            while rx.changed().await.is_ok() {
-                let (phase, done, total) = *rx.borrow_and_update();
-                if let Err(e) =
-                    store::jobs::set_progress(&writer_pool, &writer_job, phase, done, total).await
-                {
-                    tracing::warn!(job_id = %writer_job, error = %e, "could not record import progress");
-                }
-            }
-        });
-        let outcome = run(&pool, &project_id, prepared, &options, progress).await;
-        let _ = writer.await; // the sender is gone with `progress`: the writer ends after the last value
-        let recorded = match &outcome {
-            Ok(summary) => {
-                tracing::info!(%job_id, project = %project_id, keyframes = summary.keyframes, seconds = summary.seconds, "keyframes imported");
-                store::jobs::succeed(
-                    &pool,
-                    &job_id,
-                    &serde_json::to_value(summary).unwrap_or_default(),
-                )
-                .await
-            }
-            Err(e) => {
-                tracing::warn!(%job_id, project = %project_id, code = e.code, error = %e.message, "keyframe import failed");
-                store::jobs::fail(&pool, &job_id, e.code, &e.message).await
-            }
-        };
-        if let Err(e) = recorded {
-            tracing::error!(%job_id, error = %e, "could not record the import job's outcome");
-        }
+        let quiet: ProgressFn = Arc::new(|_, _, _| {});
+        let _ = run_job(&pool, &job_id, &lease, &project_id, prepared, &options, quiet).await;
     });
     Ok(job)
 }

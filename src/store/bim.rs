@@ -15,10 +15,10 @@ pub struct NewBim<'a> {
 /// Stores (or replaces) the project's IFC file, in one transaction with the project's
 /// `updated_at`.
 pub async fn put(pool: &Pool, project_id: &str, bim: &NewBim<'_>) -> Result<(), sqlx::Error> {
-    let mut tx = pool.begin_with("begin immediate").await?;
+    let mut tx = super::begin(pool).await?;
     sqlx::query(
         "insert into bim_model (project_id, file_name, sha256, size_bytes, schema_name, \
-         originating_system, content, uploaded_at) values (?, ?, ?, ?, ?, ?, ?, ?) \
+         originating_system, content, uploaded_at) values ($1, $2, $3, $4, $5, $6, $7, $8) \
          on conflict (project_id) do update set file_name = excluded.file_name, \
          sha256 = excluded.sha256, size_bytes = excluded.size_bytes, \
          schema_name = excluded.schema_name, originating_system = excluded.originating_system, \
@@ -48,7 +48,7 @@ pub struct BimFile {
 
 /// The project's IFC file, if it has one.
 pub async fn get_file(pool: &Pool, project_id: &str) -> Result<Option<BimFile>, sqlx::Error> {
-    sqlx::query_as("select file_name, sha256, content from bim_model where project_id = ?")
+    sqlx::query_as("select file_name, sha256, content from bim_model where project_id = $1")
         .bind(project_id)
         .fetch_optional(pool)
         .await
@@ -57,7 +57,7 @@ pub async fn get_file(pool: &Pool, project_id: &str) -> Result<Option<BimFile>, 
 /// The sha256 of the project's IFC file, if it has one (imports compare it with their manifest).
 pub async fn sha256(pool: &Pool, project_id: &str) -> Result<Option<String>, sqlx::Error> {
     let row: Option<(String,)> =
-        sqlx::query_as("select sha256 from bim_model where project_id = ?")
+        sqlx::query_as("select sha256 from bim_model where project_id = $1")
             .bind(project_id)
             .fetch_optional(pool)
             .await?;

@@ -1,12 +1,37 @@
 //! Background jobs (keyframe imports, ...): the `job` table, as `GET /v1/jobs/{job}` shows it.
 //!
-//! A job goes `queued` -> `running` -> `succeeded` | `failed`. Jobs do not survive a restart:
-//! [`fail_unfinished`] (run at start-up) fails the unfinished ones with code `interrupted`.
+//! A job goes `queued` -> `running` -> `succeeded` | `failed`. The replica that creates a job
+//! owns it and holds it by a lease ([`Lease`]: renewed every third of its length while the job
+//! is unfinished). A job whose lease has expired belongs to a replica that is gone: any replica
+//! fails it with code `interrupted` ([`super::reap`]). On SQLite, start-up also fails every
+//! unfinished job ([`fail_unfinished`]): one process owns the file.
+
+use std::sync::Arc;
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sqlx::AssertSqlSafe;
 
-use super::{Pool, now};
+use super::{Pool, now, now_ms};
+
+/// This process's name as a job owner: host, pid and a random part (a restarted replica is a new
+/// owner).
+pub fn replica_id() -> &'static str {
+    static ID: OnceLock<String> = OnceLock::new();
+    ID.get_or_init(|| {
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().to_string())
+            .unwrap_or_else(|_| "host".into());
+        let random = uuid::Uuid::new_v4().simple().to_string();
+        format!("{host}/{}/{}", std::process::id(), &random[..8])
+    })
+}
+
+fn lease_ms(lease: Duration) -> i64 {
+    i64::try_from(lease.as_millis()).unwrap_or(i64::MAX / 2)
+}
 
 /// Where a job is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -101,16 +126,25 @@ impl From<JobRow> for Job {
 const COLUMNS: &str = "id, project_id, kind, status, phase, progress_done, progress_total, error, \
                        result, created_at, started_at, finished_at";
 
-/// Creates a `queued` job of `kind` (e.g. `keyframe_import`) for `project_id`.
-pub async fn create(pool: &Pool, kind: &str, project_id: Option<&str>) -> Result<Job, sqlx::Error> {
+/// Creates a `queued` job of `kind` (e.g. `keyframe_import`) for `project_id`, owned by this
+/// replica with a lease of `lease` (keep it with [`Lease::hold`]).
+pub async fn create(
+    pool: &Pool,
+    kind: &str,
+    project_id: Option<&str>,
+    lease: Duration,
+) -> Result<Job, sqlx::Error> {
     let id = uuid::Uuid::new_v4().to_string();
     sqlx::query(
-        "insert into job (id, project_id, kind, status, created_at) values (?, ?, ?, 'queued', ?)",
+        "insert into job (id, project_id, kind, status, created_at, owner, lease_expires_ms) \
+         values ($1, $2, $3, 'queued', $4, $5, $6)",
     )
     .bind(&id)
     .bind(project_id)
     .bind(kind)
     .bind(now())
+    .bind(replica_id())
+    .bind(now_ms().saturating_add(lease_ms(lease)))
     .execute(pool)
     .await?;
     Ok(get(pool, &id).await?.expect("the job just inserted exists"))
@@ -119,7 +153,7 @@ pub async fn create(pool: &Pool, kind: &str, project_id: Option<&str>) -> Result
 /// The job `id`, if it exists.
 pub async fn get(pool: &Pool, id: &str) -> Result<Option<Job>, sqlx::Error> {
     let row: Option<JobRow> = sqlx::query_as(AssertSqlSafe(format!(
-        "select {COLUMNS} from job where id = ?"
+        "select {COLUMNS} from job where id = $1"
     )))
     .bind(id)
     .fetch_optional(pool)
@@ -130,7 +164,7 @@ pub async fn get(pool: &Pool, id: &str) -> Result<Option<Job>, sqlx::Error> {
 /// The jobs of a project, newest first.
 pub async fn list_for_project(pool: &Pool, project_id: &str) -> Result<Vec<Job>, sqlx::Error> {
     let rows: Vec<JobRow> = sqlx::query_as(AssertSqlSafe(format!(
-        "select {COLUMNS} from job where project_id = ? order by created_at desc, id"
+        "select {COLUMNS} from job where project_id = $1 order by created_at desc, id"
     )))
     .bind(project_id)
     .fetch_all(pool)
@@ -141,7 +175,7 @@ pub async fn list_for_project(pool: &Pool, project_id: &str) -> Result<Vec<Job>,
 /// Marks a queued job `running` (and stamps `started_at`).
 pub async fn set_running(pool: &Pool, id: &str) -> Result<(), sqlx::Error> {
     sqlx::query(
-        "update job set status = 'running', started_at = ? where id = ? and status = 'queued'",
+        "update job set status = 'running', started_at = $1 where id = $2 and status = 'queued'",
     )
     .bind(now())
     .bind(id)
@@ -159,8 +193,8 @@ pub async fn set_progress(
     total: u64,
 ) -> Result<(), sqlx::Error> {
     sqlx::query(
-        "update job set phase = ?, progress_done = ?, progress_total = ? \
-         where id = ? and status in ('queued', 'running')",
+        "update job set phase = $1, progress_done = $2, progress_total = $3 \
+         where id = $4 and status in ('queued', 'running')",
     )
     .bind(phase)
     .bind(done as i64)
@@ -171,27 +205,37 @@ pub async fn set_progress(
     .map(|_| ())
 }
 
-/// Marks the job `succeeded` with a JSON summary.
-pub async fn succeed(pool: &Pool, id: &str, result: &serde_json::Value) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "update job set status = 'succeeded', result = ?, finished_at = ?, \
-         started_at = coalesce(started_at, ?) where id = ? and status in ('queued', 'running')",
+/// Marks the job `succeeded` with a JSON summary; `false` when it was no longer unfinished
+/// (e.g. failed as `interrupted` by another replica). Takes a transaction too (an import
+/// succeeds in the transaction that activates its keyframe set).
+pub async fn succeed<'e, E>(
+    executor: E,
+    id: &str,
+    result: &serde_json::Value,
+) -> Result<bool, sqlx::Error>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Any>,
+{
+    let t = now();
+    let done = sqlx::query(
+        "update job set status = 'succeeded', result = $1, finished_at = $2, \
+         started_at = coalesce(started_at, $3) where id = $4 and status in ('queued', 'running')",
     )
     .bind(result.to_string())
-    .bind(now())
-    .bind(now())
+    .bind(&t)
+    .bind(&t)
     .bind(id)
-    .execute(pool)
-    .await
-    .map(|_| ())
+    .execute(executor)
+    .await?;
+    Ok(done.rows_affected() == 1)
 }
 
 /// Marks the job `failed` with an error `code` (snake_case) and a human `message`.
 pub async fn fail(pool: &Pool, id: &str, code: &str, message: &str) -> Result<(), sqlx::Error> {
     let error = serde_json::json!({ "code": code, "message": message }).to_string();
     sqlx::query(
-        "update job set status = 'failed', error = ?, finished_at = ? \
-         where id = ? and status in ('queued', 'running')",
+        "update job set status = 'failed', error = $1, finished_at = $2 \
+         where id = $3 and status in ('queued', 'running')",
     )
     .bind(error)
     .bind(now())
@@ -210,7 +254,7 @@ pub async fn fail_unfinished(pool: &Pool) -> Result<u64, sqlx::Error> {
     })
     .to_string();
     let done = sqlx::query(
-        "update job set status = 'failed', error = ?, finished_at = ? \
+        "update job set status = 'failed', error = $1, finished_at = $2 \
          where status in ('queued', 'running')",
     )
     .bind(error)
@@ -218,4 +262,95 @@ pub async fn fail_unfinished(pool: &Pool) -> Result<u64, sqlx::Error> {
     .execute(pool)
     .await?;
     Ok(done.rows_affected())
+}
+
+/// Extends the lease of an unfinished job by `lease` from now; `false` when the job is no longer
+/// unfinished (it ended, or another replica failed it: the lease is lost).
+pub async fn renew(pool: &Pool, id: &str, lease: Duration) -> Result<bool, sqlx::Error> {
+    let done = sqlx::query(
+        "update job set lease_expires_ms = $1 where id = $2 and status in ('queued', 'running')",
+    )
+    .bind(now_ms().saturating_add(lease_ms(lease)))
+    .bind(id)
+    .execute(pool)
+    .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// The unfinished jobs whose lease has expired (their replica is gone), oldest first.
+pub async fn expired(pool: &Pool) -> Result<Vec<String>, sqlx::Error> {
+    sqlx::query_scalar(
+        "select id from job where status in ('queued', 'running') \
+         and (lease_expires_ms is null or lease_expires_ms < $1) order by created_at, id",
+    )
+    .bind(now_ms())
+    .fetch_all(pool)
+    .await
+}
+
+/// Fails the job `id` with code `interrupted` if it is unfinished and its lease has expired
+/// (checked again here, so a lease renewed meanwhile wins); `true` when it did.
+pub async fn fail_expired<'e, E>(executor: E, id: &str) -> Result<bool, sqlx::Error>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Any>,
+{
+    let error = serde_json::json!({
+        "code": "interrupted",
+        "message": "the replica running this job stopped (its lease expired); start it again",
+    })
+    .to_string();
+    let done = sqlx::query(
+        "update job set status = 'failed', error = $1, finished_at = $2 \
+         where id = $3 and status in ('queued', 'running') \
+         and (lease_expires_ms is null or lease_expires_ms < $4)",
+    )
+    .bind(error)
+    .bind(now())
+    .bind(id)
+    .bind(now_ms())
+    .execute(executor)
+    .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// Holds a job's lease: renews it every third of its length until dropped. When a renewal finds
+/// the job ended by someone else, the lease is lost ([`Lease::is_lost`]) and renewing stops.
+pub struct Lease {
+    lost: Arc<AtomicBool>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Lease {
+    /// Starts renewing the lease of job `id` (created with a lease of `lease`).
+    pub fn hold(pool: Pool, id: String, lease: Duration) -> Lease {
+        let lost = Arc::new(AtomicBool::new(false));
+        let flag = lost.clone();
+        let every = (lease / 3).max(Duration::from_millis(100));
+        let task = tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(every).await;
+                match renew(&pool, &id, lease).await {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        flag.store(true, Ordering::SeqCst);
+                        tracing::warn!(job_id = %id, "lost the lease of a job: another replica ended it");
+                        return;
+                    }
+                    Err(e) => tracing::warn!(job_id = %id, error = %e, "could not renew a job's lease"),
+                }
+            }
+        });
+        Lease { lost, task }
+    }
+
+    /// Whether another replica ended the job (its lease had expired).
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(Ordering::SeqCst)
+    }
+}
+
+impl Drop for Lease {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
 }

@@ -32,10 +32,13 @@ pub struct NewKeyframe {
     pub features: KeyframeFeatures,
 }
 
-/// Creates an empty staging set for `project_id`; returns its id.
+/// Creates an empty staging set for `project_id`, written by the import job `job_id`; returns
+/// its id. The set goes with its job: when the job's replica dies, the replica that fails the
+/// job deletes the set ([`super::reap`]).
 pub async fn create_staging(
     pool: &Pool,
     project_id: &str,
+    job_id: &str,
     role: &str,
     manifest: &serde_json::Value,
     bim_sha256: Option<&str>,
@@ -45,8 +48,8 @@ pub async fn create_staging(
     let config_json =
         serde_json::to_string(feature_config).map_err(|e| sqlx::Error::Encode(Box::new(e)))?;
     sqlx::query(
-        "insert into keyframe_set (id, project_id, state, role, manifest, bim_sha256, feature_config, feature_kind, created_at)
-         values (?, ?, 'staging', ?, ?, ?, ?, ?, ?)",
+        "insert into keyframe_set (id, project_id, state, role, manifest, bim_sha256, feature_config, feature_kind, created_at, job_id)
+         values ($1, $2, 'staging', $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(&id)
     .bind(project_id)
@@ -56,6 +59,7 @@ pub async fn create_staging(
     .bind(config_json)
     .bind(feature_config.kind.as_str())
     .bind(now())
+    .bind(job_id)
     .execute(pool)
     .await?;
     Ok(id)
@@ -67,7 +71,7 @@ pub async fn insert(
     set_id: &str,
     keyframes: &[NewKeyframe],
 ) -> Result<(), sqlx::Error> {
-    let mut tx = pool.begin_with("begin immediate").await?;
+    let mut tx = super::begin(pool).await?;
     for kf in keyframes {
         let p = kf.world_from_camera.position();
         let q = Quaternion::from_unit(&kf.world_from_camera.orientation());
@@ -79,7 +83,7 @@ pub async fn insert(
             "insert into keyframe (set_id, name, x, y, z, qw, qx, qy, qz, width, height, fx, fy, cx, cy,
                                    space_number, storey, path, path_index, image_format, image,
                                    depth_format, depth_scale, depth)
-             values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+             values ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24)
              returning id",
         )
         .bind(set_id)
@@ -111,7 +115,7 @@ pub async fn insert(
         .get(0);
         sqlx::query(
             "insert into keyframe_feature (keyframe_id, feature_count, uv_in_image, keypoint_meta, descriptors, points_in_world)
-             values (?, ?, ?, ?, ?, ?)",
+             values ($1, $2, $3, $4, $5, $6)",
         )
         .bind(id)
         .bind(kf.features.len() as i64)
@@ -125,39 +129,57 @@ pub async fn insert(
     tx.commit().await
 }
 
-/// Makes the staging set `set_id` the project's active set, removing the previous one, and
-/// replaces the project's spaces when `spaces` is given. One transaction.
+/// Makes the staging set `set_id` the project's active set, removing the previous one, replaces
+/// the project's spaces when `spaces` is given, and marks the import job `job_id` succeeded with
+/// `result`. One transaction: the set is active exactly when its job succeeded. Returns the
+/// set's keyframe count, or `None` (and changes nothing) when the job or the staging set is gone:
+/// another replica failed the job as `interrupted` (its lease had expired), or the project was
+/// deleted.
 pub async fn activate(
     pool: &Pool,
     project_id: &str,
     set_id: &str,
     spaces: Option<&[SpaceRecord]>,
-) -> Result<u64, sqlx::Error> {
-    let mut tx = pool.begin_with("begin immediate").await?;
-    let count: i64 = sqlx::query("select count(*) from keyframe where set_id = ?")
+    job_id: &str,
+    result: &serde_json::Value,
+) -> Result<Option<u64>, sqlx::Error> {
+    let mut tx = super::begin(pool).await?;
+    // First, so that on PostgreSQL the job's row is locked: a replica reaping it waits, then
+    // finds it finished.
+    if !super::jobs::succeed(&mut *tx, job_id, result).await? {
+        tx.rollback().await?;
+        return Ok(None);
+    }
+    let count: i64 = sqlx::query("select count(*) from keyframe where set_id = $1")
         .bind(set_id)
         .fetch_one(&mut *tx)
         .await?
         .get(0);
-    sqlx::query("delete from keyframe_set where project_id = ? and state = 'active'")
+    sqlx::query("delete from keyframe_set where project_id = $1 and state = 'active'")
         .bind(project_id)
         .execute(&mut *tx)
         .await?;
-    sqlx::query("update keyframe_set set state = 'active', keyframe_count = ?, activated_at = ? where id = ? and state = 'staging'")
+    let activated = sqlx::query("update keyframe_set set state = 'active', keyframe_count = $1, activated_at = $2 where id = $3 and state = 'staging'")
         .bind(count)
         .bind(now())
         .bind(set_id)
         .execute(&mut *tx)
-        .await?;
+        .await?
+        .rows_affected();
+    if activated != 1 {
+        // The staging set is gone: keep the active one.
+        tx.rollback().await?;
+        return Ok(None);
+    }
     if let Some(spaces) = spaces {
-        sqlx::query("delete from space where project_id = ?")
+        sqlx::query("delete from space where project_id = $1")
             .bind(project_id)
             .execute(&mut *tx)
             .await?;
         for space in spaces {
             sqlx::query(
                 "insert into space (project_id, number, name, storey, elevation, z_min, z_max, footprint)
-                 values (?, ?, ?, ?, ?, ?, ?, ?)",
+                 values ($1, $2, $3, $4, $5, $6, $7, $8)",
             )
             .bind(project_id)
             .bind(&space.number)
@@ -173,12 +195,12 @@ pub async fn activate(
     }
     super::projects::touch(&mut *tx, project_id).await?;
     tx.commit().await?;
-    Ok(count as u64)
+    Ok(Some(count as u64))
 }
 
 /// Deletes a set and everything in it.
 pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
-    sqlx::query("delete from keyframe_set where id = ?")
+    sqlx::query("delete from keyframe_set where id = $1")
         .bind(set_id)
         .execute(pool)
         .await
@@ -187,7 +209,7 @@ pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
 
 /// The project's active set id, if any.
 pub async fn active_set_id(pool: &Pool, project_id: &str) -> Result<Option<String>, sqlx::Error> {
-    sqlx::query_scalar("select id from keyframe_set where project_id = ? and state = 'active'")
+    sqlx::query_scalar("select id from keyframe_set where project_id = $1 and state = 'active'")
         .bind(project_id)
         .fetch_optional(pool)
         .await
@@ -199,7 +221,7 @@ pub async fn active_feature_kind(
     project_id: &str,
 ) -> Result<Option<String>, sqlx::Error> {
     sqlx::query_scalar(
-        "select feature_kind from keyframe_set where project_id = ? and state = 'active'",
+        "select feature_kind from keyframe_set where project_id = $1 and state = 'active'",
     )
     .bind(project_id)
     .fetch_optional(pool)
@@ -262,7 +284,7 @@ impl PoseJson {
 const SUMMARY_COLUMNS: &str = "k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.width, k.height, k.fx, k.fy, k.cx, k.cy,
      k.space_number, k.storey, k.path, k.path_index, coalesce(f.feature_count, 0) as feature_count";
 
-fn summary_from_row(row: &sqlx::sqlite::SqliteRow) -> KeyframeSummary {
+fn summary_from_row(row: &sqlx::any::AnyRow) -> KeyframeSummary {
     let pose = PoseJson {
         position: PositionJson {
             x: row.get("x"),
@@ -305,9 +327,9 @@ pub async fn list(
 ) -> Result<Vec<KeyframeSummary>, sqlx::Error> {
     let sql = format!(
         "select {SUMMARY_COLUMNS} from keyframe k
-         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = $1
          left join keyframe_feature f on f.keyframe_id = k.id
-         where k.id > ? order by k.id limit ?"
+         where k.id > $2 order by k.id limit $3"
     );
     let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
         .bind(project_id)
@@ -326,9 +348,9 @@ pub async fn get(
 ) -> Result<Option<KeyframeSummary>, sqlx::Error> {
     let sql = format!(
         "select {SUMMARY_COLUMNS} from keyframe k
-         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = $1
          left join keyframe_feature f on f.keyframe_id = k.id
-         where k.id = ?"
+         where k.id = $2"
     );
     let row = sqlx::query(sqlx::AssertSqlSafe(sql))
         .bind(project_id)
@@ -346,8 +368,8 @@ pub async fn image(
 ) -> Result<Option<(String, Vec<u8>)>, sqlx::Error> {
     let row = sqlx::query(
         "select k.image_format, k.image from keyframe k
-         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = ?
-         where k.id = ?",
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = $1
+         where k.id = $2",
     )
     .bind(project_id)
     .bind(keyframe_id)
@@ -373,7 +395,7 @@ pub async fn feature_config(
     set_id: &str,
 ) -> Result<Option<Result<FeatureConfig, String>>, sqlx::Error> {
     let json: Option<String> =
-        sqlx::query_scalar("select feature_config from keyframe_set where id = ?")
+        sqlx::query_scalar("select feature_config from keyframe_set where id = $1")
             .bind(set_id)
             .fetch_optional(pool)
             .await?;
@@ -390,7 +412,7 @@ pub async fn load_features(
         "select k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.fx, k.fy, k.cx, k.cy,
                 f.feature_count, f.uv_in_image, f.keypoint_meta, f.descriptors, f.points_in_world
          from keyframe k join keyframe_feature f on f.keyframe_id = k.id
-         where k.set_id = ? order by k.id",
+         where k.set_id = $1 order by k.id",
     )
     .bind(set_id)
     .fetch_all(pool)
@@ -453,7 +475,7 @@ pub struct Space {
 pub async fn spaces(pool: &Pool, project_id: &str) -> Result<Vec<Space>, sqlx::Error> {
     let rows = sqlx::query(
         "select id, number, name, storey, elevation, z_min, z_max, footprint from space
-         where project_id = ? order by elevation, storey, number",
+         where project_id = $1 order by elevation, storey, number",
     )
     .bind(project_id)
     .fetch_all(pool)

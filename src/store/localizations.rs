@@ -19,7 +19,7 @@ pub async fn insert(
         .map(str::to_owned)
         .unwrap_or_else(now);
     sqlx::query(
-        "insert into localization (id, project_id, created_at, refined, result, thumbnail) values (?, ?, ?, ?, ?, ?)",
+        "insert into localization (id, project_id, created_at, refined, result, thumbnail) values ($1, $2, $3, $4, $5, $6)",
     )
     .bind(id)
     .bind(project_id)
@@ -33,7 +33,7 @@ pub async fn insert(
 }
 
 /// A stored answer, as it was given plus its match details (`matches`, `image_width`, ...).
-fn from_row(row: &sqlx::sqlite::SqliteRow) -> serde_json::Value {
+fn from_row(row: &sqlx::any::AnyRow) -> serde_json::Value {
     serde_json::from_str(row.get::<&str, _>("result")).unwrap_or_default()
 }
 
@@ -46,9 +46,9 @@ pub async fn list(
 ) -> Result<Vec<serde_json::Value>, sqlx::Error> {
     let rows = sqlx::query(
         "select result from localization
-         where project_id = ?1
-           and (?2 is null or (created_at, id) < (select created_at, id from localization where id = ?2))
-         order by created_at desc, id desc limit ?3",
+         where project_id = $1
+           and ($2 is null or (created_at, id) < (select created_at, id from localization where id = $2))
+         order by created_at desc, id desc limit $3",
     )
     .bind(project_id)
     .bind(before)
@@ -66,7 +66,7 @@ pub async fn get(
 ) -> Result<Option<serde_json::Value>, sqlx::Error> {
     let row = sqlx::query(
         "select result from localization
-         where project_id = ? and id = ?",
+         where project_id = $1 and id = $2",
     )
     .bind(project_id)
     .bind(id)
@@ -82,7 +82,7 @@ pub async fn thumbnail(
     id: &str,
 ) -> Result<Option<Vec<u8>>, sqlx::Error> {
     sqlx::query_scalar::<_, Option<Vec<u8>>>(
-        "select thumbnail from localization where project_id = ? and id = ?",
+        "select thumbnail from localization where project_id = $1 and id = $2",
     )
     .bind(project_id)
     .bind(id)

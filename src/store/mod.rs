@@ -1,4 +1,12 @@
-//! SQLite storage: the pool, migrations, start-up recovery, and queries per table.
+//! Storage: the pool, migrations, start-up recovery, and queries per table, on SQLite (one
+//! file, the default) or PostgreSQL (shared by replicas).
+//!
+//! One pool type serves both engines: sqlx's `Any` driver, which covers every type the schema
+//! uses (64-bit integers, doubles, text, blobs as `bytea`). The SQL is written once, with `$N`
+//! placeholders (both engines take them) and nothing engine-specific except where [`Engine`] is
+//! matched: opening, `begin immediate` on SQLite, and the start-up recovery of a single-process
+//! store. The schema is the same in both (`migrations/sqlite/`, `migrations/postgres/`: same
+//! versions, same columns; the types differ where the engines name them differently).
 //!
 //! Queries are runtime-checked (`query_as` + `bind`), so building never needs a database.
 //! Times are RFC 3339 UTC text with milliseconds (see [`now`]).
@@ -10,62 +18,250 @@ pub mod localizations;
 pub mod models;
 pub mod projects;
 
-use std::path::Path;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::Context;
-use sqlx::SqlitePool;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::any::AnyPoolOptions;
+use sqlx::{ConnectOptions, Executor};
 use time::OffsetDateTime;
 use time::macros::format_description;
 
-/// The database handle every store function takes.
-pub type Pool = SqlitePool;
+/// The database handle every store function takes (either engine; see [`engine`]).
+pub type Pool = sqlx::AnyPool;
 
-/// Opens (creating it if missing) the database file with WAL, foreign keys on and a busy
-/// timeout, and runs the migrations in `migrations/`.
-pub async fn open(path: &Path) -> anyhow::Result<Pool> {
-    let options = SqliteConnectOptions::new()
-        .filename(path)
-        .create_if_missing(true)
-        .journal_mode(SqliteJournalMode::Wal)
-        .synchronous(SqliteSynchronous::Normal)
-        .foreign_keys(true)
-        .busy_timeout(Duration::from_secs(10));
-    let pool = SqlitePoolOptions::new()
-        .max_connections(8)
-        .connect_with(options)
-        .await
-        .with_context(|| format!("opening database {}", path.display()))?;
-    sqlx::migrate!()
-        .run(&pool)
-        .await
-        .with_context(|| format!("migrating database {}", path.display()))?;
+/// A transaction on either engine.
+pub type Transaction = sqlx::Transaction<'static, sqlx::Any>;
+
+/// Which database engine a pool talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engine {
+    /// One file, one process (`--db ./bimloc.db`, `sqlite://...`).
+    Sqlite,
+    /// A server that replicas share (`postgres://...`).
+    Postgres,
+}
+
+/// The engine of `pool`.
+pub fn engine(pool: &Pool) -> Engine {
+    match pool.connect_options().database_url.scheme() {
+        "sqlite" => Engine::Sqlite,
+        _ => Engine::Postgres,
+    }
+}
+
+/// Where the database is: what `--db` / `BIMLOC_DB` takes. A path or `sqlite://PATH` is a SQLite
+/// file (created on first open); `postgres://user[:password]@host[:port]/db` (or
+/// `postgresql://`) is a PostgreSQL database, which must exist (the schema is created in it).
+#[derive(Clone, PartialEq, Eq)]
+pub enum Location {
+    Sqlite(PathBuf),
+    /// The connection URL, as given.
+    Postgres(String),
+}
+
+impl Location {
+    /// The engine this location is opened with.
+    pub fn engine(&self) -> Engine {
+        match self {
+            Location::Sqlite(_) => Engine::Sqlite,
+            Location::Postgres(_) => Engine::Postgres,
+        }
+    }
+}
+
+impl FromStr for Location {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(
+            if s.starts_with("postgres://") || s.starts_with("postgresql://") {
+                Location::Postgres(s.to_string())
+            } else if let Some(path) = s.strip_prefix("sqlite://").or(s.strip_prefix("sqlite:")) {
+                Location::Sqlite(PathBuf::from(path))
+            } else {
+                Location::Sqlite(PathBuf::from(s))
+            },
+        )
+    }
+}
+
+impl From<PathBuf> for Location {
+    fn from(path: PathBuf) -> Self {
+        Location::Sqlite(path)
+    }
+}
+
+impl From<&Path> for Location {
+    fn from(path: &Path) -> Self {
+        Location::Sqlite(path.to_path_buf())
+    }
+}
+
+impl From<&str> for Location {
+    fn from(s: &str) -> Self {
+        s.parse().unwrap_or_else(|never| match never {})
+    }
+}
+
+/// The path, or the URL without its password (safe to log).
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Location::Sqlite(path) => write!(f, "{}", path.display()),
+            Location::Postgres(url) => match url::Url::parse(url) {
+                Ok(mut u) if u.password().is_some() => {
+                    let _ = u.set_password(Some("***"));
+                    write!(f, "{u}")
+                }
+                Ok(u) => write!(f, "{u}"),
+                Err(_) => write!(f, "(a postgres URL that does not parse)"),
+            },
+        }
+    }
+}
+
+impl fmt::Debug for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{self}")
+    }
+}
+
+/// Connections per pool.
+const MAX_CONNECTIONS: u32 = 8;
+
+/// Opens the database at `location` and runs the migrations of its engine. A SQLite file is
+/// created if missing and opened with WAL, foreign keys on, `synchronous = normal` and a busy
+/// timeout; a PostgreSQL database must exist (replicas starting together migrate one at a time:
+/// sqlx holds an advisory lock while migrating).
+pub async fn open(location: &Location) -> anyhow::Result<Pool> {
+    sqlx::any::install_default_drivers();
+    let pool = match location {
+        Location::Sqlite(path) => {
+            let url = sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(path)
+                .create_if_missing(true)
+                .foreign_keys(true)
+                .to_url_lossy();
+            let pool = AnyPoolOptions::new()
+                .max_connections(MAX_CONNECTIONS)
+                .after_connect(|conn, _meta| {
+                    Box::pin(async move {
+                        for pragma in [
+                            "pragma journal_mode = wal",
+                            "pragma synchronous = normal",
+                            "pragma foreign_keys = on",
+                            "pragma busy_timeout = 10000",
+                        ] {
+                            conn.execute(pragma).await?;
+                        }
+                        Ok(())
+                    })
+                })
+                .connect(url.as_str())
+                .await
+                .with_context(|| format!("opening database {location}"))?;
+            sqlx::migrate!("migrations/sqlite")
+                .run(&pool)
+                .await
+                .with_context(|| format!("migrating database {location}"))?;
+            pool
+        }
+        Location::Postgres(url) => {
+            let pool = AnyPoolOptions::new()
+                .max_connections(MAX_CONNECTIONS)
+                .acquire_timeout(Duration::from_secs(10))
+                .connect(url)
+                .await
+                .with_context(|| format!("connecting to {location}"))?;
+            sqlx::migrate!("migrations/postgres")
+                .run(&pool)
+                .await
+                .with_context(|| format!("migrating database {location}"))?;
+            pool
+        }
+    };
     Ok(pool)
 }
 
-/// What start-up recovery cleaned up.
+/// Starts a transaction: on SQLite with `begin immediate` (it takes the write lock at once, so
+/// two writers never deadlock upgrading a read lock); on PostgreSQL a plain `begin`.
+pub async fn begin(pool: &Pool) -> Result<Transaction, sqlx::Error> {
+    match engine(pool) {
+        Engine::Sqlite => pool.begin_with("begin immediate").await,
+        Engine::Postgres => pool.begin().await,
+    }
+}
+
+/// What recovery cleaned up.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct Recovered {
-    /// Jobs that were queued or running when the process stopped; now `failed` / `interrupted`.
+    /// Jobs whose replica is gone (on SQLite at start-up: every unfinished job); now `failed` /
+    /// `interrupted`.
     pub interrupted_jobs: u64,
-    /// Staging keyframe sets left by interrupted imports; deleted with their rows.
+    /// Staging keyframe sets of those jobs (on SQLite at start-up: every staging set); deleted
+    /// with their rows.
     pub staging_sets: u64,
 }
 
-/// Crash recovery, run at start-up before serving: no job survives a restart, and no staging
-/// keyframe set either (an import writes a staging set and activates it in one transaction, so
-/// a staging set at start-up is always the remains of an interrupted import).
+impl Recovered {
+    fn add(self, other: Recovered) -> Recovered {
+        Recovered {
+            interrupted_jobs: self.interrupted_jobs + other.interrupted_jobs,
+            staging_sets: self.staging_sets + other.staging_sets,
+        }
+    }
+}
+
+/// Crash recovery, run at start-up before serving.
+///
+/// A SQLite file belongs to one process, so at start-up no job and no staging keyframe set can
+/// be alive: every unfinished job fails with code `interrupted` and every staging set is deleted
+/// (an import writes a staging set and activates it in one transaction, so one left at start-up
+/// is always the remains of an interrupted import). A PostgreSQL database is shared by replicas
+/// that may be importing right now: only the jobs whose lease has expired are ended, as
+/// [`reap`] does.
 pub async fn recover(pool: &Pool) -> Result<Recovered, sqlx::Error> {
-    let interrupted_jobs = jobs::fail_unfinished(pool).await?;
-    let staging_sets = sqlx::query("delete from keyframe_set where state = 'staging'")
-        .execute(pool)
-        .await?
-        .rows_affected();
-    Ok(Recovered {
-        interrupted_jobs,
-        staging_sets,
-    })
+    match engine(pool) {
+        Engine::Sqlite => {
+            let interrupted_jobs = jobs::fail_unfinished(pool).await?;
+            let staging_sets = sqlx::query("delete from keyframe_set where state = 'staging'")
+                .execute(pool)
+                .await?
+                .rows_affected();
+            Ok(Recovered {
+                interrupted_jobs,
+                staging_sets,
+            })
+        }
+        Engine::Postgres => reap(pool).await,
+    }
+}
+
+/// Ends the jobs of replicas that are gone: every `queued` or `running` job whose lease expired
+/// fails with code `interrupted`, and the staging set it was writing is deleted, one transaction
+/// per job. Every replica runs this every few seconds (and at start-up); two replicas reaping at
+/// once end each job once.
+pub async fn reap(pool: &Pool) -> Result<Recovered, sqlx::Error> {
+    let mut recovered = Recovered::default();
+    for job_id in jobs::expired(pool).await? {
+        let mut tx = begin(pool).await?;
+        if jobs::fail_expired(&mut *tx, &job_id).await? {
+            let sets = sqlx::query("delete from keyframe_set where job_id = $1 and state = 'staging'")
+                .bind(&job_id)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+            recovered = recovered.add(Recovered {
+                interrupted_jobs: 1,
+                staging_sets: sets,
+            });
+        }
+        tx.commit().await?;
+    }
+    Ok(recovered)
 }
 
 /// Checks that the database answers (for `/readyz`).
@@ -76,6 +272,11 @@ pub async fn ping(pool: &Pool) -> Result<(), sqlx::Error> {
 /// Now, as the RFC 3339 UTC text with milliseconds stored everywhere.
 pub fn now() -> String {
     format_time(OffsetDateTime::now_utc())
+}
+
+/// Now as Unix milliseconds (job leases).
+pub fn now_ms() -> i64 {
+    (OffsetDateTime::now_utc().unix_timestamp_nanos() / 1_000_000) as i64
 }
 
 /// Formats a time as stored: `2026-12-12T08:42:39.123Z`.
@@ -95,5 +296,20 @@ mod tests {
     fn time_format_is_rfc3339_utc_millis() {
         let t = time::macros::datetime!(2026-12-12 08:42:39.123456 +02:00);
         assert_eq!(format_time(t), "2026-12-12T06:42:39.123Z");
+    }
+
+    #[test]
+    fn locations_parse_paths_and_urls() {
+        let sqlite = |p: &str| Location::Sqlite(PathBuf::from(p));
+        assert_eq!(Location::from("./bimloc.db"), sqlite("./bimloc.db"));
+        assert_eq!(Location::from("sqlite:///var/x.db"), sqlite("/var/x.db"));
+        assert_eq!(Location::from("sqlite:x.db"), sqlite("x.db"));
+        let pg = Location::from("postgres://bimloc:secret@db:5432/bimloc");
+        assert_eq!(pg.engine(), Engine::Postgres);
+        assert_eq!(pg.to_string(), "postgres://bimloc:***@db:5432/bimloc");
+        assert_eq!(
+            Location::from("postgresql://db/b").to_string(),
+            "postgresql://db/b"
+        );
     }
 }

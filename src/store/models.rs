@@ -106,10 +106,10 @@ pub async fn put(pool: &Pool, project_id: &str, model: &NewModel<'_>) -> Result<
         properties: model.properties.clone(),
     })
     .map_err(|e| sqlx::Error::Encode(Box::new(e)))?;
-    let mut tx = pool.begin_with("begin immediate").await?;
+    let mut tx = super::begin(pool).await?;
     sqlx::query(
         "insert into model (project_id, file_name, sha256, size_bytes, contract, input_width, \
-         input_height, metadata, onnx, uploaded_at) values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) \
+         input_height, metadata, onnx, uploaded_at) values ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
          on conflict (project_id) do update set file_name = excluded.file_name, \
          sha256 = excluded.sha256, size_bytes = excluded.size_bytes, \
          contract = excluded.contract, input_width = excluded.input_width, \
@@ -136,7 +136,7 @@ pub async fn put(pool: &Pool, project_id: &str, model: &NewModel<'_>) -> Result<
 pub async fn get(pool: &Pool, project_id: &str) -> Result<Option<Model>, sqlx::Error> {
     let row: Option<ModelRow> = sqlx::query_as(
         "select file_name, sha256, size_bytes, contract, input_width, input_height, metadata, \
-         uploaded_at from model where project_id = ?",
+         uploaded_at from model where project_id = $1",
     )
     .bind(project_id)
     .fetch_optional(pool)
@@ -146,7 +146,7 @@ pub async fn get(pool: &Pool, project_id: &str) -> Result<Option<Model>, sqlx::E
 
 /// The sha256 of the project's model, if it has one (cheap: a cache hit needs no bytes).
 pub async fn sha256(pool: &Pool, project_id: &str) -> Result<Option<String>, sqlx::Error> {
-    let row: Option<(String,)> = sqlx::query_as("select sha256 from model where project_id = ?")
+    let row: Option<(String,)> = sqlx::query_as("select sha256 from model where project_id = $1")
         .bind(project_id)
         .fetch_optional(pool)
         .await?;
@@ -155,7 +155,7 @@ pub async fn sha256(pool: &Pool, project_id: &str) -> Result<Option<String>, sql
 
 /// The project's ONNX file and its sha256, if it has one.
 pub async fn get_bytes(pool: &Pool, project_id: &str) -> Result<Option<ModelBytes>, sqlx::Error> {
-    sqlx::query_as("select sha256, onnx from model where project_id = ?")
+    sqlx::query_as("select sha256, onnx from model where project_id = $1")
         .bind(project_id)
         .fetch_optional(pool)
         .await

@@ -152,7 +152,7 @@ pub struct NewProject<'a> {
 pub async fn create(pool: &Pool, new: &NewProject<'_>) -> Result<Option<Project>, sqlx::Error> {
     let t = now();
     let inserted = sqlx::query(
-        "insert into project (id, name, description, created_at, updated_at) values (?, ?, ?, ?, ?) \
+        "insert into project (id, name, description, created_at, updated_at) values ($1, $2, $3, $4, $5) \
          on conflict (id) do nothing",
     )
     .bind(new.id)
@@ -171,7 +171,7 @@ pub async fn create(pool: &Pool, new: &NewProject<'_>) -> Result<Option<Project>
 
 /// The project `id`, if it exists.
 pub async fn get(pool: &Pool, id: &str) -> Result<Option<Project>, sqlx::Error> {
-    let row: Option<ProjectRow> = sqlx::query_as(AssertSqlSafe(format!("{SELECT} where p.id = ?")))
+    let row: Option<ProjectRow> = sqlx::query_as(AssertSqlSafe(format!("{SELECT} where p.id = $1")))
         .bind(id)
         .fetch_optional(pool)
         .await?;
@@ -180,17 +180,21 @@ pub async fn get(pool: &Pool, id: &str) -> Result<Option<Project>, sqlx::Error> 
 
 /// Whether the project `id` exists.
 pub async fn exists(pool: &Pool, id: &str) -> Result<bool, sqlx::Error> {
-    let found: Option<(i64,)> = sqlx::query_as("select 1 from project where id = ?")
+    let found: Option<(i64,)> = sqlx::query_as("select 1 from project where id = $1")
         .bind(id)
         .fetch_optional(pool)
         .await?;
     Ok(found.is_some())
 }
 
-/// Every project, oldest first (insertion order breaks ties).
+/// Every project, oldest first (insertion order breaks ties: SQLite's rowid, PostgreSQL's `seq`).
 pub async fn list(pool: &Pool) -> Result<Vec<Project>, sqlx::Error> {
+    let insertion = match super::engine(pool) {
+        super::Engine::Sqlite => "p.rowid",
+        super::Engine::Postgres => "p.seq",
+    };
     let rows: Vec<ProjectRow> = sqlx::query_as(AssertSqlSafe(format!(
-        "{SELECT} order by p.created_at, p.rowid"
+        "{SELECT} order by p.created_at, {insertion}"
     )))
     .fetch_all(pool)
     .await?;
@@ -201,8 +205,8 @@ pub async fn list(pool: &Pool) -> Result<Vec<Project>, sqlx::Error> {
 /// model, localizations, jobs: the foreign keys cascade) in one transaction. `false` when there
 /// was no such project.
 pub async fn delete(pool: &Pool, id: &str) -> Result<bool, sqlx::Error> {
-    let mut tx = pool.begin_with("begin immediate").await?;
-    let deleted = sqlx::query("delete from project where id = ?")
+    let mut tx = super::begin(pool).await?;
+    let deleted = sqlx::query("delete from project where id = $1")
         .bind(id)
         .execute(&mut *tx)
         .await?
@@ -214,9 +218,9 @@ pub async fn delete(pool: &Pool, id: &str) -> Result<bool, sqlx::Error> {
 /// Stamps `updated_at` (anything the project owns changed).
 pub async fn touch<'e, E>(executor: E, id: &str) -> Result<(), sqlx::Error>
 where
-    E: sqlx::SqliteExecutor<'e>,
+    E: sqlx::Executor<'e, Database = sqlx::Any>,
 {
-    sqlx::query("update project set updated_at = ? where id = ?")
+    sqlx::query("update project set updated_at = $1 where id = $2")
         .bind(now())
         .bind(id)
         .execute(executor)

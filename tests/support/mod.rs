@@ -1,5 +1,10 @@
-//! A real bimloc server for tests: `bimloc::serve` on 127.0.0.1:0 with a temporary database
-//! file, in its own runtime on its own thread, reached over real HTTP.
+//! A real bimloc server for tests: `bimloc::serve` on 127.0.0.1:0 with a fresh database, in
+//! its own runtime on its own thread, reached over real HTTP.
+//!
+//! The database is a temporary SQLite file, or with `BIMLOC_TEST_DB=postgres` a new database on a
+//! real PostgreSQL server: the one at `BIMLOC_TEST_POSTGRES_URL`, or a throw-away server that
+//! `scripts/pg-throwaway.sh` starts once per test binary (it stops when the binary exits).
+//! `make test` runs the HTTP suites both ways.
 //!
 //! ```ignore
 //! let server = TestServer::start().await;                  // admin + client tokens
@@ -15,6 +20,7 @@ use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use bimloc::config::Config;
+use bimloc::store::{Engine, Location};
 
 /// The admin token of servers started with [`TestServer::start`].
 pub const ADMIN_TOKEN: &str = "test-admin-token";
@@ -56,7 +62,7 @@ impl TestServer {
     /// tokens and the temporary `db` already set; set the tokens to `None` for an open server).
     pub async fn start_with(adjust: impl FnOnce(&mut Config)) -> TestServer {
         let dir = Arc::new(tempfile::tempdir().expect("temp dir"));
-        let mut config = Config::with_db(dir.path().join("bimloc.db"));
+        let mut config = Config::with_db(fresh_database(dir.path()).await);
         config.admin_token = Some(ADMIN_TOKEN.into());
         config.client_token = Some(CLIENT_TOKEN.into());
         config.cpu_workers = Some(2);
@@ -160,8 +166,8 @@ impl TestServer {
         })
     }
 
-    /// The database file.
-    pub fn db_path(&self) -> PathBuf {
+    /// The database (a file, or a database on the PostgreSQL server).
+    pub fn database(&self) -> Location {
         self.config.db.clone()
     }
 
@@ -316,6 +322,76 @@ pub fn assert_matches_schema(value: &serde_json::Value, name: &str) {
         value.as_object().expect("object").keys().cloned().collect();
     assert_eq!(answered, properties, "{name}: answer vs schema properties");
     assert_eq!(answered, required, "{name}: answer vs schema required");
+}
+
+/// The engine the tests' servers use: PostgreSQL with `BIMLOC_TEST_DB=postgres`, else SQLite.
+pub fn engine() -> Engine {
+    match std::env::var("BIMLOC_TEST_DB").as_deref() {
+        Ok("postgres") => Engine::Postgres,
+        Ok("sqlite") | Ok("") | Err(_) => Engine::Sqlite,
+        Ok(other) => panic!("BIMLOC_TEST_DB={other:?}: expected sqlite or postgres"),
+    }
+}
+
+/// The PostgreSQL server of these tests: `BIMLOC_TEST_POSTGRES_URL` (a user that may create
+/// databases), or a throw-away one started here once. Panics when there is none: a test that
+/// needs PostgreSQL never passes without it.
+pub fn postgres_url() -> &'static str {
+    static URL: OnceLock<String> = OnceLock::new();
+    URL.get_or_init(|| {
+        if let Ok(url) = std::env::var("BIMLOC_TEST_POSTGRES_URL")
+            && !url.is_empty()
+        {
+            return url;
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/pg-throwaway.sh");
+        let out = Command::new("bash")
+            .arg(&script)
+            .arg(port.to_string())
+            .arg(std::process::id().to_string())
+            .output()
+            .expect("running scripts/pg-throwaway.sh");
+        assert!(
+            out.status.success(),
+            "these tests need PostgreSQL, and scripts/pg-throwaway.sh could not start it \
+             (install the postgresql package: scripts/setup.sh does): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout)
+            .expect("utf-8")
+            .trim()
+            .to_string()
+    })
+}
+
+/// A new, empty database on the PostgreSQL server of [`postgres_url`].
+pub async fn new_postgres_database() -> Location {
+    use sqlx::Connection;
+    let admin = postgres_url();
+    let name = format!("t_{}", uuid::Uuid::new_v4().simple());
+    let mut conn = sqlx::PgConnection::connect(admin)
+        .await
+        .unwrap_or_else(|e| panic!("connecting to the tests' PostgreSQL at {admin}: {e}"));
+    sqlx::query(sqlx::AssertSqlSafe(format!("create database {name}")))
+        .execute(&mut conn)
+        .await
+        .expect("create database");
+    conn.close().await.ok();
+    let mut url = url::Url::parse(admin).expect("the PostgreSQL URL parses");
+    url.set_path(&name);
+    Location::Postgres(url.to_string())
+}
+
+/// A new, empty database for one server of [`engine`]: a file in `dir`, or a new database.
+pub async fn fresh_database(dir: &Path) -> Location {
+    match engine() {
+        Engine::Sqlite => Location::Sqlite(dir.join("bimloc.db")),
+        Engine::Postgres => new_postgres_database().await,
+    }
 }
 
 /// `dir` as a .tar.gz whose root holds one folder `set/`.
