@@ -521,7 +521,11 @@ async fn until_failed(s: &TestServer, job_id: &str, within: Duration) -> serde_j
         if job["status"] == "failed" {
             return job;
         }
-        assert!(Instant::now() < deadline, "job still {} after {within:?}", job["status"]);
+        assert!(
+            Instant::now() < deadline,
+            "job still {} after {within:?}",
+            job["status"]
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
@@ -578,9 +582,16 @@ async fn a_job_whose_lease_expires_fails_as_interrupted_and_a_held_one_runs_on()
     let started = Instant::now();
     let failed = until_failed(&s, &orphan, Duration::from_secs(5)).await;
     assert_eq!(failed["error"]["code"], "interrupted");
-    assert!(started.elapsed() < Duration::from_millis(1700), "{:?}", started.elapsed());
+    assert!(
+        started.elapsed() < Duration::from_millis(1700),
+        "{:?}",
+        started.elapsed()
+    );
     tokio::time::sleep(Duration::from_secs(2)).await;
-    assert_eq!(s.get_json(&format!("/v1/jobs/{held}"), 200).await["status"], "running");
+    assert_eq!(
+        s.get_json(&format!("/v1/jobs/{held}"), 200).await["status"],
+        "running"
+    );
     let staging: Vec<String> = sqlx::query_scalar("select id from keyframe_set")
         .fetch_all(&pool)
         .await

@@ -32,7 +32,9 @@ async fn stored_points_reproject_and_lie_on_the_walls() {
     let data = dir.path().join("set");
     write_dataset(&data, &room, &frames, width, height, "keyframes").unwrap();
 
-    let pool = store::open(&dir.path().join("bimloc.db").into()).await.unwrap();
+    let pool = store::open(&dir.path().join("bimloc.db").into())
+        .await
+        .unwrap();
     store::projects::create(
         &pool,
         &store::projects::NewProject {

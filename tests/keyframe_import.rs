@@ -315,7 +315,12 @@ async fn a_failed_import_leaves_the_previous_set_intact() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_import_interrupted_by_a_crash_is_cleaned_up_at_start() {
-    let server = TestServer::start_with(|c| c.import_threads = Some(1)).await;
+    // A short lease: on PostgreSQL, a restart ends a job once its lease has expired.
+    let server = TestServer::start_with(|c| {
+        c.import_threads = Some(1);
+        c.job_lease_secs = 1;
+    })
+    .await;
     server.create_project("box").await;
     let work = tempfile::tempdir().unwrap();
     let good = work.path().join("good");
@@ -339,7 +344,14 @@ async fn an_import_interrupted_by_a_crash_is_cleaned_up_at_start() {
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let server = server.restart().await;
-    let job = server.get_json(&format!("/v1/jobs/{id}"), 200).await;
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let job = loop {
+        let job = server.get_json(&format!("/v1/jobs/{id}"), 200).await;
+        if job["status"] != "running" || Instant::now() > deadline {
+            break job;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
     assert_eq!(job["status"], "failed");
     assert_eq!(job["error"]["code"], "interrupted");
     assert_eq!(keyframe_names(&server, "box").await, before);

@@ -40,7 +40,9 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
         "keyframes",
     )
     .unwrap();
-    let pool = store::open(&dir.path().join("bimloc.db").into()).await.unwrap();
+    let pool = store::open(&dir.path().join("bimloc.db").into())
+        .await
+        .unwrap();
     store::projects::create(
         &pool,
         &store::projects::NewProject {

@@ -3,8 +3,10 @@
 //! [`prepare`] unpacks (when given an archive) and validates the dataset, cheaply, so that bad
 //! input is refused before any work starts. [`run`] then extracts and lifts the features of every
 //! frame in parallel, writes them into a staging set chunk by chunk, and activates it in one
-//! transaction. Any failure deletes the staging set; a crash leaves one that start-up recovery
-//! deletes. The previous active set stays untouched until the final transaction.
+//! transaction, which also marks the import's job `succeeded`. Any failure deletes the staging
+//! set; a crash leaves one that recovery deletes with its job (at start-up on SQLite; on
+//! PostgreSQL, any replica once the job's lease has expired: `store::reap`). The previous active
+//! set stays untouched until the final transaction.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -155,10 +157,12 @@ pub async fn run(
     options: &ImportOptions,
     progress: ProgressFn,
 ) -> Result<ImportSummary, ImportError> {
-    let job =
-        store::jobs::create(pool, JOB_KIND, Some(project_id), options.job_lease).await?;
+    let job = store::jobs::create(pool, JOB_KIND, Some(project_id), options.job_lease).await?;
     let lease = store::jobs::Lease::hold(pool.clone(), job.id.clone(), options.job_lease);
-    run_job(pool, &job.id, &lease, project_id, prepared, options, progress).await
+    run_job(
+        pool, &job.id, &lease, project_id, prepared, options, progress,
+    )
+    .await
 }
 
 /// The kind of an import's job.
@@ -424,7 +428,16 @@ pub async fn spawn_job(
             return;
         }
         let quiet: ProgressFn = Arc::new(|_, _, _| {});
-        let _ = run_job(&pool, &job_id, &lease, &project_id, prepared, &options, quiet).await;
+        let _ = run_job(
+            &pool,
+            &job_id,
+            &lease,
+            &project_id,
+            prepared,
+            &options,
+            quiet,
+        )
+        .await;
     });
     Ok(job)
 }

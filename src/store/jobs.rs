@@ -184,15 +184,19 @@ pub async fn set_running(pool: &Pool, id: &str) -> Result<(), sqlx::Error> {
     .map(|_| ())
 }
 
-/// Records progress: `done` of `total` units in `phase`.
-pub async fn set_progress(
-    pool: &Pool,
+/// Records progress: `done` of `total` units in `phase`; `false` when the job is no longer
+/// unfinished. Takes a transaction too.
+pub async fn set_progress<'e, E>(
+    executor: E,
     id: &str,
     phase: &str,
     done: u64,
     total: u64,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
+) -> Result<bool, sqlx::Error>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Any>,
+{
+    let updated = sqlx::query(
         "update job set phase = $1, progress_done = $2, progress_total = $3 \
          where id = $4 and status in ('queued', 'running')",
     )
@@ -200,9 +204,9 @@ pub async fn set_progress(
     .bind(done as i64)
     .bind(total as i64)
     .bind(id)
-    .execute(pool)
-    .await
-    .map(|_| ())
+    .execute(executor)
+    .await?;
+    Ok(updated.rows_affected() == 1)
 }
 
 /// Marks the job `succeeded` with a JSON summary; `false` when it was no longer unfinished
@@ -336,7 +340,9 @@ impl Lease {
                         tracing::warn!(job_id = %id, "lost the lease of a job: another replica ended it");
                         return;
                     }
-                    Err(e) => tracing::warn!(job_id = %id, error = %e, "could not renew a job's lease"),
+                    Err(e) => {
+                        tracing::warn!(job_id = %id, error = %e, "could not renew a job's lease")
+                    }
                 }
             }
         });

@@ -144,17 +144,18 @@ pub async fn activate(
     result: &serde_json::Value,
 ) -> Result<Option<u64>, sqlx::Error> {
     let mut tx = super::begin(pool).await?;
-    // First, so that on PostgreSQL the job's row is locked: a replica reaping it waits, then
-    // finds it finished.
-    if !super::jobs::succeed(&mut *tx, job_id, result).await? {
-        tx.rollback().await?;
-        return Ok(None);
-    }
     let count: i64 = sqlx::query("select count(*) from keyframe where set_id = $1")
         .bind(set_id)
         .fetch_one(&mut *tx)
         .await?
         .get(0);
+    // Before anything else is written: on PostgreSQL this locks the job's row, so a replica
+    // reaping the job meanwhile waits, then finds it finished.
+    let n = count.max(0) as u64;
+    if !super::jobs::set_progress(&mut *tx, job_id, "activating", n, n).await? {
+        tx.rollback().await?;
+        return Ok(None);
+    }
     sqlx::query("delete from keyframe_set where project_id = $1 and state = 'active'")
         .bind(project_id)
         .execute(&mut *tx)
@@ -194,6 +195,10 @@ pub async fn activate(
         }
     }
     super::projects::touch(&mut *tx, project_id).await?;
+    if !super::jobs::succeed(&mut *tx, job_id, result).await? {
+        tx.rollback().await?;
+        return Ok(None);
+    }
     tx.commit().await?;
     Ok(Some(count as u64))
 }

@@ -249,11 +249,12 @@ pub async fn reap(pool: &Pool) -> Result<Recovered, sqlx::Error> {
     for job_id in jobs::expired(pool).await? {
         let mut tx = begin(pool).await?;
         if jobs::fail_expired(&mut *tx, &job_id).await? {
-            let sets = sqlx::query("delete from keyframe_set where job_id = $1 and state = 'staging'")
-                .bind(&job_id)
-                .execute(&mut *tx)
-                .await?
-                .rows_affected();
+            let sets =
+                sqlx::query("delete from keyframe_set where job_id = $1 and state = 'staging'")
+                    .bind(&job_id)
+                    .execute(&mut *tx)
+                    .await?
+                    .rows_affected();
             recovered = recovered.add(Recovered {
                 interrupted_jobs: 1,
                 staging_sets: sets,

@@ -171,10 +171,11 @@ pub async fn create(pool: &Pool, new: &NewProject<'_>) -> Result<Option<Project>
 
 /// The project `id`, if it exists.
 pub async fn get(pool: &Pool, id: &str) -> Result<Option<Project>, sqlx::Error> {
-    let row: Option<ProjectRow> = sqlx::query_as(AssertSqlSafe(format!("{SELECT} where p.id = $1")))
-        .bind(id)
-        .fetch_optional(pool)
-        .await?;
+    let row: Option<ProjectRow> =
+        sqlx::query_as(AssertSqlSafe(format!("{SELECT} where p.id = $1")))
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
     Ok(row.map(Project::from))
 }
 

@@ -125,7 +125,9 @@ impl TestServer {
             stop: Some(stop),
             thread: Some(thread),
         };
-        let deadline = Instant::now() + Duration::from_secs(30);
+        // Start-up includes the demo's import when `demo_dir` is set: 288 keyframes, 20 s on a
+        // quiet 2-core machine, over 40 s on a busy one.
+        let deadline = Instant::now() + Duration::from_secs(120);
         loop {
             if server.thread.as_ref().is_some_and(|t| t.is_finished()) {
                 let result = server.thread.take().expect("thread").join();
@@ -141,7 +143,7 @@ impl TestServer {
                 return Ok(server);
             }
             if Instant::now() > deadline {
-                anyhow::bail!("/healthz did not answer within 30 s");
+                anyhow::bail!("/healthz did not answer within 120 s");
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
