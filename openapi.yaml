@@ -946,7 +946,7 @@ components:
           oneOf:
             - $ref: '#/components/schemas/ErrorDetail'
             - type: 'null'
-          description: 'Why it failed (e.g. `interrupted` when the service stopped meanwhile).'
+          description: 'Why it failed (e.g. `interrupted` when the service, or the replica running it, stopped meanwhile).'
         result:
           oneOf:
             - type: object

@@ -1,26 +1,38 @@
 #!/usr/bin/env bash
-# Idempotent installer for everything bimloc builds, runs and tests with.
+# Idempotent installer for everything bimloc builds, runs and tests with:
+#   scripts/setup.sh service   what the service needs to build and run (`make run`, `make build`)
+#   scripts/setup.sh           that, plus what the tests and benchmarks need (`make test`)
 #
 # Installs only what is missing, from the package registries alone:
-#   - Debian packages: OpenCV 4.6 (-dev), clang/libclang (opencv crate bindings), pkg-config,
-#     SQLite (-dev, linked by sqlx), Python venv support, Chromium and ChromeDriver (the viewer's
-#     browser test, tests/viewer.rs), wrk (the load generator of bench/latency);
+#   - Debian packages of the service: OpenCV 4.6 (-dev), clang/libclang (opencv crate bindings),
+#     pkg-config, SQLite (-dev, linked by sqlx), pip and unzip (to take ONNX Runtime from its wheel);
 #   - the ONNX Runtime shared library, taken from the `onnxruntime` wheel on PyPI into .ort/lib
 #     (ignored by git); the service finds it through ORT_DYLIB_PATH (the Makefile sets it);
-#   - the benchmarks' Python environment (bench/requirements.txt), into .venv-bench;
-#   - the offline pipeline's Python environment (scripts/setup-python.sh), into python/.venv.
+#   - for the tests: Python venv support, Chromium and ChromeDriver (the viewer's browser test,
+#     tests/viewer.rs), wrk (the load generator of bench/latency), PostgreSQL 15 (the HTTP suite
+#     runs on it too, and tests/replicas.rs needs it; scripts/pg-throwaway.sh starts a server);
+#   - for the tests: the API tools' and the benchmarks' Python environments (.venv-tools,
+#     .venv-bench) and the offline pipeline's (scripts/setup-python.sh, into python/.venv).
 # Uses sudo when not run as root. Safe to run any number of times.
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
+mode="${1:-all}"
+case "$mode" in
+  service | all) ;;
+  *) echo "usage: scripts/setup.sh [service]" >&2; exit 2 ;;
+esac
+
 ORT_VERSION="${BIMLOC_ORT_VERSION:-1.31.1}"
 APT_PACKAGES=(
   build-essential pkg-config clang libclang-dev libopencv-dev libsqlite3-dev
-  python3 python3-venv python3-pip unzip curl ca-certificates
-  chromium chromium-driver wrk
+  python3 python3-pip unzip curl ca-certificates
 )
+if [ "$mode" = all ]; then
+  APT_PACKAGES+=(python3-venv chromium chromium-driver wrk postgresql)
+fi
 
 say() { printf '[setup] %s\n' "$*"; }
 
@@ -59,6 +71,11 @@ if [ ! -f "$ort_lib" ]; then
   rm -rf "$tmp"
 fi
 ln -sfn "libonnxruntime.so.$ORT_VERSION" "$ort_dir/libonnxruntime.so"
+
+if [ "$mode" = service ]; then
+  say "ready to build and serve (ORT_DYLIB_PATH=$ort_dir/libonnxruntime.so)"
+  exit 0
+fi
 
 # --- Pinned venvs of their own (ignored by git); a stamp holds the requirements' hash ----------
 # pinned_venv DIR REQUIREMENTS: (re)creates DIR when it is missing or REQUIREMENTS changed.
