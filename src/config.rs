@@ -133,6 +133,21 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_SHUTDOWN_GRACE_SECS", default_value_t = 30)]
     pub shutdown_grace_secs: u64,
 
+    /// Most connections open at once. One more closes the oldest idle connection (one with no
+    /// request in flight), or is closed itself when every open one is busy.
+    #[arg(long, env = "BIMLOC_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+
+    /// A new connection's first request header must be complete this long after it opened,
+    /// seconds; else it is closed.
+    #[arg(long, env = "BIMLOC_HEADER_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_timeout_secs: u64,
+
+    /// A kept-alive connection is closed this long after its last response unless the next
+    /// request's header is complete by then, seconds.
+    #[arg(long, env = "BIMLOC_KEEP_ALIVE_SECS", default_value_t = 30)]
+    pub keep_alive_secs: u64,
+
     /// Origins allowed by CORS (repeat or comma-separate; `*` for any). Default: none.
     #[arg(long, env = "BIMLOC_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
@@ -354,6 +369,9 @@ impl Config {
             request_timeout_secs: 120,
             upload_timeout_secs: 3600,
             shutdown_grace_secs: 30,
+            max_connections: 1024,
+            header_timeout_secs: 10,
+            keep_alive_secs: 30,
             cors_origins: Vec::new(),
             demo_dir: None,
             max_archive_expanded_bytes: 8 << 30,

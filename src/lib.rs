@@ -71,6 +71,7 @@ where
     }
     let config = &state.config;
     tracing::info!(%addr, db = %config.db.display(), cpu_workers = config.cpu_workers(), "serving");
+    let limits = http::conn::ConnLimits::from_config(config);
     let app = http::router(state);
 
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
@@ -79,7 +80,7 @@ where
         tracing::info!("shutting down: finishing in-flight requests");
         let _ = stopping_tx.send(());
     };
-    let server = axum::serve(listener, app).with_graceful_shutdown(signal);
+    let server = http::conn::serve(listener, app, limits, signal);
     let bound = async move {
         match stopping_rx.await {
             Ok(()) => tokio::time::sleep(grace).await,
@@ -87,7 +88,7 @@ where
         }
     };
     tokio::select! {
-        served = server.into_future() => served.context("serving HTTP")?,
+        () = server => {},
         () = bound => tracing::warn!(grace_secs = grace.as_secs(), "grace period over: dropping the remaining connections"),
     }
     pool.close().await;

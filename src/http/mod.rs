@@ -7,6 +7,7 @@
 
 pub mod auth;
 pub mod bim;
+pub mod conn;
 pub mod cpu;
 pub mod error;
 pub mod extract;
