@@ -186,6 +186,18 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_FEATURES", default_value_t = FeatureKind::default_kind())]
     pub features: FeatureKind,
 
+    /// Most bytes the keyframe indexes of localize may hold together in memory; the least
+    /// recently used project's index is dropped first (and loaded again when it is needed).
+    #[arg(long, env = "BIMLOC_INDEX_CACHE_BYTES", default_value_t = 1 << 30)]
+    pub index_cache_bytes: usize,
+
+    /// Most pixels of a photo sent to localize (6000 x 4000 by default); larger ones are
+    /// refused (422 `image_too_large`) before they are decoded, however small the file.
+    /// Decoding and feature extraction cost about 7 bytes a pixel, and at most `--cpu-workers`
+    /// photos are worked on at once: that product bounds the photos' memory.
+    #[arg(long, env = "BIMLOC_MAX_PHOTO_PIXELS", default_value_t = 24_000_000)]
+    pub max_photo_pixels: u64,
+
     #[command(flatten)]
     pub localize: LocalizeArgs,
 }
@@ -380,6 +392,8 @@ impl Config {
             ort_dylib_path: None,
             onnx_threads: 1,
             features: FeatureKind::default_kind(),
+            index_cache_bytes: 1 << 30,
+            max_photo_pixels: 24_000_000,
             localize: LocalizeArgs::default(),
         }
     }

@@ -55,6 +55,17 @@ impl CpuLimiter {
             })
     }
 
+    /// Waits for a worker (for background work that queues, such as imports).
+    pub async fn acquire(&self) -> CpuPermit {
+        CpuPermit(
+            self.permits
+                .clone()
+                .acquire_owned()
+                .await
+                .expect("the CPU semaphore is never closed"),
+        )
+    }
+
     /// Runs `work` on a blocking thread with a worker taken for it: [`ApiError::Busy`] when none
     /// is free, [`ApiError::Internal`] when `work` panics.
     pub async fn run<T, F>(&self, work: F) -> Result<T, ApiError>

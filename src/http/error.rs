@@ -58,6 +58,11 @@ pub enum ApiError {
     #[error("the service is busy; retry in {retry_after_secs} s")]
     Busy { retry_after_secs: u32 },
 
+    /// 503 `database_busy` with `Retry-After`: another writer held the database's lock for
+    /// longer than the busy timeout (or no connection came free in time).
+    #[error("the database is busy; retry in {retry_after_secs} s")]
+    DatabaseBusy { retry_after_secs: u32 },
+
     /// 503 `not_ready`: the database cannot be reached.
     #[error("the service is not ready")]
     NotReady,
@@ -135,7 +140,9 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::Busy { .. } | ApiError::NotReady => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Busy { .. } | ApiError::DatabaseBusy { .. } | ApiError::NotReady => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -154,14 +161,32 @@ impl ApiError {
             ApiError::Timeout(_) => "request_timeout",
             ApiError::PayloadTooLarge { .. } => "payload_too_large",
             ApiError::Busy { .. } => "busy",
+            ApiError::DatabaseBusy { .. } => "database_busy",
             ApiError::NotReady => "not_ready",
             ApiError::Internal(_) => "internal",
         }
     }
 }
 
+/// Seconds a client is told to wait (`Retry-After`) when the database was locked.
+pub const DATABASE_RETRY_AFTER_SECS: u32 = 5;
+
 impl From<sqlx::Error> for ApiError {
+    /// A lock held past the busy timeout, or no pooled connection in time: 503
+    /// `database_busy`. A foreign key that no longer holds (what the request writes under was
+    /// deleted meanwhile): 409 `conflict`. Anything else: 500.
     fn from(err: sqlx::Error) -> Self {
+        if crate::store::is_busy(&err) {
+            return ApiError::DatabaseBusy {
+                retry_after_secs: DATABASE_RETRY_AFTER_SECS,
+            };
+        }
+        if crate::store::is_foreign_key_violation(&err) {
+            return ApiError::conflict(
+                "conflict",
+                "what this request refers to was deleted while it ran",
+            );
+        }
         ApiError::Internal(err.into())
     }
 }
@@ -183,7 +208,7 @@ impl IntoResponse for ApiError {
         };
         let mut response = (status, Json(body)).into_response();
         match &self {
-            ApiError::Busy { retry_after_secs } => {
+            ApiError::Busy { retry_after_secs } | ApiError::DatabaseBusy { retry_after_secs } => {
                 response
                     .headers_mut()
                     .insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_secs));

@@ -163,12 +163,23 @@ async fn import_archive(
         .await
         .map_err(import_error)?;
     tracing::info!(%project, frames = prepared.dataset.frames.len(), "keyframe import accepted");
+    // One import at a time, and it holds a CPU worker while it runs (it waits for one, queued,
+    // rather than failing when localize requests hold them all).
+    let (imports, cpu) = (state.imports.clone(), state.cpu.clone());
+    let gate = async move {
+        let turn = imports.acquire_owned().await;
+        let worker = cpu.acquire().await;
+        (turn, worker)
+    };
+    // The replaced set's index is not kept in memory until the next localize.
+    let (index, imported) = (state.index.clone(), project.clone());
     let job = import::spawn_job(
         state.pool.clone(),
         project,
         prepared,
         options,
-        state.imports.clone(),
+        gate,
+        move || index.forget(&imported),
     )
     .await?;
     let location = format!("/v1/jobs/{}", job.id);

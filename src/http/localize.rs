@@ -54,9 +54,6 @@ pub fn routes() -> Vec<Route> {
     ]
 }
 
-/// Decoded photos may have at most this many pixels (decompression bombs stop here).
-pub const MAX_PHOTO_PIXELS: u64 = 80_000_000;
-
 /// The `prior` field.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -196,6 +193,7 @@ pub async fn localize_and_store(
 ) -> ApiResult<(localize::Answer, serde_json::Value)> {
     let cache = state.models.clone();
     let config: LocalizeConfig = *state.localize;
+    let max_pixels = state.config.max_photo_pixels;
     let LocalizeJob {
         project,
         index,
@@ -232,7 +230,7 @@ pub async fn localize_and_store(
                 intrinsics,
                 prior,
                 options,
-                max_pixels: MAX_PHOTO_PIXELS,
+                max_pixels,
                 model_sha256,
             };
             let posenet: Option<localize::CoarseFn<'_>> =
@@ -269,7 +267,15 @@ pub async fn localize_and_store(
             &stored,
             thumbnail.as_deref(),
         )
-        .await?;
+        .await
+        .map_err(|e| {
+            // The project was deleted while its photo was being localized.
+            if crate::store::is_foreign_key_violation(&e) {
+                ApiError::project_not_found(&project)
+            } else {
+                e.into()
+            }
+        })?;
     }
     Ok((answer, body))
 }

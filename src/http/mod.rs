@@ -199,6 +199,7 @@ pub fn state(
 ) -> AppState {
     let cpu = cpu::CpuLimiter::new(config.cpu_workers());
     let config_onnx_threads = config.onnx_threads;
+    let index = crate::localize::IndexCache::new(config.index_cache_bytes);
     let localize = Arc::new(config.localize.config());
     AppState {
         pool,
@@ -207,7 +208,7 @@ pub fn state(
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
         imports: Arc::new(tokio::sync::Semaphore::new(1)),
-        index: crate::localize::IndexCache::default(),
+        index,
         models: crate::posenet::ModelCache::new(
             crate::posenet::ModelCache::DEFAULT_CAPACITY,
             config_onnx_threads,

@@ -172,6 +172,7 @@ async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult
 
 async fn delete(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
     if projects::delete(&state.pool, &id).await? {
+        state.index.forget(&id);
         tracing::info!(project = %id, "project deleted");
         Ok(StatusCode::NO_CONTENT)
     } else {

@@ -314,20 +314,27 @@ pub async fn check(
     Ok(())
 }
 
-/// Runs [`run`] as a background job recorded in the `job` table: `queued` until `gate` gives a
-/// permit (one import at a time), then `running` with progress, then `succeeded` with the
-/// summary or `failed` with the error's code and message. Returns the job as created.
-pub async fn spawn_job(
+/// Runs [`run`] as a background job recorded in the `job` table: `queued` until `gate`
+/// completes (the caller's turn: one import at a time, a CPU worker), then `running` with
+/// progress, holding what `gate` gave until it ends, then `succeeded` with the summary or
+/// `failed` with the error's code and message; `finished` is called last. Returns the job as
+/// created.
+pub async fn spawn_job<G, P>(
     pool: Pool,
     project_id: String,
     prepared: Prepared,
     options: ImportOptions,
-    gate: Arc<tokio::sync::Semaphore>,
-) -> Result<store::jobs::Job, sqlx::Error> {
+    gate: G,
+    finished: impl FnOnce() + Send + 'static,
+) -> Result<store::jobs::Job, sqlx::Error>
+where
+    G: std::future::Future<Output = P> + Send + 'static,
+    P: Send + 'static,
+{
     let job = store::jobs::create(&pool, "keyframe_import", Some(&project_id)).await?;
     let job_id = job.id.clone();
     tokio::spawn(async move {
-        let _permit = gate.acquire_owned().await;
+        let turn = gate.await;
         if let Err(e) = store::jobs::set_running(&pool, &job_id).await {
             tracing::error!(%job_id, error = %e, "could not mark the import job running");
         }
@@ -350,6 +357,8 @@ pub async fn spawn_job(
         });
         let outcome = run(&pool, &project_id, prepared, &options, progress).await;
         let _ = writer.await; // the sender is gone with `progress`: the writer ends after the last value
+        // The turn ends before the outcome is recorded: whoever sees the job done can use the worker.
+        drop(turn);
         let recorded = match &outcome {
             Ok(summary) => {
                 tracing::info!(%job_id, project = %project_id, keyframes = summary.keyframes, seconds = summary.seconds, "keyframes imported");
@@ -368,6 +377,7 @@ pub async fn spawn_job(
         if let Err(e) = recorded {
             tracing::error!(%job_id, error = %e, "could not record the import job's outcome");
         }
+        finished();
     });
     Ok(job)
 }

@@ -1,5 +1,6 @@
 //! The in-memory keyframe index of each project: loaded on first use, reloaded when the
-//! project's active keyframe set changes.
+//! project's active keyframe set changes, forgotten when the project is deleted or its set
+//! replaced, and bounded in bytes (the least recently used index goes first).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -98,6 +99,34 @@ impl ProjectIndex {
     pub fn keyframe(&self, id: i64) -> Option<&IndexedKeyframe> {
         self.positions.get(&id).map(|&i| &self.keyframes[i])
     }
+
+    /// About how many bytes of memory the index holds: the keyframes' features and the
+    /// retrieval index (per feature its code, point, owner and one slot per hash table; the
+    /// tables' run starts), not counting allocator overhead.
+    pub fn approx_bytes(&self) -> usize {
+        use std::mem::size_of;
+        let per_keyframe: usize = self
+            .keyframes
+            .iter()
+            .map(|kf| {
+                let f = &kf.features;
+                let descriptors = match &f.descriptors {
+                    crate::vision::Descriptors::Orb(d) => std::mem::size_of_val(d.as_slice()),
+                    crate::vision::Descriptors::Sift(d) => std::mem::size_of_val(d.as_slice()),
+                };
+                std::mem::size_of_val(f.keypoints.as_slice())
+                    + descriptors
+                    + std::mem::size_of_val(f.points_in_world.as_slice())
+                    + kf.name.len()
+                    + size_of::<IndexedKeyframe>()
+            })
+            .sum();
+        let tables = DirectConfig::default().tables;
+        let direct = self.direct.len()
+            * (size_of::<PackedDescriptor>() + 3 * 4 + 2 * 4 + tables * 4)
+            + tables * (1 << 14) * 4;
+        per_keyframe + direct + self.sift_hasher.as_ref().map_or(0, |_| 129 * 256 * 4)
+    }
 }
 
 /// Why a project's index could not be had.
@@ -113,14 +142,77 @@ pub enum IndexError {
 }
 
 /// Per-project indexes, shared by the handlers (cheap to clone).
-#[derive(Clone, Default)]
+#[derive(Clone)]
 pub struct IndexCache {
-    inner: Arc<Mutex<HashMap<String, Arc<ProjectIndex>>>>,
+    inner: Arc<Mutex<Cached>>,
     /// Serialises loads so that concurrent first requests load once.
     loading: Arc<tokio::sync::Mutex<()>>,
 }
 
+impl Default for IndexCache {
+    /// A cache of at most [`IndexCache::DEFAULT_MAX_BYTES`].
+    fn default() -> Self {
+        Self::new(Self::DEFAULT_MAX_BYTES)
+    }
+}
+
+#[derive(Default)]
+struct Cached {
+    entries: HashMap<String, Entry>,
+    /// Most bytes the entries may hold together (the newest one is kept even when it alone is
+    /// larger).
+    max_bytes: usize,
+    /// Bumped on every use: the entry with the smallest `used` is the least recently used.
+    clock: u64,
+}
+
+struct Entry {
+    index: Arc<ProjectIndex>,
+    bytes: usize,
+    used: u64,
+}
+
+impl Cached {
+    fn bytes(&self) -> usize {
+        self.entries.values().map(|e| e.bytes).sum()
+    }
+
+    /// Drops least recently used entries other than `keep` until the rest fit.
+    fn shrink(&mut self, keep: &str) -> usize {
+        let mut evicted = 0;
+        while self.bytes() > self.max_bytes {
+            let Some(oldest) = self
+                .entries
+                .iter()
+                .filter(|(k, _)| k.as_str() != keep)
+                .min_by_key(|(_, e)| e.used)
+                .map(|(k, _)| k.clone())
+            else {
+                break;
+            };
+            self.entries.remove(&oldest);
+            tracing::info!(project = %oldest, "keyframe index evicted (least recently used)");
+            evicted += 1;
+        }
+        evicted
+    }
+}
+
 impl IndexCache {
+    /// The default bound: 1 GiB of indexes (a 288-keyframe RootSIFT set takes about 100 MB).
+    pub const DEFAULT_MAX_BYTES: usize = 1 << 30;
+
+    /// A cache whose indexes hold at most about `max_bytes` together.
+    pub fn new(max_bytes: usize) -> Self {
+        IndexCache {
+            inner: Arc::new(Mutex::new(Cached {
+                max_bytes,
+                ..Cached::default()
+            })),
+            loading: Arc::default(),
+        }
+    }
+
     /// The project's index for its active set, or `None` when it has no keyframes.
     pub async fn get(
         &self,
@@ -128,10 +220,7 @@ impl IndexCache {
         project_id: &str,
     ) -> Result<Option<Arc<ProjectIndex>>, IndexError> {
         let Some(set_id) = store::keyframes::active_set_id(pool, project_id).await? else {
-            self.inner
-                .lock()
-                .expect("index cache lock")
-                .remove(project_id);
+            self.forget(project_id);
             return Ok(None);
         };
         if let Some(hit) = self.cached(project_id, &set_id) {
@@ -141,6 +230,8 @@ impl IndexCache {
         if let Some(hit) = self.cached(project_id, &set_id) {
             return Ok(Some(hit));
         }
+        // A replaced set's index goes before the new one is built, not after.
+        self.forget(project_id);
         let started = std::time::Instant::now();
         let feature_config = match store::keyframes::feature_config(pool, &set_id).await? {
             Some(Ok(config)) => config,
@@ -159,24 +250,80 @@ impl IndexCache {
                 "building the keyframe index: {e}"
             )))
         })?;
+        let bytes = index.approx_bytes();
         tracing::info!(
             project = project_id,
             keyframes = index.keyframes.len(),
             kind = %index.kind(),
             features = index.direct.len(),
+            mb = bytes as f64 / 1e6,
             ms = started.elapsed().as_millis() as u64,
             "keyframe index loaded"
         );
         let index = Arc::new(index);
-        self.inner
-            .lock()
-            .expect("index cache lock")
-            .insert(project_id.to_string(), index.clone());
+        let evicted = {
+            let mut cached = self.inner.lock().expect("index cache lock");
+            cached.clock += 1;
+            let used = cached.clock;
+            cached.entries.insert(
+                project_id.to_string(),
+                Entry {
+                    index: index.clone(),
+                    bytes,
+                    used,
+                },
+            );
+            cached.shrink(project_id)
+        };
+        if evicted > 0 {
+            release_freed_memory();
+        }
         Ok(Some(index))
     }
 
+    /// Drops the project's index (the project was deleted, or its keyframe set replaced).
+    /// Requests still using it keep it until they end.
+    pub fn forget(&self, project_id: &str) {
+        let removed = self
+            .inner
+            .lock()
+            .expect("index cache lock")
+            .entries
+            .remove(project_id);
+        if let Some(entry) = removed {
+            let last = Arc::strong_count(&entry.index) == 1;
+            drop(entry);
+            if last {
+                release_freed_memory();
+            }
+        }
+    }
+
+    /// The projects whose indexes are cached, and about how many bytes they hold together.
+    pub fn usage(&self) -> (usize, usize) {
+        let cached = self.inner.lock().expect("index cache lock");
+        (cached.entries.len(), cached.bytes())
+    }
+
     fn cached(&self, project_id: &str, set_id: &str) -> Option<Arc<ProjectIndex>> {
-        let map = self.inner.lock().expect("index cache lock");
-        map.get(project_id).filter(|i| i.set_id == set_id).cloned()
+        let mut cached = self.inner.lock().expect("index cache lock");
+        cached.clock += 1;
+        let now = cached.clock;
+        let entry = cached
+            .entries
+            .get_mut(project_id)
+            .filter(|e| e.index.set_id == set_id)?;
+        entry.used = now;
+        Some(entry.index.clone())
+    }
+}
+
+/// Hands freed heap pages back to the system. glibc keeps what a large index freed in its
+/// arenas, where the process's resident size would never go down after the index is dropped.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks glibc's own free lists; it takes no pointers from us.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }

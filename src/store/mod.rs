@@ -68,6 +68,25 @@ pub async fn recover(pool: &Pool) -> Result<Recovered, sqlx::Error> {
     })
 }
 
+/// Whether `err` is SQLite's "busy" or "locked" (another connection held the lock past the
+/// busy timeout), or the pool had no connection to give in time: worth retrying later.
+pub fn is_busy(err: &sqlx::Error) -> bool {
+    match err {
+        sqlx::Error::PoolTimedOut => true,
+        sqlx::Error::Database(db) => db
+            .code()
+            .and_then(|c| c.parse::<i32>().ok())
+            // Extended result codes keep the primary code in the low byte.
+            .is_some_and(|c| matches!(c & 0xff, 5 | 6)),
+        _ => false,
+    }
+}
+
+/// Whether `err` is a foreign-key violation (the row written refers to one deleted meanwhile).
+pub fn is_foreign_key_violation(err: &sqlx::Error) -> bool {
+    matches!(err, sqlx::Error::Database(db) if db.is_foreign_key_violation())
+}
+
 /// Checks that the database answers (for `/readyz`).
 pub async fn ping(pool: &Pool) -> Result<(), sqlx::Error> {
     sqlx::query("select 1").execute(pool).await.map(|_| ())
