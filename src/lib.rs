@@ -12,6 +12,7 @@ pub mod demo;
 pub mod geometry;
 pub mod http;
 pub mod ifc;
+pub mod jpeg;
 pub mod keyframes;
 pub mod localize;
 pub mod posenet;
@@ -33,7 +34,8 @@ use crate::config::{Config, LogFormat};
 /// Before serving: reads the tokens, refuses an open (token-less) service on a non-loopback
 /// address unless `--insecure-open`, loads ONNX Runtime (`--ort-dylib-path`; a missing library
 /// is an error naming the path tried), opens and migrates the database, and recovers from a crash
-/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted).
+/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted, the temporary
+/// uploads and unpacked archives of a stopped process are removed from the work directory).
 pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
 where
     F: Future<Output = ()> + Send + 'static,
@@ -60,6 +62,17 @@ where
             interrupted_jobs = recovered.interrupted_jobs,
             staging_sets = recovered.staging_sets,
             "recovered from an unclean stop"
+        );
+    }
+    let work_dir = config.work_dir();
+    let leftovers =
+        tokio::task::spawn_blocking(move || keyframes::import::remove_leftovers(&work_dir))
+            .await
+            .unwrap_or(0);
+    if leftovers > 0 {
+        tracing::warn!(
+            removed = leftovers,
+            "removed temporary uploads and unpacked archives of a stopped process"
         );
     }
     let grace = Duration::from_secs(config.shutdown_grace_secs);

@@ -191,11 +191,21 @@ impl ApiField<'_> {
         Ok(buf.freeze())
     }
 
-    /// Reads the whole field as UTF-8 text (at most `max` bytes); 400 `invalid_field` if not UTF-8.
-    pub async fn text(self, max: usize) -> Result<String, ApiError> {
+    /// Reads the whole field as UTF-8 text (at most `max` bytes); 400 `invalid_field` if it is
+    /// longer (a field's own limit, not the body's) or not UTF-8.
+    pub async fn text(mut self, max: usize) -> Result<String, ApiError> {
         let name = self.name().unwrap_or("").to_owned();
-        let bytes = self.bytes(max).await?;
-        String::from_utf8(bytes.to_vec()).map_err(|_| {
+        let mut bytes = Vec::new();
+        while let Some(chunk) = self.chunk().await? {
+            if bytes.len() + chunk.len() > max {
+                return Err(ApiError::invalid(
+                    "invalid_field",
+                    format!("field `{name}` is longer than its limit of {max} bytes"),
+                ));
+            }
+            bytes.extend_from_slice(&chunk);
+        }
+        String::from_utf8(bytes).map_err(|_| {
             ApiError::invalid("invalid_field", format!("field `{name}` is not UTF-8 text"))
         })
     }

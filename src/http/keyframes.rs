@@ -106,7 +106,7 @@ async fn import_archive(
         match name.as_deref() {
             Some("archive") => {
                 let mut file = tempfile::Builder::new()
-                    .prefix("bimloc-upload-")
+                    .prefix(&import::temp_prefix(import::UPLOAD_PREFIX))
                     .tempfile_in(&work_dir)
                     .map_err(ApiError::internal)?;
                 let mut written = 0usize;

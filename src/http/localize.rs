@@ -225,6 +225,11 @@ pub async fn localize_and_store(
                         .map_err(|e| e.to_string())
                 }
             });
+            // `image` would decode a truncated JPEG with its missing part grey.
+            if crate::jpeg::is_jpeg(&image) {
+                crate::jpeg::check_complete(&image, max_pixels)
+                    .map_err(|m| ApiError::unprocessable("image_invalid", m))?;
+            }
             let request = Request {
                 image: &image,
                 intrinsics,

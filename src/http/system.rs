@@ -84,12 +84,21 @@ async fn docs_file(Path(file): Path<String>) -> Response {
     swagger_file(&file)
 }
 
-/// Serves a file of the vendored Swagger UI (no CDN), configured to show `/openapi.yaml`.
+/// The Swagger UI's Content-Security-Policy: its own files only, no inline scripts (Swagger UI
+/// sets inline styles and draws its icons from data: URLs), and requests to this service only.
+pub const DOCS_CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; \
+                            img-src 'self' data:; font-src 'self' data:; connect-src 'self'; \
+                            object-src 'none'; base-uri 'none'; form-action 'none'; \
+                            frame-ancestors 'none'";
+
+/// Serves a file of the vendored Swagger UI (no CDN), configured to show `/openapi.yaml`. A
+/// token typed into its Authorize dialog stays in the page: it is not persisted in the
+/// browser's storage, where any script of the origin could read it later.
 fn swagger_file(file: &str) -> Response {
     static CONFIG: OnceLock<Arc<utoipa_swagger_ui::Config<'static>>> = OnceLock::new();
     let config = CONFIG
         .get_or_init(|| {
-            Arc::new(utoipa_swagger_ui::Config::from("/openapi.yaml").persist_authorization(true))
+            Arc::new(utoipa_swagger_ui::Config::from("/openapi.yaml").persist_authorization(false))
         })
         .clone();
     match utoipa_swagger_ui::serve(file, config) {
@@ -102,6 +111,14 @@ fn swagger_file(file: &str) -> Response {
             if found.gzpipped {
                 headers.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
             }
+            headers.insert(
+                header::CONTENT_SECURITY_POLICY,
+                HeaderValue::from_static(DOCS_CSP),
+            );
+            headers.insert(
+                header::X_CONTENT_TYPE_OPTIONS,
+                HeaderValue::from_static("nosniff"),
+            );
             response
         }
         Ok(None) => {

@@ -40,6 +40,14 @@ pub enum ArchiveError {
     TooManyEntries { limit: usize },
     #[error("archive is corrupt: {0}")]
     Corrupt(String),
+    /// A file and a directory of the same name (`a` and `a/b`).
+    #[error(
+        "archive entry {0:?} clashes with another entry: a file and a directory of the same name"
+    )]
+    PathConflict(String),
+    /// A name component over 255 bytes, or a path over 1024.
+    #[error("archive entry {0:?} has a name longer than the file system allows")]
+    NameTooLong(String),
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
 }
@@ -52,16 +60,30 @@ impl ArchiveError {
             Self::UnsafePath(_) | Self::Link(_) => "archive_unsafe_path",
             Self::TooLarge { .. } | Self::TooManyEntries { .. } => "archive_too_large",
             Self::Corrupt(_) => "archive_corrupt",
+            Self::PathConflict(_) => "archive_path_conflict",
+            Self::NameTooLong(_) => "archive_name_too_long",
             Self::Io(_) => "archive_io",
         }
     }
 }
 
-/// The relative path an entry may be written to, or an error for anything that could escape.
+/// Longest name component an entry may have, bytes (Linux file systems' NAME_MAX).
+const MAX_NAME_BYTES: usize = 255;
+/// Longest relative path an entry may have, bytes (the unpacked path must stay under PATH_MAX).
+const MAX_PATH_BYTES: usize = 1024;
+
+/// The relative path an entry may be written to, or an error for anything that could escape
+/// or that the file system would refuse for its length.
 fn safe_relative(name: &str) -> Result<Option<PathBuf>, ArchiveError> {
+    if name.len() > MAX_PATH_BYTES {
+        return Err(ArchiveError::NameTooLong(name.to_string()));
+    }
     let mut out = PathBuf::new();
     for component in Path::new(name).components() {
         match component {
+            Component::Normal(part) if part.len() > MAX_NAME_BYTES => {
+                return Err(ArchiveError::NameTooLong(name.to_string()));
+            }
             Component::Normal(part) => out.push(part),
             Component::CurDir => {}
             Component::ParentDir | Component::RootDir | Component::Prefix(_) => {
@@ -70,6 +92,30 @@ fn safe_relative(name: &str) -> Result<Option<PathBuf>, ArchiveError> {
         }
     }
     Ok((!out.as_os_str().is_empty()).then_some(out))
+}
+
+/// What an I/O error while writing entry `name` means: a clash with another entry (a file
+/// where a directory is, or the other way round), a name too long, or a server-side failure.
+fn entry_error(name: &str, err: std::io::Error) -> ArchiveError {
+    const EEXIST: i32 = 17;
+    const ENOTDIR: i32 = 20;
+    const EISDIR: i32 = 21;
+    const ENAMETOOLONG: i32 = 36;
+    match err.raw_os_error() {
+        Some(EEXIST | ENOTDIR | EISDIR) => ArchiveError::PathConflict(name.to_string()),
+        Some(ENAMETOOLONG) => ArchiveError::NameTooLong(name.to_string()),
+        _ => ArchiveError::Io(err),
+    }
+}
+
+/// Creates the directory of entry `name` (with its parents).
+fn create_dir(name: &str, path: &Path) -> Result<(), ArchiveError> {
+    std::fs::create_dir_all(path).map_err(|e| entry_error(name, e))?;
+    // create_dir_all is content with an existing file's name only as a directory.
+    if !path.is_dir() {
+        return Err(ArchiveError::PathConflict(name.to_string()));
+    }
+    Ok(())
 }
 
 struct Budget {
@@ -90,11 +136,16 @@ impl Budget {
     }
 
     /// Copies `reader` to `path`, counting bytes against the limit as they are written.
-    fn write(&mut self, reader: &mut dyn Read, path: &Path) -> Result<(), ArchiveError> {
+    fn write(
+        &mut self,
+        name: &str,
+        reader: &mut dyn Read,
+        path: &Path,
+    ) -> Result<(), ArchiveError> {
         if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)?;
+            create_dir(name, parent)?;
         }
-        let mut file = std::fs::File::create(path)?;
+        let mut file = std::fs::File::create(path).map_err(|e| entry_error(name, e))?;
         let mut buffer = vec![0u8; 1 << 16];
         loop {
             let n = reader
@@ -156,9 +207,9 @@ fn unpack_zip(archive: &Path, dest: &Path, budget: &mut Budget) -> Result<(), Ar
         };
         let path = dest.join(relative);
         if entry.is_dir() {
-            std::fs::create_dir_all(&path)?;
+            create_dir(&name, &path)?;
         } else {
-            budget.write(&mut entry, &path)?;
+            budget.write(&name, &mut entry, &path)?;
         }
     }
     Ok(())
@@ -186,9 +237,9 @@ fn unpack_tar(reader: impl Read, dest: &Path, budget: &mut Budget) -> Result<(),
         };
         let path = dest.join(relative);
         if kind.is_dir() {
-            std::fs::create_dir_all(&path)?;
+            create_dir(&name, &path)?;
         } else if kind.is_file() {
-            budget.write(&mut entry, &path)?;
+            budget.write(&name, &mut entry, &path)?;
         }
         // Other entry kinds (pax headers, devices, fifos) are skipped.
     }

@@ -113,7 +113,7 @@ pub fn prepare(
     }
     std::fs::create_dir_all(work_dir).map_err(ImportError::server)?;
     let unpacked = tempfile::Builder::new()
-        .prefix("bimloc-import-")
+        .prefix(&temp_prefix(IMPORT_PREFIX))
         .tempdir_in(work_dir)
         .map_err(ImportError::server)?;
     archive::unpack(source, unpacked.path(), options.archive_limits)?;
@@ -122,6 +122,76 @@ pub fn prepare(
         dataset,
         _unpacked: Some(unpacked),
     })
+}
+
+/// The start of the names of archives being uploaded, in the work directory.
+pub const UPLOAD_PREFIX: &str = "bimloc-upload-";
+/// The start of the names of directories archives are unpacked into, in the work directory.
+pub const IMPORT_PREFIX: &str = "bimloc-import-";
+
+/// The name prefix of this process's temporary files of kind `prefix` (`UPLOAD_PREFIX`,
+/// `IMPORT_PREFIX`): the process id is in it, so that start-up recovery can tell a crashed
+/// process's files from those of a service running beside it.
+pub fn temp_prefix(prefix: &str) -> String {
+    format!("{prefix}p{}-", std::process::id())
+}
+
+/// Removes the temporary uploads and unpacked archives that a crashed (or killed) process left
+/// in `work_dir`: those named for a process that no longer runs, and, of files named without a
+/// process id, those untouched for a day. Returns how many were removed.
+pub fn remove_leftovers(work_dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(work_dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some(rest) = [UPLOAD_PREFIX, IMPORT_PREFIX]
+            .iter()
+            .find_map(|p| name.strip_prefix(p))
+        else {
+            continue;
+        };
+        let owner = rest
+            .strip_prefix('p')
+            .and_then(|r| r.split_once('-'))
+            .and_then(|(pid, _)| pid.parse::<u32>().ok());
+        let stale = match owner {
+            Some(pid) => pid != std::process::id() && !process_runs(pid),
+            None => entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_some_and(|age| age > std::time::Duration::from_secs(24 * 3600)),
+        };
+        if !stale {
+            continue;
+        }
+        let path = entry.path();
+        let result = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        match result {
+            Ok(()) => removed += 1,
+            Err(e) => {
+                tracing::warn!(path = %path.display(), error = %e, "could not remove a leftover temporary file")
+            }
+        }
+    }
+    removed
+}
+
+/// Whether a process `pid` runs (on Linux, by `/proc`; elsewhere assumed).
+fn process_runs(pid: u32) -> bool {
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        true
+    }
 }
 
 /// Progress of a running import: phase, done, total.
@@ -246,6 +316,11 @@ fn process_frame(
             ));
         }
     };
+    if image_format == "jpeg" {
+        crate::jpeg::check_complete(&image, u64::MAX).map_err(|e| {
+            ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb)))
+        })?;
+    }
     let rgb = image::load_from_memory(&image)
         .map_err(|e| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb))))?
         .into_rgb8();
