@@ -53,7 +53,16 @@ async fn readyz(State(state): State<AppState>) -> ApiResult<Json<serde_json::Val
 }
 
 async fn metrics(State(state): State<AppState>) -> Response {
-    let text = state.metrics.render(state.cpu.workers(), state.cpu.busy());
+    let mut text = state.metrics.render(state.cpu.workers(), state.cpu.busy());
+    let (projects, bytes) = state.index.usage();
+    text.push_str(&format!(
+        "# HELP bimloc_index_cache_projects Projects whose keyframe index is held in memory.\n\
+         # TYPE bimloc_index_cache_projects gauge\n\
+         bimloc_index_cache_projects {projects}\n\
+         # HELP bimloc_index_cache_bytes About how many bytes the held keyframe indexes take.\n\
+         # TYPE bimloc_index_cache_bytes gauge\n\
+         bimloc_index_cache_bytes {bytes}\n"
+    ));
     (
         [(
             header::CONTENT_TYPE,
