@@ -18,7 +18,10 @@ info:
     `unauthorized` (401), `forbidden` (403), `route_not_found` (404), `method_not_allowed` (405),
     `request_timeout` (408), `payload_too_large` (413), `unsupported_media_type` (415),
     `invalid_json`, `missing_field`, `invalid_body`, `invalid_query`, `invalid_path`,
-    `invalid_multipart` (400), `busy` (503, with `Retry-After`), `internal` (500).
+    `invalid_multipart`, `invalid_field` (400; also a form field over its own limit), `conflict`
+    (409: what the request writes under was deleted while it ran), `busy` (503, with
+    `Retry-After`), `database_busy` (503, with `Retry-After`: another writer held the database's
+    lock past the busy timeout), `internal` (500).
 
     **Auth.** Bearer tokens (`Authorization: Bearer TOKEN`). When any token is configured:
     every `GET` under `/v1` needs a client or an admin token, `localize` needs a client or an
@@ -30,7 +33,11 @@ info:
     **Limits.** JSON bodies: `--max-json-bytes` (1 MiB). Uploads (keyframe archive, IFC, ONNX):
     `--max-upload-bytes` (2 GiB; IFC and ONNX files are further bounded by SQLite's 1 GB BLOB).
     Photos: `--max-image-bytes` (32 MiB). CPU-heavy requests (import, localize) run at most
-    `--cpu-workers` at a time; beyond that they answer 503 `busy` with `Retry-After`.
+    `--cpu-workers` at a time; beyond that they answer 503 `busy` with `Retry-After` (a keyframe
+    import holds one worker while it runs). Connections: at most `--max-connections` (1024) are
+    open; one more closes the oldest idle one. A new connection's first request header must be
+    complete within `--header-timeout-secs` (10 s), and an idle kept-alive connection is closed
+    `--keep-alive-secs` (30 s) after its last response.
   license:
     name: Apache-2.0
     identifier: Apache-2.0
@@ -87,7 +94,9 @@ paths:
         Text exposition format 0.0.4: `bimloc_http_requests_total` and the histogram
         `bimloc_http_request_duration_seconds`, both labelled by `method`, `route` (the matched
         path template, or `unmatched`) and `status`; gauges `bimloc_cpu_workers` and
-        `bimloc_cpu_workers_busy`.
+        `bimloc_cpu_workers_busy`; gauges `bimloc_index_cache_projects` and
+        `bimloc_index_cache_bytes` (the keyframe indexes held in memory, at most
+        `--index-cache-bytes`).
       security: []
       responses:
         '200':
@@ -267,13 +276,16 @@ paths:
         configured otherwise): photos localized against the set are described with the same
         kind and settings. The archive is unpacked and validated
         before the job starts, so bad input answers at once: 415 `archive_format_unknown`; 422
-        `archive_unsafe_path` (zip-slip, links), `archive_too_large` (expands past
+        `archive_unsafe_path` (zip-slip, links), `archive_path_conflict` (a file and a directory
+        of the same name), `archive_name_too_long` (a name over 255 bytes, a path over 1024),
+        `archive_too_large` (expands past
         `--max-archive-expanded-bytes`), `manifest_missing`, `manifest_invalid`,
         `unsupported_version`, `poses_missing`, `csv_invalid`, `pose_invalid` (NaN, non-unit
         quaternion), `duplicate_name`, `file_missing`, `image_size_mismatch`,
         `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`; the
         message names the file and, for poses.csv, the line. Failures while features are
-        extracted (e.g. `image_invalid`, `depth_invalid`) fail the job with that code.
+        extracted (e.g. `image_invalid`, also for a truncated or corrupt JPEG; `depth_invalid`)
+        fail the job with that code. The job waits, `queued`, for a CPU worker.
       security: [{bearerAuth: []}]
       requestBody:
         required: true
@@ -475,10 +487,13 @@ paths:
         when the active keyframe set's stored feature config cannot be read (import the
         keyframes again). Without a model and without `prior`:
         422 `no_coarse_pose`. Images: 400 `empty_image`, 415 `unsupported_image_format` (not
-        JPEG or PNG), 422 `image_invalid` (corrupt or truncated), 422 `image_too_large` (more
-        than 80 megapixels: decompression bombs), 413 `payload_too_large` (over
+        JPEG or PNG), 422 `image_invalid` (corrupt or truncated, JPEGs included), 422
+        `image_too_large` (more than `--max-photo-pixels`, 24 megapixels by default, refused
+        from the header before decoding), 413 `payload_too_large` (over
         `--max-image-bytes`); 400 `invalid_field` for malformed `intrinsics`, `prior` or
-        `options` JSON, 422 `intrinsics_invalid` for unusable intrinsics.
+        `options` JSON (or one over 4096 bytes), 422 `intrinsics_invalid` for unusable
+        intrinsics. 404 `project_not_found` also when the project is deleted while its photo
+        is localized.
         With `options.store` the answer is kept in the project's history.
       security: [{bearerAuth: []}]
       requestBody:
@@ -693,7 +708,7 @@ components:
         application/json:
           schema: {$ref: '#/components/schemas/Error'}
     Busy:
-      description: '`busy`: every CPU worker is taken; retry after `Retry-After` seconds.'
+      description: '`busy`: every CPU worker is taken, or `database_busy`: the database was locked; retry after `Retry-After` seconds.'
       headers:
         Retry-After:
           schema: {type: integer}
