@@ -674,3 +674,31 @@ async fn docs_have_a_csp_and_do_not_persist_the_token() {
         .unwrap();
     assert!(init.contains("\"persistAuthorization\": false"), "{init}");
 }
+
+/// Stopping waits for requests in flight only: idle kept-alive and silent connections do not
+/// hold a stop for the whole grace period.
+#[tokio::test]
+async fn a_stop_does_not_wait_for_idle_connections() {
+    let mut s = TestServer::start_with(|c| c.shutdown_grace_secs = 30).await;
+    let mut kept = TcpStream::connect(addr(&s)).await.unwrap();
+    kept.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let mut buf = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(10), kept.read(&mut buf))
+        .await
+        .expect("an answer")
+        .unwrap();
+    assert!(buf[..n].starts_with(b"HTTP/1.1 200"));
+    let _silent = TcpStream::connect(addr(&s)).await.unwrap();
+    let started = Instant::now();
+    let stopped = tokio::task::spawn_blocking(move || s.stop_now())
+        .await
+        .unwrap();
+    assert!(stopped.is_some_and(|r| r.is_ok()));
+    assert!(
+        started.elapsed() < Duration::from_secs(15),
+        "the stop took {:?} (grace 30 s)",
+        started.elapsed()
+    );
+}

@@ -224,6 +224,7 @@ pub async fn serve(
         });
     }
     drop(listener);
+    drop(stop_rx);
     let _ = stop_tx.send(true);
     // Every connection task holds a receiver; they are all gone when the last one ends.
     stop_tx.closed().await;

@@ -119,7 +119,9 @@ impl TestServer {
             stop: Some(stop),
             thread: Some(thread),
         };
-        let deadline = Instant::now() + Duration::from_secs(30);
+        // Generous: a start with a demo directory imports 288 keyframes first, which took over
+        // a minute in a debug build on a loaded 2-core machine.
+        let deadline = Instant::now() + Duration::from_secs(240);
         loop {
             if server.thread.as_ref().is_some_and(|t| t.is_finished()) {
                 let result = server.thread.take().expect("thread").join();
@@ -135,7 +137,7 @@ impl TestServer {
                 return Ok(server);
             }
             if Instant::now() > deadline {
-                anyhow::bail!("/healthz did not answer within 30 s");
+                anyhow::bail!("/healthz did not answer within 240 s");
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
