@@ -245,9 +245,9 @@ async fn localize(
     .unwrap()
 }
 
-/// The keyframe index cache kept every project's index for good, deleted projects too. Now a
-/// deleted project's index goes at once, and with a small budget only the most recently used
-/// index stays.
+/// The keyframe index cache kept every project's index for good, deleted projects and replaced
+/// sets too. Now a deleted project's index goes at once, a replaced set's when its import ends,
+/// and with a small budget only the most recently used index stays.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_index_cache_forgets_deleted_projects_and_keeps_to_its_budget() {
     // 1 byte: any index is over it, so only the newest stays.
@@ -262,6 +262,12 @@ async fn the_index_cache_forgets_deleted_projects_and_keeps_to_its_budget() {
     }
     assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 1.0);
     assert!(metric(&s, "bimloc_index_cache_bytes").await > 100_000.0);
+    // Replacing a set drops the old set's index when the import ends.
+    support::import_box_room(&s, "two", &room, &spaces()).await;
+    assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 0.0);
+    let res = localize(&s, "two", photo.clone(), &prior_fields(&prior, false)).await;
+    expect_json(res, 200).await;
+    assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 1.0);
     let res = s
         .admin(s.client.delete(s.url("/v1/projects/two")))
         .send()

@@ -173,13 +173,18 @@ async fn import_archive(
     };
     // The replaced set's index is not kept in memory until the next localize.
     let (index, imported) = (state.index.clone(), project.clone());
+    let finished = move |active: Option<&str>| {
+        if let Some(set_id) = active {
+            index.keep_only(&imported, set_id);
+        }
+    };
     let job = import::spawn_job(
         state.pool.clone(),
         project,
         prepared,
         options,
         gate,
-        move || index.forget(&imported),
+        finished,
     )
     .await?;
     let location = format!("/v1/jobs/{}", job.id);

@@ -392,15 +392,15 @@ pub async fn check(
 /// Runs [`run`] as a background job recorded in the `job` table: `queued` until `gate`
 /// completes (the caller's turn: one import at a time, a CPU worker), then `running` with
 /// progress, holding what `gate` gave until it ends, then `succeeded` with the summary or
-/// `failed` with the error's code and message; `finished` is called last. Returns the job as
-/// created.
+/// `failed` with the error's code and message; `finished` is called last, with the id of the
+/// set made active when the import succeeded. Returns the job as created.
 pub async fn spawn_job<G, P>(
     pool: Pool,
     project_id: String,
     prepared: Prepared,
     options: ImportOptions,
     gate: G,
-    finished: impl FnOnce() + Send + 'static,
+    finished: impl FnOnce(Option<&str>) + Send + 'static,
 ) -> Result<store::jobs::Job, sqlx::Error>
 where
     G: std::future::Future<Output = P> + Send + 'static,
@@ -452,7 +452,7 @@ where
         if let Err(e) = recorded {
             tracing::error!(%job_id, error = %e, "could not record the import job's outcome");
         }
-        finished();
+        finished(outcome.as_ref().ok().map(|s| s.keyframe_set.as_str()));
     });
     Ok(job)
 }

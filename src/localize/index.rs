@@ -290,13 +290,25 @@ impl IndexCache {
             .expect("index cache lock")
             .entries
             .remove(project_id);
-        if let Some(entry) = removed {
-            let last = Arc::strong_count(&entry.index) == 1;
-            drop(entry);
-            if last {
-                release_freed_memory();
+        release(removed);
+    }
+
+    /// Drops the project's index unless it is of the keyframe set `set_id` (the set just made
+    /// active: an index of it, loaded meanwhile, stays).
+    pub fn keep_only(&self, project_id: &str, set_id: &str) {
+        let removed = {
+            let mut cached = self.inner.lock().expect("index cache lock");
+            let stale = cached
+                .entries
+                .get(project_id)
+                .is_some_and(|e| e.index.set_id != set_id);
+            if stale {
+                cached.entries.remove(project_id)
+            } else {
+                None
             }
-        }
+        };
+        release(removed);
     }
 
     /// The projects whose indexes are cached, and about how many bytes they hold together.
@@ -315,6 +327,17 @@ impl IndexCache {
             .filter(|e| e.index.set_id == set_id)?;
         entry.used = now;
         Some(entry.index.clone())
+    }
+}
+
+/// Drops a removed entry; when no request holds its index any more, gives the memory back.
+fn release(removed: Option<Entry>) {
+    if let Some(entry) = removed {
+        let last = Arc::strong_count(&entry.index) == 1;
+        drop(entry);
+        if last {
+            release_freed_memory();
+        }
     }
 }
 
