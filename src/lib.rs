@@ -15,6 +15,7 @@ pub mod ifc;
 pub mod jpeg;
 pub mod keyframes;
 pub mod localize;
+pub mod memory;
 pub mod posenet;
 pub mod store;
 pub mod synthetic;

@@ -13,9 +13,10 @@ and work dir in a temporary directory) and runs, in order:
 2. `big_png`: four concurrent 8000 x 8000 PNGs (a few hundred KB each) sent to localize: their
    statuses and codes, peak RSS (sampled every 10 ms) during them.
 3. `projects`: three projects each imported (demo/keyframes), localized and deleted: RSS before
-   the first import, after each step, after the last delete.
+   the first import (cold, and warm after a first such project), after each step, after the
+   last delete.
 4. `soak`: for --minutes, at once: two localize clients (demo query photos, half stored; every
-   tenth a truncated JPEG), an import/localize/delete cycle on throw-away projects, slow
+   tenth a truncated JPEG; after a 503 they wait its Retry-After), an import/localize/delete cycle on throw-away projects, slow
    clients (bursts of half request lines and silent connections, a few hundred open at a time),
    and /healthz every 0.5 s. Errors by route kind and status, RSS every 5 s.
 
@@ -102,7 +103,7 @@ def check_slow(service, port, count, header_timeout):
     still_open = sum(not is_closed(s) for s in opened)
     for s in opened:
         s.close()
-    time.sleep(2)
+    time.sleep(12)  # the service looks every 10 s whether many connections have closed
     after = rss(service)
     return {
         "connections": count,
@@ -200,9 +201,19 @@ def localize(client, project, photo_bytes, store=False):
 
 
 def check_projects(service, archive, model):
+    """RSS before, during and after three projects imported, localized and deleted; measured
+    cold (nothing loaded yet) and warm (after one such project, which loads ONNX Runtime's
+    session and arena, the thread pools and the SQLite caches, that stay)."""
     client = httpx.Client(base_url=service.base, timeout=600)
     shots = [p.read_bytes() for p in photos()[:4]]
-    steps = [{"step": "start", "rss_mib": rss(service)}]
+    steps = [{"step": "cold start", "rss_mib": rss(service)}]
+    import_project(client, "warm-up", archive)
+    with open(model, "rb") as f:
+        client.put("/v1/projects/warm-up/model", files={"model": ("model.onnx", f)}).raise_for_status()
+    statuses = [localize(client, "warm-up", shot, store=True).status_code for shot in shots]
+    client.delete("/v1/projects/warm-up").raise_for_status()
+    time.sleep(2)
+    steps.append({"step": "warm: one project imported, localized, deleted", "statuses": statuses, "rss_mib": rss(service)})
     for i in range(3):
         project = f"three-{i}"
         import_project(client, project, archive)
@@ -216,8 +227,15 @@ def check_projects(service, archive, model):
     steps.append({"step": "deleted all three", "rss_mib": rss(service)})
     return {
         "steps": steps,
-        "rss_end_vs_start": round(steps[-1]["rss_mib"] / steps[0]["rss_mib"], 3),
+        "rss_end_vs_cold_start": round(steps[-1]["rss_mib"] / steps[0]["rss_mib"], 3),
+        "rss_end_vs_warm_start": round(steps[-1]["rss_mib"] / steps[1]["rss_mib"], 3),
     }
+
+
+def backoff(res):
+    """A well-behaved client: after 503 it waits the Retry-After it was told."""
+    if res.status_code == 503:
+        time.sleep(min(float(res.headers.get("retry-after", 1)), 10))
 
 
 class Tally:
@@ -256,7 +274,9 @@ def soak(service, port, archive, model, minutes):
             if rng.random() < 0.1:
                 shot = shot[: len(shot) // 3]
             try:
-                tally.add("localize", localize(c, main_project, shot, store=rng.random() < 0.5))
+                res = localize(c, main_project, shot, store=rng.random() < 0.5)
+                tally.add("localize", res)
+                backoff(res)
             except httpx.HTTPError as e:
                 tally.add("localize", error=e)
 
@@ -271,6 +291,7 @@ def soak(service, port, archive, model, minutes):
                 with open(archive, "rb") as f:
                     res = c.post(f"/v1/projects/{project}/keyframes", files={"archive": ("set.tar", f)})
                 tally.add("import", res)
+                backoff(res)
                 if res.status_code == 202:
                     job = res.json()["id"]
                     while not stop.is_set():
@@ -352,6 +373,7 @@ def main():
     parser.add_argument("--name", default=None)
     parser.add_argument("--slow-connections", type=int, default=5000)
     parser.add_argument("--skip-checks", action="store_true")
+    parser.add_argument("--checks", default="slow,big_png,projects", help="which checks to run, comma-separated")
     args = parser.parse_args()
     binary = args.bin or harness.default_binary()
     name = args.name or f"{args.minutes:g}min"
@@ -364,14 +386,17 @@ def main():
         model = DEMO / "model.onnx"
         try:
             report["rss_start_mib"] = rss(service)
-            if not args.skip_checks:
+            checks = set() if args.skip_checks else set(args.checks.split(","))
+            if "slow" in checks:
                 print("slow: half request lines ...", flush=True)
                 report["slow"] = check_slow(service, port, args.slow_connections, header_timeout=10)
                 print(json.dumps(report["slow"]), flush=True)
+            if "big_png" in checks:
                 httpx.post(service.base + "/v1/projects", json={"name": "big", "id": "big"}).raise_for_status()
                 print("big_png ...", flush=True)
                 report["big_png"] = check_big_png(service, "big")
                 print(json.dumps(report["big_png"]), flush=True)
+            if "projects" in checks:
                 print("projects ...", flush=True)
                 report["projects"] = check_projects(service, archive, model)
                 print(json.dumps(report["projects"]), flush=True)

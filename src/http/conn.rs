@@ -33,6 +33,12 @@ use tokio::sync::{Notify, watch};
 use tokio::time::Instant;
 use tower::ServiceExt;
 
+/// How often the accept loop looks whether many connections have closed.
+const TRIM_EVERY: Duration = Duration::from_secs(10);
+/// This many fewer open connections than at the peak since the last look: give the freed
+/// memory back.
+const TRIM_AFTER_CLOSED: usize = 256;
+
 /// The limits on connections (from the configuration's flags).
 #[derive(Debug, Clone, Copy)]
 pub struct ConnLimits {
@@ -186,8 +192,19 @@ pub async fn serve(
     let registry = Arc::new(Mutex::new(Registry::default()));
     let (stop_tx, stop_rx) = watch::channel(false);
     let mut shutdown = pin!(shutdown);
+    // After a burst of connections has closed, their buffers go back to the system.
+    let mut trim = tokio::time::interval(TRIM_EVERY);
+    let mut peak_open = 0usize;
     loop {
         let (stream, peer) = tokio::select! {
+            _ = trim.tick() => {
+                let open = registry.lock().expect("connection registry lock").open.len();
+                if peak_open >= open + TRIM_AFTER_CLOSED {
+                    tokio::task::spawn_blocking(crate::memory::release_freed_memory);
+                }
+                peak_open = open;
+                continue;
+            }
             accepted = listener.accept() => match accepted {
                 Ok(accepted) => accepted,
                 Err(err) => {
@@ -201,10 +218,12 @@ pub async fn serve(
             () = &mut shutdown => break,
         };
         let conn = Arc::new(Conn::new());
-        let admitted = registry
-            .lock()
-            .expect("connection registry lock")
-            .admit(conn.clone(), limits.max_connections);
+        let admitted = {
+            let mut registry = registry.lock().expect("connection registry lock");
+            let admitted = registry.admit(conn.clone(), limits.max_connections);
+            peak_open = peak_open.max(registry.open.len());
+            admitted
+        };
         let Some(id) = admitted else {
             tracing::warn!(%peer, max_connections = limits.max_connections, "every connection is busy: closing a new one");
             drop(stream);

@@ -276,7 +276,7 @@ impl IndexCache {
             cached.shrink(project_id)
         };
         if evicted > 0 {
-            release_freed_memory();
+            crate::memory::release_freed_memory();
         }
         Ok(Some(index))
     }
@@ -336,17 +336,7 @@ fn release(removed: Option<Entry>) {
         let last = Arc::strong_count(&entry.index) == 1;
         drop(entry);
         if last {
-            release_freed_memory();
+            crate::memory::release_freed_memory();
         }
-    }
-}
-
-/// Hands freed heap pages back to the system. glibc keeps what a large index freed in its
-/// arenas, where the process's resident size would never go down after the index is dropped.
-pub fn release_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only walks glibc's own free lists; it takes no pointers from us.
-    unsafe {
-        libc::malloc_trim(0);
     }
 }
