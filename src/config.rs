@@ -148,6 +148,21 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_SHUTDOWN_GRACE_SECS", default_value_t = 30)]
     pub shutdown_grace_secs: u64,
 
+    /// Most connections open at once. One more closes the oldest idle connection (one with no
+    /// request in flight), or is closed itself when every open one is busy.
+    #[arg(long, env = "BIMLOC_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+
+    /// A new connection's first request header must be complete this long after it opened,
+    /// seconds; else it is closed.
+    #[arg(long, env = "BIMLOC_HEADER_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_timeout_secs: u64,
+
+    /// A kept-alive connection is closed this long after its last response unless the next
+    /// request's header is complete by then, seconds.
+    #[arg(long, env = "BIMLOC_KEEP_ALIVE_SECS", default_value_t = 30)]
+    pub keep_alive_secs: u64,
+
     /// Origins allowed by CORS (repeat or comma-separate; `*` for any). Default: none.
     #[arg(long, env = "BIMLOC_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
@@ -191,6 +206,18 @@ pub struct Config {
     /// `sift` (RootSIFT).
     #[arg(long, env = "BIMLOC_FEATURES", default_value_t = FeatureKind::default_kind())]
     pub features: FeatureKind,
+
+    /// Most bytes the keyframe indexes of localize may hold together in memory; the least
+    /// recently used project's index is dropped first (and loaded again when it is needed).
+    #[arg(long, env = "BIMLOC_INDEX_CACHE_BYTES", default_value_t = 1 << 30)]
+    pub index_cache_bytes: usize,
+
+    /// Most pixels of a photo sent to localize (6000 x 4000 by default); larger ones are
+    /// refused (422 `image_too_large`) before they are decoded, however small the file.
+    /// Decoding and feature extraction cost about 7 bytes a pixel, and at most `--cpu-workers`
+    /// photos are worked on at once: that product bounds the photos' memory.
+    #[arg(long, env = "BIMLOC_MAX_PHOTO_PIXELS", default_value_t = 24_000_000)]
+    pub max_photo_pixels: u64,
 
     #[command(flatten)]
     pub localize: LocalizeArgs,
@@ -425,6 +452,9 @@ impl Config {
             request_timeout_secs: 120,
             upload_timeout_secs: 3600,
             shutdown_grace_secs: 30,
+            max_connections: 1024,
+            header_timeout_secs: 10,
+            keep_alive_secs: 30,
             cors_origins: Vec::new(),
             demo_dir: None,
             max_archive_expanded_bytes: 8 << 30,
@@ -434,6 +464,8 @@ impl Config {
             ort_dylib_path: None,
             onnx_threads: 1,
             features: FeatureKind::default_kind(),
+            index_cache_bytes: 1 << 30,
+            max_photo_pixels: 24_000_000,
             localize: LocalizeArgs::default(),
         }
     }

@@ -12,8 +12,10 @@ pub mod demo;
 pub mod geometry;
 pub mod http;
 pub mod ifc;
+pub mod jpeg;
 pub mod keyframes;
 pub mod localize;
+pub mod memory;
 pub mod posenet;
 pub mod store;
 pub mod synthetic;
@@ -35,7 +37,8 @@ use crate::config::{Config, LogFormat};
 /// is an error naming the path tried), opens and migrates the database, and recovers from a crash
 /// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted: on SQLite all of
 /// them, on PostgreSQL those of replicas whose job leases expired, which every replica goes on
-/// looking for while it serves).
+/// looking for while it serves; the temporary uploads and unpacked archives of a stopped process
+/// are removed from the work directory).
 pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
 where
     F: Future<Output = ()> + Send + 'static,
@@ -67,6 +70,17 @@ where
     // Replicas sharing the database end the jobs of replicas that died; this one looks every
     // third of a lease.
     let reaper = tokio::spawn(reap_forever(pool.clone(), config.job_lease()));
+    let work_dir = config.work_dir();
+    let leftovers =
+        tokio::task::spawn_blocking(move || keyframes::import::remove_leftovers(&work_dir))
+            .await
+            .unwrap_or(0);
+    if leftovers > 0 {
+        tracing::warn!(
+            removed = leftovers,
+            "removed temporary uploads and unpacked archives of a stopped process"
+        );
+    }
     let grace = Duration::from_secs(config.shutdown_grace_secs);
     let state = http::state(config, pool.clone(), tokens);
     if let Some(dir) = &state.config.demo_dir {
@@ -76,6 +90,7 @@ where
     }
     let config = &state.config;
     tracing::info!(%addr, db = %config.db, cpu_workers = config.cpu_workers(), "serving");
+    let limits = http::conn::ConnLimits::from_config(config);
     let app = http::router(state);
 
     let (stopping_tx, stopping_rx) = tokio::sync::oneshot::channel::<()>();
@@ -84,7 +99,7 @@ where
         tracing::info!("shutting down: finishing in-flight requests");
         let _ = stopping_tx.send(());
     };
-    let server = axum::serve(listener, app).with_graceful_shutdown(signal);
+    let server = http::conn::serve(listener, app, limits, signal);
     let bound = async move {
         match stopping_rx.await {
             Ok(()) => tokio::time::sleep(grace).await,
@@ -92,7 +107,7 @@ where
         }
     };
     tokio::select! {
-        served = server.into_future() => served.context("serving HTTP")?,
+        () = server => {},
         () = bound => tracing::warn!(grace_secs = grace.as_secs(), "grace period over: dropping the remaining connections"),
     }
     reaper.abort();

@@ -106,7 +106,7 @@ async fn import_archive(
         match name.as_deref() {
             Some("archive") => {
                 let mut file = tempfile::Builder::new()
-                    .prefix("bimloc-upload-")
+                    .prefix(&import::temp_prefix(import::UPLOAD_PREFIX))
                     .tempfile_in(&work_dir)
                     .map_err(ApiError::internal)?;
                 let mut written = 0usize;
@@ -163,12 +163,28 @@ async fn import_archive(
         .await
         .map_err(import_error)?;
     tracing::info!(%project, frames = prepared.dataset.frames.len(), "keyframe import accepted");
+    // One import at a time, and it holds a CPU worker while it runs (it waits for one, queued,
+    // rather than failing when localize requests hold them all).
+    let (imports, cpu) = (state.imports.clone(), state.cpu.clone());
+    let gate = async move {
+        let turn = imports.acquire_owned().await;
+        let worker = cpu.acquire().await;
+        (turn, worker)
+    };
+    // The replaced set's index is not kept in memory until the next localize.
+    let (index, imported) = (state.index.clone(), project.clone());
+    let finished = move |active: Option<&str>| {
+        if let Some(set_id) = active {
+            index.keep_only(&imported, set_id);
+        }
+    };
     let job = import::spawn_job(
         state.pool.clone(),
         project,
         prepared,
         options,
-        state.imports.clone(),
+        gate,
+        finished,
     )
     .await?;
     let location = format!("/v1/jobs/{}", job.id);

@@ -7,6 +7,7 @@
 
 pub mod auth;
 pub mod bim;
+pub mod conn;
 pub mod cpu;
 pub mod error;
 pub mod extract;
@@ -26,10 +27,10 @@ use std::time::{Duration, Instant};
 
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::{HeaderName, HeaderValue, StatusCode, header};
+use axum::http::{HeaderName, HeaderValue, Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use tower_http::cors::{AllowOrigin, Any, CorsLayer};
+use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 use tracing::Instrument;
@@ -101,8 +102,15 @@ fn cors_layer(origins: &[String]) -> Option<CorsLayer> {
     Some(
         CorsLayer::new()
             .allow_origin(allow)
-            .allow_methods(Any)
-            .allow_headers(Any)
+            .allow_methods([
+                Method::GET,
+                Method::POST,
+                Method::PUT,
+                Method::PATCH,
+                Method::DELETE,
+            ])
+            // Listed, not `*`: the Fetch standard does not let `*` cover Authorization.
+            .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE, REQUEST_ID])
             .expose_headers([REQUEST_ID]),
     )
 }
@@ -198,6 +206,7 @@ pub fn state(
 ) -> AppState {
     let cpu = cpu::CpuLimiter::new(config.cpu_workers());
     let config_onnx_threads = config.onnx_threads;
+    let index = crate::localize::IndexCache::new(config.index_cache_bytes);
     let localize = Arc::new(config.localize.config());
     AppState {
         pool,
@@ -206,7 +215,7 @@ pub fn state(
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
         imports: Arc::new(tokio::sync::Semaphore::new(1)),
-        index: crate::localize::IndexCache::default(),
+        index,
         models: crate::posenet::ModelCache::new(
             crate::posenet::ModelCache::DEFAULT_CAPACITY,
             config_onnx_threads,

@@ -119,7 +119,7 @@ pub fn prepare(
     }
     std::fs::create_dir_all(work_dir).map_err(ImportError::server)?;
     let unpacked = tempfile::Builder::new()
-        .prefix("bimloc-import-")
+        .prefix(&temp_prefix(IMPORT_PREFIX))
         .tempdir_in(work_dir)
         .map_err(ImportError::server)?;
     archive::unpack(source, unpacked.path(), options.archive_limits)?;
@@ -128,6 +128,76 @@ pub fn prepare(
         dataset,
         _unpacked: Some(unpacked),
     })
+}
+
+/// The start of the names of archives being uploaded, in the work directory.
+pub const UPLOAD_PREFIX: &str = "bimloc-upload-";
+/// The start of the names of directories archives are unpacked into, in the work directory.
+pub const IMPORT_PREFIX: &str = "bimloc-import-";
+
+/// The name prefix of this process's temporary files of kind `prefix` (`UPLOAD_PREFIX`,
+/// `IMPORT_PREFIX`): the process id is in it, so that start-up recovery can tell a crashed
+/// process's files from those of a service running beside it.
+pub fn temp_prefix(prefix: &str) -> String {
+    format!("{prefix}p{}-", std::process::id())
+}
+
+/// Removes the temporary uploads and unpacked archives that a crashed (or killed) process left
+/// in `work_dir`: those named for a process that no longer runs, and, of files named without a
+/// process id, those untouched for a day. Returns how many were removed.
+pub fn remove_leftovers(work_dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(work_dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some(rest) = [UPLOAD_PREFIX, IMPORT_PREFIX]
+            .iter()
+            .find_map(|p| name.strip_prefix(p))
+        else {
+            continue;
+        };
+        let owner = rest
+            .strip_prefix('p')
+            .and_then(|r| r.split_once('-'))
+            .and_then(|(pid, _)| pid.parse::<u32>().ok());
+        let stale = match owner {
+            Some(pid) => pid != std::process::id() && !process_runs(pid),
+            None => entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_some_and(|age| age > std::time::Duration::from_secs(24 * 3600)),
+        };
+        if !stale {
+            continue;
+        }
+        let path = entry.path();
+        let result = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        match result {
+            Ok(()) => removed += 1,
+            Err(e) => {
+                tracing::warn!(path = %path.display(), error = %e, "could not remove a leftover temporary file")
+            }
+        }
+    }
+    removed
+}
+
+/// Whether a process `pid` runs (on Linux, by `/proc`; elsewhere assumed).
+fn process_runs(pid: u32) -> bool {
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        true
+    }
 }
 
 /// Progress of a running import: phase, done, total.
@@ -340,6 +410,11 @@ fn process_frame(
             ));
         }
     };
+    if image_format == "jpeg" {
+        crate::jpeg::check_complete(&image, u64::MAX).map_err(|e| {
+            ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb)))
+        })?;
+    }
     let rgb = image::load_from_memory(&image)
         .map_err(|e| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb))))?
         .into_rgb8();
@@ -408,27 +483,35 @@ pub async fn check(
     Ok(())
 }
 
-/// Runs the import as a background job recorded in the `job` table: `queued` until `gate` gives
-/// a permit (one import at a time), then `running` with progress, then `succeeded` with the
-/// summary or `failed` with the error's code and message. This replica holds the job's lease
-/// from now on (the prepared files are here). Returns the job as created.
-pub async fn spawn_job(
+/// Runs the import as a background job recorded in the `job` table: `queued` until `gate`
+/// completes (the caller's turn: one import at a time, a CPU worker), then `running` with
+/// progress, holding what `gate` gave until it ends, then `succeeded` with the summary or
+/// `failed` with the error's code and message; `finished` is called last, with the id of the
+/// set made active when the import succeeded. This replica holds the job's lease from now on
+/// (the prepared files are here). Returns the job as created.
+pub async fn spawn_job<G, P>(
     pool: Pool,
     project_id: String,
     prepared: Prepared,
     options: ImportOptions,
-    gate: Arc<tokio::sync::Semaphore>,
-) -> Result<store::jobs::Job, sqlx::Error> {
+    gate: G,
+    finished: impl FnOnce(Option<&str>) + Send + 'static,
+) -> Result<store::jobs::Job, sqlx::Error>
+where
+    G: std::future::Future<Output = P> + Send + 'static,
+    P: Send + 'static,
+{
     let job = store::jobs::create(&pool, JOB_KIND, Some(&project_id), options.job_lease).await?;
     let lease = store::jobs::Lease::hold(pool.clone(), job.id.clone(), options.job_lease);
     let job_id = job.id.clone();
     tokio::spawn(async move {
-        let _permit = gate.acquire_owned().await;
+        let turn = gate.await;
         if lease.is_lost() {
+            finished(None);
             return;
         }
         let quiet: ProgressFn = Arc::new(|_, _, _| {});
-        let _ = run_job(
+        let outcome = run_job(
             &pool,
             &job_id,
             &lease,
@@ -438,6 +521,10 @@ pub async fn spawn_job(
             quiet,
         )
         .await;
+        // The outcome is recorded (a success in the transaction that activates the set): the
+        // turn ends, then the caller hears which set is active.
+        drop(turn);
+        finished(outcome.as_ref().ok().map(|s| s.keyframe_set.as_str()));
     });
     Ok(job)
 }
