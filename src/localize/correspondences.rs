@@ -118,8 +118,9 @@ impl PhotoFeatures {
         {
             return None;
         }
-        // At most `full_resolution_scale` times the resampled resolution (twice: four times its
-        // pixels and features): a 12-megapixel phone photo is not described whole.
+        // At most `full_resolution_scale` times the resampled resolution (1.5: 2.25 times its
+        // pixels and features; 2 refined the same photos about 2x slower, docs/benchmarks.md): a
+        // 12-megapixel phone photo is not described whole.
         let scale = (config.guided.full_resolution_scale.max(1.0) * resampled_scale).min(1.0);
         let budget =
             (config.max_features as f64 * (scale / resampled_scale).powi(2)).round() as usize;

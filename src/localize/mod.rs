@@ -89,7 +89,7 @@ impl Default for GuidedConfig {
             max_view_angle_deg: 60.0,
             min_cells: 4,
             full_resolution: true,
-            full_resolution_scale: 2.0,
+            full_resolution_scale: 1.5,
             min_inlier_ratio: 0.2,
         }
     }
