@@ -327,7 +327,7 @@ pub struct LocalizeArgs {
     #[arg(
         long,
         env = "BIMLOC_GUIDED_FULL_RESOLUTION_SCALE",
-        default_value_t = 2.0
+        default_value_t = LocalizeConfig::default().guided.full_resolution_scale
     )]
     pub guided_full_resolution_scale: f64,
 
