@@ -184,6 +184,19 @@ async fn metric(s: &TestServer, name: &str) -> f64 {
         .unwrap_or_else(|| panic!("no {name} in /metrics"))
 }
 
+/// The metric once it reads `value`, or its last reading after `within` (for effects that
+/// follow a job's end: the job is seen `succeeded` just before the import's last step runs).
+async fn metric_settles(s: &TestServer, name: &str, value: f64, within: Duration) -> f64 {
+    let deadline = Instant::now() + within;
+    loop {
+        let now = metric(s, name).await;
+        if now == value || Instant::now() > deadline {
+            return now;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 const PHOTO_K: Intrinsics = Intrinsics {
     fx: 560.0,
     fy: 560.0,
@@ -262,9 +275,19 @@ async fn the_index_cache_forgets_deleted_projects_and_keeps_to_its_budget() {
     }
     assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 1.0);
     assert!(metric(&s, "bimloc_index_cache_bytes").await > 100_000.0);
-    // Replacing a set drops the old set's index when the import ends.
+    // Replacing a set drops the old set's index when the import ends (just after its job reads
+    // `succeeded`: the success is recorded in the transaction that activates the set).
     support::import_box_room(&s, "two", &room, &spaces()).await;
-    assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 0.0);
+    assert_eq!(
+        metric_settles(
+            &s,
+            "bimloc_index_cache_projects",
+            0.0,
+            Duration::from_secs(10)
+        )
+        .await,
+        0.0
+    );
     let res = localize(&s, "two", photo.clone(), &prior_fields(&prior, false)).await;
     expect_json(res, 200).await;
     assert_eq!(metric(&s, "bimloc_index_cache_projects").await, 1.0);
