@@ -643,7 +643,7 @@ fn photo_case(
     let solved = localize::solve::solve(
         index,
         &features,
-        || full.clone(),
+        || full.as_ref(),
         chosen.clone(),
         pooled.clone(),
         config,
@@ -999,7 +999,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
         Ok(localize::solve::solve(
             &index,
             &features,
-            || full.clone(),
+            || full.as_ref(),
             chosen.clone(),
             pooled.clone(),
             &config,

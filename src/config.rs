@@ -10,16 +10,6 @@ use clap::{Parser, Subcommand, ValueEnum};
 use crate::localize::LocalizeConfig;
 use crate::vision::{PnpConfig, PnpSolver};
 
-fn parse_pnp_solver(s: &str) -> Result<PnpSolver, String> {
-    match s.trim().to_ascii_lowercase().replace('-', "_").as_str() {
-        "lambda_twist" | "lambdatwist" => Ok(PnpSolver::LambdaTwist),
-        "ap3p" => Ok(PnpSolver::Ap3p),
-        "p3p" => Ok(PnpSolver::P3p),
-        other => Err(format!(
-            "unknown PnP solver {other:?}: lambda_twist, ap3p or p3p"
-        )),
-    }
-}
 pub use crate::vision::FeatureKind;
 
 /// bimloc: visual localization of photos in a building's BIM model.
@@ -281,7 +271,7 @@ pub struct LocalizeArgs {
 
     /// PnP minimal solver: `lambda_twist` (native), or OpenCV's `ap3p` or `p3p` (slower; for
     /// comparison).
-    #[arg(long, env = "BIMLOC_PNP_SOLVER", default_value = "lambda_twist", value_parser = parse_pnp_solver)]
+    #[arg(long, env = "BIMLOC_PNP_SOLVER", default_value_t = PnpConfig::default().solver)]
     pub pnp_solver: PnpSolver,
 
     /// PnP-RANSAC draws its samples in order of match quality (PROSAC) (`true` or `false`).

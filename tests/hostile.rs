@@ -338,8 +338,13 @@ fn zip_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
     cursor.into_inner()
 }
 
-async fn post_archive(s: &TestServer, project: &str, archive: Vec<u8>) -> reqwest::Response {
-    let form = Form::new().part("archive", Part::bytes(archive).file_name("set.zip"));
+async fn post_archive(
+    s: &TestServer,
+    project: &str,
+    archive: Vec<u8>,
+    file_name: &'static str,
+) -> reqwest::Response {
+    let form = Form::new().part("archive", Part::bytes(archive).file_name(file_name));
     s.admin(
         s.client
             .post(s.url(&format!("/v1/projects/{project}/keyframes"))),
@@ -356,12 +361,30 @@ async fn post_archive(s: &TestServer, project: &str, archive: Vec<u8>) -> reqwes
 async fn archives_with_clashing_or_overlong_names_are_client_errors() {
     let s = TestServer::start().await;
     s.create_project("box").await;
-    let res = post_archive(&s, "box", zip_of(&[("a", b"file"), ("a/b", b"under it")])).await;
+    let res = post_archive(
+        &s,
+        "box",
+        zip_of(&[("a", b"file"), ("a/b", b"under it")]),
+        "set.zip",
+    )
+    .await;
     expect_error(res, 422, "archive_path_conflict").await;
-    let res = post_archive(&s, "box", zip_of(&[("a/b", b"under it"), ("a", b"file")])).await;
+    let res = post_archive(
+        &s,
+        "box",
+        zip_of(&[("a/b", b"under it"), ("a", b"file")]),
+        "set.zip",
+    )
+    .await;
     expect_error(res, 422, "archive_path_conflict").await;
     let long = "x".repeat(300);
-    let res = post_archive(&s, "box", zip_of(&[(long.as_str(), b"name too long")])).await;
+    let res = post_archive(
+        &s,
+        "box",
+        zip_of(&[(long.as_str(), b"name too long")]),
+        "set.zip",
+    )
+    .await;
     expect_error(res, 422, "archive_name_too_long").await;
     // Nothing half-written is left behind in the work directory.
     let left: Vec<_> = std::fs::read_dir(std::env::temp_dir())
@@ -434,27 +457,10 @@ async fn a_keyframe_set_with_a_truncated_jpeg_is_refused() {
         &jpeg[..jpeg.len() * 2 / 3],
     )
     .unwrap();
-    let form = Form::new().part(
-        "archive",
-        Part::bytes(support::tar_gz_dir(&dir)).file_name("set.tar.gz"),
-    );
-    let res = s
-        .admin(s.client.post(s.url("/v1/projects/box/keyframes")))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let res = post_archive(&s, "box", support::tar_gz_dir(&dir), "set.tar.gz").await;
     let job = expect_json(res, 202).await;
     let id = job["id"].as_str().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let job = loop {
-        let job = s.get_json(&format!("/v1/jobs/{id}"), 200).await;
-        if matches!(job["status"].as_str(), Some("succeeded" | "failed")) {
-            break job;
-        }
-        assert!(Instant::now() < deadline, "{job}");
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    };
+    let job = support::finished_job(&s, id, Duration::from_secs(60)).await;
     assert_eq!(job["status"], "failed", "{job}");
     assert_eq!(job["error"]["code"], "image_invalid", "{job}");
     assert!(
@@ -609,16 +615,7 @@ async fn a_running_import_holds_a_cpu_worker() {
     };
     let frames = bimloc::synthetic::ring_keyframes(&room, 8, 6, k);
     bimloc::synthetic::write_dataset(&dir, &room, &frames, 320, 240, "keyframes").unwrap();
-    let form = Form::new().part(
-        "archive",
-        Part::bytes(support::tar_gz_dir(&dir)).file_name("set.tar.gz"),
-    );
-    let res = s
-        .admin(s.client.post(s.url("/v1/projects/box/keyframes")))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let res = post_archive(&s, "box", support::tar_gz_dir(&dir), "set.tar.gz").await;
     let job = expect_json(res, 202).await;
     let id = job["id"].as_str().unwrap().to_owned();
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -635,15 +632,8 @@ async fn a_running_import_holds_a_cpu_worker() {
     let res = localize(&s, "box", photo.clone(), &prior_fields(&prior, false)).await;
     assert!(res.headers().contains_key("retry-after"));
     expect_error(res, 503, "busy").await;
-    loop {
-        let job = s.get_json(&format!("/v1/jobs/{id}"), 200).await;
-        if job["status"] == "succeeded" {
-            break;
-        }
-        assert_ne!(job["status"], "failed", "{job}");
-        assert!(Instant::now() < deadline, "{job}");
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    }
+    let job = support::finished_job(&s, &id, Duration::from_secs(60)).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
     expect_json(
         localize(&s, "box", photo, &prior_fields(&prior, false)).await,
         200,

@@ -76,7 +76,6 @@ pub fn add_candidates<'a>(
 }
 
 /// The photo's features, ready to match.
-#[derive(Clone)]
 pub struct PhotoFeatures {
     pub features: Features,
     pub set: MatchSet,

@@ -320,18 +320,12 @@ pub fn refine(
     // The full-resolution features (for guided re-matching of SIFT sets) only once a first pose
     // is found: a photo that will not localize does not pay for them. OpenCV's SIFT uses both
     // cores, so extracting them beside the matching gained nothing on 2 cores.
-    let full = || match PhotoFeatures::extract_full_resolution(
-        index,
-        photo,
-        resampled.scale,
-        config,
-    ) {
-        Some(Ok(f)) => Some(f),
-        Some(Err(e)) => {
-            tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo");
-            None
-        }
-        None => None,
+    let full = || {
+        PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config)?
+            .inspect_err(|e| {
+                tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo")
+            })
+            .ok()
     };
     let mut result = solve::solve(index, &resampled, full, candidates, first, config);
     result.features_ms += features_ms;

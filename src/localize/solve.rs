@@ -10,6 +10,7 @@
 //! `guided.min_cells` cells of a 6 x 4 grid over the photo: a wrong pose answered as refined is
 //! worse than `refined: false`.
 
+use std::borrow::Borrow;
 use std::time::Instant;
 
 use super::correspondences::{self, Candidate, Correspondences, KeyframeSource, PhotoFeatures};
@@ -95,10 +96,10 @@ fn pnp(
 /// resolution when `full` gives them: it is called once, after a first pose is found), and
 /// checks the result (see the module docs). `features_ms` counts only `full`'s time, and
 /// `matching_ms` is left 0, for the caller.
-pub fn solve<'a>(
+pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     index: &'a ProjectIndex,
     photo: &PhotoFeatures,
-    full: impl FnOnce() -> Option<PhotoFeatures>,
+    full: impl FnOnce() -> Option<F>,
     candidates: Vec<Candidate<'a>>,
     first: Correspondences,
     config: &LocalizeConfig,
@@ -137,16 +138,12 @@ pub fn solve<'a>(
     // The photo features of the correspondences once a guided round was kept (else the first
     // ones, of `photo`).
     let mut rematched: Option<&PhotoFeatures> = None;
-    let full = if guided {
-        let started = Instant::now();
-        let full = full();
-        result.features_ms = ms(started);
-        full
-    } else {
-        None
-    };
+    // Extracted only now that a first pose exists (a photo that fails before does not pay).
+    let started = Instant::now();
+    let full = guided.then(full).flatten();
+    result.features_ms = ms(started);
     if guided {
-        let rematch = full.as_ref().unwrap_or(photo);
+        let rematch = full.as_ref().map_or(photo, Borrow::borrow);
         // Radii are in the resampled photo's pixels; the full-resolution one has more.
         let pixels = rematch.scale / photo.scale;
         let started = Instant::now();

@@ -130,10 +130,9 @@ pub(super) fn detect_spread_describe<const N: usize>(
         .collect::<Result<_, _>>()?;
     let mut descriptors = Mat::default();
     detector.compute(image, &mut keypoints, &mut descriptors)?;
-    let rows: Vec<usize> = (0..keypoints.len()).collect();
     Ok((
         keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
-        descriptor_rows::<N>(&descriptors, &rows)?,
+        descriptor_rows::<N>(&descriptors, 0..keypoints.len())?,
     ))
 }
 
@@ -161,16 +160,16 @@ pub(super) fn detect_describe_spread<const N: usize>(
         .iter()
         .map(|&i| detected.get(i).map(|kp| Keypoint::from_cv(&kp)))
         .collect::<Result<_, _>>()?;
-    Ok((keypoints, descriptor_rows::<N>(&descriptors, &kept)?))
+    Ok((keypoints, descriptor_rows::<N>(&descriptors, kept)?))
 }
 
 /// The `rows` of a `CV_8U` descriptor matrix as arrays.
 fn descriptor_rows<const N: usize>(
     descriptors: &Mat,
-    rows: &[usize],
+    rows: impl IntoIterator<Item = usize>,
 ) -> Result<Vec<[u8; N]>, VisionError> {
-    let mut out = Vec::with_capacity(rows.len());
-    for &i in rows {
+    let mut out = Vec::new();
+    for i in rows {
         let row = descriptors.at_row::<u8>(i as i32)?;
         let mut descriptor = [0u8; N];
         descriptor.copy_from_slice(&row[..N]);

@@ -455,20 +455,28 @@ pub async fn import_box_room_with(
         .await
         .expect("POST");
     let job = expect_json(res, 202).await;
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let job = finished_job(
+        server,
+        job["id"].as_str().expect("id"),
+        Duration::from_secs(120),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "import failed: {job}");
+    job
+}
+
+/// The job `id` once it has ended (`succeeded` or `failed`); panics after `within`.
+pub async fn finished_job(server: &TestServer, id: &str, within: Duration) -> serde_json::Value {
+    let deadline = Instant::now() + within;
     loop {
-        let job = server
-            .get_json(
-                &format!("/v1/jobs/{}", job["id"].as_str().expect("id")),
-                200,
-            )
-            .await;
-        match job["status"].as_str() {
-            Some("succeeded") => return job,
-            Some("failed") => panic!("import failed: {job}"),
-            _ => {}
+        let job = server.get_json(&format!("/v1/jobs/{id}"), 200).await;
+        if matches!(job["status"].as_str(), Some("succeeded" | "failed")) {
+            return job;
         }
-        assert!(Instant::now() < deadline, "import took over 120 s");
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert!(
+            Instant::now() < deadline,
+            "job {id} not ended within {within:?}: {job}"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
     }
 }

@@ -48,6 +48,38 @@ pub enum PnpSolver {
     P3p,
 }
 
+impl PnpSolver {
+    /// The name used in the configuration (`--pnp-solver`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::LambdaTwist => "lambda_twist",
+            Self::Ap3p => "ap3p",
+            Self::P3p => "p3p",
+        }
+    }
+}
+
+impl std::str::FromStr for PnpSolver {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().replace('-', "_").as_str() {
+            "lambda_twist" | "lambdatwist" => Ok(Self::LambdaTwist),
+            "ap3p" => Ok(Self::Ap3p),
+            "p3p" => Ok(Self::P3p),
+            other => Err(format!(
+                "unknown PnP solver {other:?}: lambda_twist, ap3p or p3p"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for PnpSolver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// PnP-RANSAC settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PnpConfig {
@@ -242,6 +274,9 @@ impl Problem<'_> {
 /// `1 / A`, which the stopping bound pays for with more samples. `A` minimises the expected
 /// time per good sample (the paper's `A = t_M C / m_S + 1 + ln A`).
 struct Sprt {
+    /// Whether the configuration asks for the test at all (`PnpConfig::sprt`).
+    allowed: bool,
+    /// Whether hypotheses are tested: allowed, and a good model's `epsilon` well above `delta`.
     enabled: bool,
     epsilon: f64,
     delta: f64,
@@ -255,14 +290,15 @@ struct Sprt {
     tested: usize,
 }
 
-/// A minimal solve costs about this many point tests (Lambda Twist: about 1 us, a point test
-/// a few ns), with about this many models a sample.
+/// A minimal solve costs about this many point tests (Lambda Twist: 0.5 us measured, a point
+/// test a few ns), with about this many models a sample.
 const SPRT_MODEL_COST: f64 = 200.0;
 const SPRT_MODELS_PER_SAMPLE: f64 = 2.0;
 
 impl Sprt {
-    fn new(epsilon: f64, delta: f64) -> Self {
+    fn new(allowed: bool, epsilon: f64, delta: f64) -> Self {
         let mut s = Self {
+            allowed,
             enabled: false,
             epsilon,
             delta,
@@ -283,7 +319,7 @@ impl Sprt {
         self.epsilon = epsilon;
         self.delta = delta;
         // No test when bad models agree as often as good ones.
-        self.enabled = epsilon > 1.5 * delta;
+        self.enabled = self.allowed && epsilon > 1.5 * delta;
         if !self.enabled {
             (self.ln_inlier, self.ln_outlier, self.ln_a, self.miss) =
                 (0.0, 0.0, f64::INFINITY, 0.0);
@@ -603,8 +639,7 @@ fn search(
         test_order.swap(i, (shuffle.next_u64() % (i as u64 + 1)) as usize);
     }
     // A good model has at least `min_inliers` inliers; bad ones start from 1 %.
-    let mut sprt = Sprt::new(config.min_inliers as f64 / n as f64, 0.01);
-    sprt.enabled &= config.sprt;
+    let mut sprt = Sprt::new(config.sprt, config.min_inliers as f64 / n as f64, 0.01);
     let mut stopped = PnpStop::IterationCap;
     let mut t = 0;
     while t < max_samples {
@@ -654,12 +689,10 @@ fn search(
                     }
                 }
             }
-            if config.sprt {
-                sprt.found(inliers.len() as f64 / n as f64);
-                sprt.enabled &= config.sprt;
-            }
+            sprt.found(inliers.len() as f64 / n as f64);
             if inliers.len() >= config.min_inliers {
-                let miss = if sprt.enabled { sprt.miss } else { 0.0 };
+                // 0 when no test runs.
+                let miss = sprt.miss;
                 bounds = if prosac {
                     stopping_bounds(&inliers, n, config.confidence, config.min_inliers, miss)
                 } else {
