@@ -66,7 +66,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
         changed["seed"] = args.seed
     # queries follow the keyframe camera unless the preset gives them their own
     return (
-        dataclasses.replace(preset, camera=cam, query_camera=query_camera, viewpoints=vp, queries=q, seed=seed),
+        dataclasses.replace(
+            preset, camera=cam, query_camera=query_camera, viewpoints=vp, queries=q, seed=seed
+        ),
         changed,
     )
 

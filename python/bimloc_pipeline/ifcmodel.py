@@ -79,16 +79,159 @@ def _mesh_arrays(geometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return verts, faces, mat_ids
 
 
-def _style(material) -> Style:
-    color = tuple(float(c) for c in material.diffuse.components) if material.diffuse else (0.7, 0.7, 0.7)
-    name = material.name
-    inst = getattr(material, "instance", None)
-    if inst is not None and getattr(inst, "Name", None):
-        name = inst.Name
-    return Style(name=name, color=color, transparency=float(material.transparency or 0.0))
-
-
 DEFAULT_STYLE = Style("default", (0.7, 0.7, 0.7), 0.0)
+
+
+class IfcModelError(ValueError):
+    """The file cannot be used; the message names the element (or says what is missing)."""
+
+
+def describe(entity) -> str:
+    """``#123 IfcWall 'Basic Wall:Generic - 200mm' (GlobalId 2O2Fr$t4X7Zf8NOew3FLOH)``."""
+    name = getattr(entity, "Name", None)
+    gid = getattr(entity, "GlobalId", None)
+    text = f"#{entity.id()} {entity.is_a()}"
+    text += f" {name!r}" if name else ""
+    return text + (f" (GlobalId {gid})" if gid else "")
+
+
+def _finite(value, default: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return default
+    return v if np.isfinite(v) else default
+
+
+def _iterator_style(material, name: str) -> Style:
+    """A style from the iterator's own colour and transparency (its defaults carry NaN there)."""
+    d = material.diffuse
+    color = tuple(float(c) for c in d.components) if d else DEFAULT_STYLE.color
+    return Style(name=name, color=color, transparency=_finite(material.transparency, 0.0))
+
+
+def _surface_styles(styled_item):
+    """The IfcSurfaceStyles of an IfcStyledItem: directly (IFC4) or through an
+    IfcPresentationStyleAssignment (IFC2X3)."""
+    for s in styled_item.Styles or ():
+        if s.is_a("IfcSurfaceStyle"):
+            yield s
+        elif s.is_a("IfcPresentationStyleAssignment"):
+            yield from (t for t in s.Styles or () if t.is_a("IfcSurfaceStyle"))
+
+
+def _rgb(colour) -> tuple[float, float, float] | None:
+    if colour is None or not colour.is_a("IfcColourRgb"):
+        return None
+    return (float(colour.Red), float(colour.Green), float(colour.Blue))
+
+
+def style_from_entity(surface_style) -> Style:
+    """A :class:`Style` read from an IfcSurfaceStyle entity: the surface colour of its
+    IfcSurfaceStyleShading / IfcSurfaceStyleRendering (the rendering's diffuse colour, or
+    its factor on the surface colour, wins) and its transparency."""
+    color, transparency = None, 0.0
+    for el in surface_style.Styles or ():
+        if not el.is_a("IfcSurfaceStyleShading"):  # IfcSurfaceStyleRendering is a subtype
+            continue
+        surface = _rgb(el.SurfaceColour)
+        color = surface or color
+        transparency = _finite(getattr(el, "Transparency", None), transparency)
+        diffuse = getattr(el, "DiffuseColour", None)  # IfcColourRgb, or a factor on the surface colour
+        if diffuse is not None and diffuse.is_a("IfcColourRgb"):
+            color = _rgb(diffuse)
+        elif diffuse is not None and surface is not None:
+            color = tuple(min(1.0, c * float(diffuse.wrappedValue)) for c in surface)
+    name = surface_style.Name or f"IfcSurfaceStyle-{surface_style.id()}"
+    return Style(name=name, color=color or DEFAULT_STYLE.color, transparency=transparency)
+
+
+class StyleResolver:
+    """The surface style of each material of the geometry iterator, read from the file's entities.
+
+    The iterator's material says which IfcSurfaceStyle it came from by ``instance_id()``; a
+    material the iterator made up (named after the element's class, or ``DefaultMaterial``,
+    for items without a style) has id 0. Its ``instance`` attribute is never read: for those
+    made-up materials it is a null pointer, and reading it crashes the interpreter
+    (ifcopenshell 0.9, e.g. every IfcWall of Revit's IFC2X3 Duplex sample).
+
+    Where the iterator has no style, the element's own entities give one: the style of its
+    associated material (IfcMaterial -> IfcMaterialDefinitionRepresentation -> IfcStyledItem;
+    for a layer, profile or constituent set, its first material that has one; inherited from the
+    element's type), else a style on its body representation's items (through mapped items and
+    boolean operands), else the iterator's default colour for the class.
+    """
+
+    def __init__(self, file):
+        self.file = file
+        self._by_element: dict[int, Style | None] = {}
+
+    def style(self, material, element) -> Style:
+        iid = int(material.instance_id())
+        if iid:
+            entity = self.file.by_id(iid)
+            return _iterator_style(material, getattr(entity, "Name", None) or material.name)
+        eid = element.id()
+        if eid not in self._by_element:
+            self._by_element[eid] = self._element_style(element)
+        return self._by_element[eid] or _iterator_style(material, material.name)
+
+    def _element_style(self, element) -> Style | None:
+        for material in _materials(element):
+            for mdr in getattr(material, "HasRepresentation", None) or ():
+                for rep in mdr.Representations or ():
+                    for item in rep.Items or ():
+                        if item.is_a("IfcStyledItem"):
+                            for s in _surface_styles(item):
+                                return style_from_entity(s)
+        for item in _body_items(element):
+            for styled in getattr(item, "StyledByItem", None) or ():
+                for s in _surface_styles(styled):
+                    return style_from_entity(s)
+        return None
+
+
+#: Material sets and the attribute (and member attribute) that lists their materials.
+_MATERIAL_SETS = {
+    "IfcMaterialLayerSet": ("MaterialLayers", "Material"),
+    "IfcMaterialProfileSet": ("MaterialProfiles", "Material"),
+    "IfcMaterialConstituentSet": ("MaterialConstituents", "Material"),
+    "IfcMaterialList": ("Materials", None),
+}
+
+
+def _materials(element) -> list:
+    """The IfcMaterials associated with an element (or its type), in set order."""
+    import ifcopenshell.util.element as eu
+
+    m = eu.get_material(element, should_skip_usage=True)
+    if m is None:
+        return []
+    if m.is_a("IfcMaterial"):
+        return [m]
+    for cls, (attr, member) in _MATERIAL_SETS.items():
+        if m.is_a(cls):
+            parts = getattr(m, attr) or ()
+            return [x for x in (getattr(p, member) if member else p for p in parts) if x is not None]
+    return []
+
+
+def _body_items(element):
+    """Representation items of the element's body, through mapped items and boolean operands."""
+    rep = getattr(element, "Representation", None)
+    reps = [r for r in (rep.Representations if rep else ()) if r.RepresentationIdentifier in ("Body", None)]
+    queue = [i for r in reps for i in r.Items or ()]
+    seen = set()
+    while queue:
+        item = queue.pop(0)
+        if item.id() in seen:
+            continue
+        seen.add(item.id())
+        yield item
+        if item.is_a("IfcMappedItem"):
+            queue.extend(item.MappingSource.MappedRepresentation.Items or ())
+        elif item.is_a("IfcBooleanResult"):
+            queue.extend(o for o in (item.FirstOperand, item.SecondOperand) if hasattr(o, "is_a"))
 
 
 class IfcModel:
@@ -128,6 +271,7 @@ class IfcModel:
     def elements(self) -> list[Element]:
         """Every physical element with geometry, sorted by (class, GlobalId), indexed from 1."""
         exclude = [e for cls in NON_PHYSICAL for e in self.file.by_type(cls)]
+        resolver = StyleResolver(self.file)
         raw: list[tuple[str, str, str, str, list[MeshPart]]] = []
         for shape in self._iterate(exclude=exclude):
             entity = self.file.by_id(shape.id)
@@ -136,7 +280,11 @@ class IfcModel:
             verts, faces, mat_ids = _mesh_arrays(shape.geometry)
             if len(faces) == 0:
                 continue
-            styles = [_style(m) for m in shape.geometry.materials]
+            if not np.isfinite(verts).all():
+                raise IfcModelError(f"{self.path.name}: {describe(entity)}: non-finite vertex coordinates")
+            if faces.min() < 0 or faces.max() >= len(verts):
+                raise IfcModelError(f"{self.path.name}: {describe(entity)}: faces index missing vertices")
+            styles = [resolver.style(m, entity) for m in shape.geometry.materials]
             parts = []
             for mid in np.unique(mat_ids):
                 tris = faces[mat_ids == mid]
@@ -152,6 +300,8 @@ class IfcModel:
                     parts,
                 )
             )
+        if not raw:
+            raise IfcModelError(f"{self.path.name}: no physical element has geometry to render")
         raw.sort(key=lambda r: (r[0], r[1]))
         return [
             Element(i + 1, gid, cls, name, pdt, parts) for i, (cls, gid, name, pdt, parts) in enumerate(raw)
