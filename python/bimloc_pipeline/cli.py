@@ -236,11 +236,15 @@ def main(argv: list[str] | None = None) -> int:
     preset, changed = apply_overrides(get_preset(args.preset), args)
     out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
     from .dataset import DatasetError
+    from .ifcmodel import IfcModelError
 
     try:
         summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed)
     except DatasetError as e:
         print(f"error: dataset invalid: {e}", file=sys.stderr)
+        return 1
+    except IfcModelError as e:
+        print(f"error: cannot use the IFC file: {e}", file=sys.stderr)
         return 1
     print(json.dumps(summary, indent=1, ensure_ascii=False))
     return 0

@@ -146,6 +146,14 @@ def style_from_entity(surface_style) -> Style:
     return Style(name=name, color=color or DEFAULT_STYLE.color, transparency=transparency)
 
 
+def check_mesh(entity, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Raise :class:`IfcModelError`, naming the element, for a mesh that cannot be rendered."""
+    if not np.isfinite(vertices).all():
+        raise IfcModelError(f"{describe(entity)}: its tessellation has non-finite vertex coordinates")
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise IfcModelError(f"{describe(entity)}: its tessellation has faces that index missing vertices")
+
+
 class StyleResolver:
     """The surface style of each material of the geometry iterator, read from the file's entities.
 
@@ -273,6 +281,7 @@ class IfcModel:
         exclude = [e for cls in NON_PHYSICAL for e in self.file.by_type(cls)]
         resolver = StyleResolver(self.file)
         raw: list[tuple[str, str, str, str, list[MeshPart]]] = []
+        seen: set[int] = set()
         for shape in self._iterate(exclude=exclude):
             entity = self.file.by_id(shape.id)
             if entity.is_a() in NON_PHYSICAL:
@@ -280,10 +289,7 @@ class IfcModel:
             verts, faces, mat_ids = _mesh_arrays(shape.geometry)
             if len(faces) == 0:
                 continue
-            if not np.isfinite(verts).all():
-                raise IfcModelError(f"{self.path.name}: {describe(entity)}: non-finite vertex coordinates")
-            if faces.min() < 0 or faces.max() >= len(verts):
-                raise IfcModelError(f"{self.path.name}: {describe(entity)}: faces index missing vertices")
+            check_mesh(entity, verts, faces)
             styles = [resolver.style(m, entity) for m in shape.geometry.materials]
             parts = []
             for mid in np.unique(mat_ids):
@@ -291,6 +297,7 @@ class IfcModel:
                 used, inverse = np.unique(tris.ravel(), return_inverse=True)
                 style = styles[mid] if 0 <= mid < len(styles) else DEFAULT_STYLE
                 parts.append(MeshPart(verts[used], inverse.reshape(-1, 3).astype(np.int32), style))
+            seen.add(shape.id)
             raw.append(
                 (
                     entity.is_a(),
@@ -302,6 +309,18 @@ class IfcModel:
             )
         if not raw:
             raise IfcModelError(f"{self.path.name}: no physical element has geometry to render")
+        missed = [
+            e
+            for e in self.file.by_type("IfcProduct")
+            if e.Representation is not None and e.id() not in seen and e.is_a() not in NON_PHYSICAL
+        ]
+        if missed:
+            log.warning(
+                "%d elements with a representation have no renderable geometry (left out): %s%s",
+                len(missed),
+                ", ".join(describe(e) for e in missed[:5]),
+                ", ..." if len(missed) > 5 else "",
+            )
         raw.sort(key=lambda r: (r[0], r[1]))
         return [
             Element(i + 1, gid, cls, name, pdt, parts) for i, (cls, gid, name, pdt, parts) in enumerate(raw)

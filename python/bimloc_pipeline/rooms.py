@@ -19,7 +19,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.ops import unary_union
 
-from .ifcmodel import IfcModel, load_model
+from .ifcmodel import IfcModel, IfcModelError, load_model
 from .presets import RoomFilter
 
 log = logging.getLogger(__name__)
@@ -157,7 +157,15 @@ def classify_room(name: str, footprint: Polygon) -> str:
 
 
 def find_rooms(model: IfcModel, room_filter: RoomFilter = RoomFilter()) -> RoomsResult:
-    """Stage entry: the building's storeys and its rooms (IfcSpaces one can stand in)."""
+    """Stage entry: the building's storeys and its rooms (IfcSpaces one can stand in).
+
+    Raises :class:`~.ifcmodel.IfcModelError` when the file has no IfcSpace, or none that is a
+    room: cameras are placed in rooms, so the pipeline cannot use such a file."""
+    if not model.file.by_type("IfcSpace"):
+        raise IfcModelError(
+            f"{model.path.name} ({model.schema}) has no IfcSpace: the pipeline places its cameras in "
+            "rooms, so the model must carry its rooms or spaces (export it with them)"
+        )
     storeys = list_storeys(model)
     storey_by_id = {s.global_id: s for s in storeys}
     meshes = model.space_meshes()
@@ -200,6 +208,9 @@ def find_rooms(model: IfcModel, room_filter: RoomFilter = RoomFilter()) -> Rooms
     rooms.sort(key=lambda r: (r.elevation, r.number))
     for label, reason in rejected:
         log.info("not a room: %s (%s)", label, reason)
+    if not rooms:
+        why = "; ".join(f"{label}: {reason}" for label, reason in rejected)
+        raise IfcModelError(f"{model.path.name}: none of its {len(rejected)} IfcSpaces is a room ({why})")
     return RoomsResult(storeys, rooms, rejected)
 
 
