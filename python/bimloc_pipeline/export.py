@@ -8,9 +8,15 @@ batch dimension is dynamic, ``H`` and ``W`` are fixed. Metadata: ``bimloc.contra
 ``bimloc.preset``, ``bimloc.dataset_sha256`` (see ``docs/model-contract.md``), plus
 ``bimloc.split_seed``, ``bimloc.backbone`` and the position normalisation, for information.
 
-The parity check is not vacuous: the inputs are random images *and* (when a dataset is given)
-real frames; the check first asserts that the outputs differ between inputs, then that PyTorch and
-onnxruntime agree within ``1e-4``.
+The parity check compares PyTorch and onnxruntime on inputs that mean something: keyframes of
+the dataset (its test split first) when one is given, random images only without one. It is
+not vacuous: it first asserts that the network's outputs differ between the inputs (in its
+normalised units, so whatever the building's coordinates). Then positions must agree within
+``PARITY_RTOL`` of the output's scale (the model's position spread, or how far its outputs reach
+from the centre, whichever is larger) plus ``PARITY_ULPS`` float32 steps at the largest
+coordinate, and quaternions within ``PARITY_QTOL``. An absolute tolerance in metres cannot
+serve every building: float32 has 8 mm steps at 10^5 m, where georeferenced IFCs put their
+rooms, and an untrained net's outputs on noise spread over 150 m where a keyframe's do not.
 """
 
 from __future__ import annotations
@@ -30,7 +36,15 @@ log = logging.getLogger("bimloc_pipeline.export")
 CONTRACT = "posenet-v1"
 OPSET = 17
 IR_VERSION = 8
-PARITY_TOL = 1e-4
+#: Positions: this fraction of the output's scale (metres of disagreement per metre of spread).
+PARITY_RTOL = 1e-4
+#: Positions: plus this many float32 steps (ULPs) at the largest coordinate (rounding of metres).
+PARITY_ULPS = 4
+#: Orientations: unit quaternions, absolute.
+PARITY_QTOL = 1e-4
+#: Outputs (normalised positions, unit quaternions) that spread less than this over the inputs
+#: do not depend on them, and parity on them would prove nothing.
+VACUOUS_SPREAD = 1e-4
 
 
 class ParityError(AssertionError):
@@ -100,14 +114,24 @@ def to_onnx(model: ExportedPoseNet, path: str | Path, size: int, metadata: dict[
     return path
 
 
-def parity_check(model: ExportedPoseNet, onnx_path: str | Path, inputs: np.ndarray, tol: float = PARITY_TOL):
-    """Assert the outputs vary with the input, then torch == onnxruntime within ``tol``."""
+def parity_check(
+    model: ExportedPoseNet,
+    onnx_path: str | Path,
+    inputs: np.ndarray,
+    rtol: float = PARITY_RTOL,
+    qtol: float = PARITY_QTOL,
+) -> dict:
+    """Assert the outputs vary with the input, then torch == onnxruntime within the tolerances
+    (positions relative to the output's scale, quaternions absolute). Returns the figures."""
     import onnxruntime as ort
 
+    x = torch.from_numpy(inputs)
     with torch.no_grad():
-        tp, tq = (t.numpy() for t in model.eval()(torch.from_numpy(inputs)))
-    spread = float(max(tp.std(axis=0).max(), tq.std(axis=0).max()))
-    if not spread > 1e-4:
+        model = model.eval()
+        raw_position, _ = model.net(x)  # normalised: the spread is the same in any coordinates
+        tp, tq = (t.numpy() for t in model(x))
+    spread = float(max(raw_position.numpy().std(axis=0).max(), tq.std(axis=0).max()))
+    if not spread > VACUOUS_SPREAD:
         raise ParityError(
             f"outputs do not depend on the input (spread {spread:.2e}): parity would be vacuous"
         )
@@ -116,29 +140,47 @@ def parity_check(model: ExportedPoseNet, onnx_path: str | Path, inputs: np.ndarr
     sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
     op, oq = sess.run(["position", "orientation"], {"image": inputs})
     dp, dq = float(np.abs(op - tp).max()), float(np.abs(oq - tq).max())
+    centre = model.centre.numpy().reshape(3)
+    scale_m = max(float(model.scale), float(np.abs(tp - centre).max()))
+    magnitude = float(np.abs(tp).max())
+    tol_p = rtol * scale_m + PARITY_ULPS * float(np.spacing(np.float32(magnitude)))
     result = {
         "inputs": len(inputs),
         "output_spread": spread,
+        "position_scale_m": scale_m,
+        "position_magnitude_m": magnitude,
         "max_abs_diff_position_m": dp,
+        "max_rel_diff_position": dp / scale_m,
         "max_abs_diff_orientation": dq,
-        "tolerance": tol,
+        "tolerance_position_m": tol_p,
+        "tolerance_orientation": qtol,
+        "relative_tolerance": rtol,
     }
-    if not (dp <= tol and dq <= tol):
+    if not (dp <= tol_p and dq <= qtol):
         raise ParityError(f"torch and onnxruntime disagree: {result}")
     return result
 
 
-def parity_inputs(size: int, dataset: Path | None, n_random: int = 4, n_real: int = 8) -> np.ndarray:
+def parity_inputs(
+    size: int, dataset: Path | None, n_real: int = 8, n_random: int = 4
+) -> tuple[np.ndarray, str]:
+    """Model inputs for the parity check and what they are: ``n_real`` keyframes spread over the
+    dataset's test split (topped up from its other frames), or ``n_random`` noise images when
+    there is no dataset or it has no frames."""
     from .posenet_data import load_frames, normalise, resize_for_model
 
+    if dataset is not None:
+        frames = load_frames(dataset, "test")
+        source = "keyframes (test split)"
+        if len(frames) < n_real:
+            frames, source = load_frames(dataset), "keyframes"
+        if len(frames):
+            pick = np.unique(np.linspace(0, len(frames) - 1, min(n_real, len(frames))).round().astype(int))
+            images = resize_for_model(frames.images[pick], size, size)
+            return normalise(images).astype(np.float32), source
     rng = np.random.default_rng(0)
     rand = rng.integers(0, 256, (n_random, size, size, 3), dtype=np.uint8)
-    parts = [normalise(rand)]
-    if dataset is not None:
-        fr = load_frames(dataset, "test")
-        if len(fr):
-            parts.append(normalise(resize_for_model(fr.images[:n_real], size, size)))
-    return np.concatenate(parts).astype(np.float32)
+    return normalise(rand).astype(np.float32), "random images"
 
 
 def export_checkpoint(
@@ -158,8 +200,8 @@ def export_checkpoint(
     dataset = (
         Path(evaluate_on) if evaluate_on else (Path(ck["dataset"]) if Path(ck["dataset"]).is_dir() else None)
     )
-    parity = parity_inputs(p.input_size, dataset)
-    parity = parity_check(model, out_file, parity)
+    inputs, source = parity_inputs(p.input_size, dataset)
+    parity = {**parity_check(model, out_file, inputs), "input_source": source}
     log.info("exported %s (%.1f MB), parity %s", out_file, out_file.stat().st_size / 1e6, parity)
     card = {
         "model": {

@@ -80,21 +80,73 @@ def test_export_satisfies_the_contract(tiny_run):
         np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
         assert np.all(q[:, 0] >= 0)
     parity = report["export"]["parity"]
+    assert parity["input_source"].startswith("keyframes") and parity["inputs"] == 8
     assert parity["output_spread"] > 1e-3
-    assert parity["max_abs_diff_position_m"] <= 1e-4 and parity["max_abs_diff_orientation"] <= 1e-4
+    assert parity["max_abs_diff_position_m"] <= parity["tolerance_position_m"] < 1e-3
+    assert parity["max_abs_diff_orientation"] <= parity["tolerance_orientation"] == 1e-4
     card = json.loads((out / (path.stem + ".model-card.json")).read_text())
     assert (
         card["model"]["contract"] == "posenet-v1" and card["metrics"]["test_split_onnxruntime"]["count"] > 0
     )
 
 
+GEOREFERENCED = [45_000.0, 92_000.0, 310.0]  # metres, as a georeferenced IFC puts its rooms
+
+
 def test_parity_refuses_a_vacuous_model(tmp_path):
-    """An untrained network in eval mode outputs its head biases whatever the input."""
+    """An untrained network in eval mode outputs its head biases whatever the input: refused
+    near the origin and at georeferenced coordinates alike."""
     net = PoseNet("mobilenet_v3_small", 16, 0.0)
-    model = ExportedPoseNet(net, [0.0, 0.0, 0.0], 1.0).eval()
+    for centre in ([0.0, 0.0, 0.0], GEOREFERENCED):
+        model = ExportedPoseNet(net, centre, 1.0).eval()
+        path = to_onnx(model, tmp_path / "m.onnx", 32, {"bimloc.contract": "posenet-v1"})
+        inputs, source = parity_inputs(32, None)
+        assert source == "random images"
+        with pytest.raises(ParityError, match="vacuous"):
+            parity_check(model, path, inputs)
+
+
+def input_dependent_net(seed: int = 0) -> PoseNet:
+    """An untrained net whose BatchNorm statistics come from a few batches of noise, so that its
+    eval-mode outputs depend on the input (as a trained net's do)."""
+    torch.manual_seed(seed)
+    net = PoseNet("mobilenet_v3_small", 16, 0.0)
+    bns = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    net.train()
+    with torch.no_grad():
+        for _ in range(4):
+            net(torch.randn(16, 3, 32, 32))
+    return net.eval()
+
+
+@pytest.mark.parametrize("scale_m", [25.0, 150.0])
+def test_parity_at_georeferenced_coordinates(tmp_path, scale_m):
+    """Positions near 10^5 m: float32 has 7.8 mm steps there, so an absolute 1e-4 m tolerance
+    fails any export that rounds one coordinate differently. The tolerance is relative to the
+    output's scale plus a few float32 steps: float32-level differences pass, and a real
+    disagreement (the ONNX graph from another model: a shifted centre, a changed weight)
+    still fails."""
+    model = ExportedPoseNet(input_dependent_net(), GEOREFERENCED, scale_m).eval()
     path = to_onnx(model, tmp_path / "m.onnx", 32, {"bimloc.contract": "posenet-v1"})
-    with pytest.raises(ParityError, match="vacuous"):
-        parity_check(model, path, parity_inputs(32, None))
+    inputs, _ = parity_inputs(32, None, n_random=8)
+    result = parity_check(model, path, inputs)
+    assert 8e4 < result["position_magnitude_m"] < 1e5
+    assert result["max_rel_diff_position"] < 1e-5  # float32 level
+    step = float(np.spacing(np.float32(92_000.0)))
+    assert step <= result["tolerance_position_m"] <= 1e-4 * result["position_scale_m"] + 4 * step
+    assert result["tolerance_position_m"] < 0.05
+
+    shifted = ExportedPoseNet(model.net, [GEOREFERENCED[0] + 0.1, *GEOREFERENCED[1:]], scale_m).eval()
+    with pytest.raises(ParityError, match="disagree"):
+        parity_check(shifted, path, inputs)
+    changed = ExportedPoseNet(input_dependent_net(), GEOREFERENCED, scale_m).eval()
+    with torch.no_grad():
+        changed.net.fc_xyz.bias += 0.2 / scale_m  # 20 cm
+    with pytest.raises(ParityError, match="disagree"):
+        parity_check(changed, path, inputs)
 
 
 def test_evaluate_onnx_on_test_split_and_queries(tiny_run, tmp_path):
