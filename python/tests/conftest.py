@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+# Test this checkout's pipeline, wherever the venv's editable install points (git worktrees
+# share one venv).
+sys.path.insert(0, str(REPO / "python"))
 
 # torchvision segfaults when first imported after bpy has rendered (Cycles' libraries): load it
 # first. Without the train extra the PoseNet tests skip.
 with contextlib.suppress(ImportError):
     import torchvision.models  # noqa: F401
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def bim_dir() -> Path | None:

@@ -134,8 +134,9 @@ def test_parity_at_georeferenced_coordinates(tmp_path, scale_m):
     inputs, _ = parity_inputs(32, None, n_random=8)
     result = parity_check(model, path, inputs)
     assert 8e4 < result["position_magnitude_m"] < 1e5
-    assert result["max_rel_diff_position"] < 1e-5  # float32 level
-    step = float(np.spacing(np.float32(92_000.0)))
+    step = float(np.spacing(np.float32(92_000.0)))  # 7.8 mm
+    # float32 level: a rounding step of the coordinates, and 1e-5 of the spread
+    assert result["max_abs_diff_position_m"] <= 2 * step + 1e-5 * result["position_scale_m"]
     assert step <= result["tolerance_position_m"] <= 1e-4 * result["position_scale_m"] + 4 * step
     assert result["tolerance_position_m"] < 0.05
 
