@@ -161,7 +161,7 @@ class StyleResolver:
     material the iterator made up (named after the element's class, or ``DefaultMaterial``,
     for items without a style) has id 0. Its ``instance`` attribute is never read: for those
     made-up materials it is a null pointer, and reading it crashes the interpreter
-    (ifcopenshell 0.9, e.g. every IfcWall of Revit's IFC2X3 Duplex sample).
+    (ifcopenshell 0.9: the unstyled railings, coverings and party wall of Revit's IFC2X3 Duplex).
 
     Where the iterator has no style, the element's own entities give one: the style of its
     associated material (IfcMaterial -> IfcMaterialDefinitionRepresentation -> IfcStyledItem;
