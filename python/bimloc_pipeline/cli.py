@@ -66,7 +66,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
         changed["seed"] = args.seed
     # queries follow the keyframe camera unless the preset gives them their own
     return (
-        dataclasses.replace(preset, camera=cam, query_camera=query_camera, viewpoints=vp, queries=q, seed=seed),
+        dataclasses.replace(
+            preset, camera=cam, query_camera=query_camera, viewpoints=vp, queries=q, seed=seed
+        ),
         changed,
     )
 
@@ -234,11 +236,15 @@ def main(argv: list[str] | None = None) -> int:
     preset, changed = apply_overrides(get_preset(args.preset), args)
     out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
     from .dataset import DatasetError
+    from .ifcmodel import IfcModelError
 
     try:
         summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed)
     except DatasetError as e:
         print(f"error: dataset invalid: {e}", file=sys.stderr)
+        return 1
+    except IfcModelError as e:
+        print(f"error: cannot use the IFC file: {e}", file=sys.stderr)
         return 1
     print(json.dumps(summary, indent=1, ensure_ascii=False))
     return 0
