@@ -479,14 +479,20 @@ paths:
       operationId: localize
       summary: Localize a photo.
       description: |
-        Coarse pose from the project's PoseNet model (or from `prior`), then feature matching
-        (the keyframe set's kind: ORB or RootSIFT) against the keyframes nearest it (and, for
-        PoseNet's coarse poses, those retrieval finds), PnP-RANSAC, and guided re-matching with
-        the first pose until the inlier set settles. A photo that cannot be refined still gets
-        the coarse pose with `refined: false` and a `reason`. 409 `keyframe_set_unreadable`
+        With a `prior` (an app's last fix, a point picked on the plan): feature matching (the
+        keyframe set's kind: ORB or RootSIFT) against the keyframes nearest it, PnP-RANSAC, and
+        guided re-matching with the first pose until the inlier set settles. Without one: place
+        recognition over every keyframe of the set (a visual vocabulary trained on the set's
+        own descriptors, TF-IDF scores, the 50 best keyframes grouped into places by the 3D
+        points they share; the keyframes around the PoseNet model's coarse pose, when the
+        project has a model, are one more place scored the same way), then each place matched
+        and solved alone, best first (3 at most; `retrieval` in the answer says which). A photo
+        that cannot be refined still gets the coarse pose (the prior, PoseNet's, or the first
+        ranked keyframe's) with `refined: false` and a `reason`. 409 `keyframe_set_unreadable`
         when the active keyframe set's stored feature config cannot be read (import the
-        keyframes again). Without a model and without `prior`:
-        422 `no_coarse_pose`. Images: 400 `empty_image`, 415 `unsupported_image_format` (not
+        keyframes again). Without a prior: 422 `no_coarse_pose` when the project has neither a
+        model nor keyframes (or `refine` is false and there is no model), 422
+        `place_not_found` when no keyframe shares a visual word with the photo. Images: 400 `empty_image`, 415 `unsupported_image_format` (not
         JPEG or PNG), 422 `image_invalid` (corrupt or truncated, JPEGs included), 422
         `image_too_large` (more than `--max-photo-pixels`, 24 megapixels by default, refused
         from the header before decoding), 413 `payload_too_large` (over
@@ -994,7 +1000,7 @@ components:
       properties:
         refine: {type: boolean, default: true, description: Refine the coarse pose with feature matching + PnP.}
         top_k: {type: integer, minimum: 1, description: Keyframes shortlisted around the coarse pose.}
-        retrieval_k: {type: integer, minimum: 0, description: "Further keyframes matched against: those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed), whatever the coarse pose says. 0 turns this retrieval off. Default 6 when the coarse pose comes from PoseNet, 0 with a prior (the client's pose is trusted)."}
+        retrieval_k: {type: integer, minimum: 0, description: "Without a prior: the keyframes place recognition ranks and groups into places (default 50); 0 turns place recognition off (only the keyframes around PoseNet's coarse pose). With a prior: further keyframes matched against, those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed); default 0 (the client's pose is trusted)."}
         max_features: {type: integer, minimum: 100, description: Features (of the keyframe set's kind) extracted from the photo.}
         store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
     UsedIntrinsics:
@@ -1017,7 +1023,7 @@ components:
         source:
           type: string
           enum: [shortlist, retrieval, guided]
-          description: 'Why it was matched against: `shortlist` (near the coarse pose), `retrieval` (its features vote most for the photo), `guided` (near the first solved pose, added for guided re-matching).'
+          description: 'Why it was matched against: `shortlist` (near the coarse pose: the prior, or PoseNet''s), `retrieval` (found by place recognition, or with a prior and `retrieval_k` by hashed votes), `guided` (near the first solved pose, added for guided re-matching).'
         matches: {type: integer, minimum: 0, description: Correspondences it gave (after guided re-matching when that ran).}
         inliers: {type: integer, minimum: 0}
     SpaceRef:
@@ -1053,9 +1059,12 @@ components:
         refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
         reason:
           type: [string, 'null']
-          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `weak_support` (after guided re-matching fewer than 20 % of the re-matched correspondences agree with the pose), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
+          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `weak_support` (after guided re-matching fewer than 20 % of the re-matched correspondences agree with the pose), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `ill_conditioned` (the inliers leave the camera position undetermined: its standard deviation along the weakest direction over `--max-position-std-m`, 0.1 m by default; e.g. points on one flat wall), `ambiguous_place` (without a prior: two places far apart both fit the photo with comparable support), `no_place_found` (without a prior: no place tried gave a pose), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
         coarse_pose: {$ref: '#/components/schemas/Pose'}
-        coarse_source: {type: string, enum: [posenet, prior]}
+        coarse_source:
+          type: string
+          enum: [posenet, prior, retrieval]
+          description: 'Where `coarse_pose` came from: the PoseNet model, the request''s prior, or (neither) the pose of the keyframe place recognition ranked first.'
         feature_kind:
           type: [string, 'null']
           enum: [orb, sift, null]
@@ -1083,7 +1092,38 @@ components:
             - type: 'null'
           description: The room whose footprint and z range contain the position.
         timings_ms: {$ref: '#/components/schemas/Timings'}
-        model_sha256: {type: [string, 'null'], description: The PoseNet model used (null with a prior).}
+        model_sha256: {type: [string, 'null'], description: The PoseNet model used (null with a prior or without a model).}
+        retrieval:
+          oneOf:
+            - $ref: '#/components/schemas/Retrieval'
+            - type: 'null'
+          description: What place recognition did (without a prior); null with a prior.
+        position_std_m:
+          type: [number, 'null']
+          description: The refined pose's uncertainty from the final fit, the camera centre's standard deviation along its least determined direction, metres (null when no pose was fitted).
+    Retrieval:
+      type: object
+      required: [ranked, places, ms]
+      properties:
+        ranked:
+          type: array
+          description: Keyframe ids ranked by place recognition, best first (50 at most).
+          items: {type: integer, format: int64}
+        places:
+          type: array
+          description: The places matched and solved, in order.
+          items:
+            type: object
+            required: [keyframes, score, source, outcome, inliers]
+            properties:
+              keyframes:
+                type: array
+                items: {type: integer, format: int64}
+              score: {type: number, description: The sum of its keyframes' retrieval scores (each a cosine of TF-IDF vectors).}
+              source: {type: string, enum: [retrieval, posenet], description: '`posenet`: the keyframes around the model''s coarse pose.'}
+              outcome: {type: string, description: '`refined`, or why not (the reasons of `reason`).'}
+              inliers: {type: integer, minimum: 0}
+        ms: {type: number, description: Milliseconds ranking and grouping took.}
     LocalizationPage:
       type: object
       required: [localizations, next_cursor]

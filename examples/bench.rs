@@ -400,6 +400,116 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
     Ok(json!({"benchmark": "diagnose", "queries": rows}))
 }
 
+/// Place recall: per query photo, whether a keyframe within 2 m and 45 deg of the truth is among
+/// the first 1 / 5 / 10 / 50 keyframes that each retrieval ranks (the vocabulary's TF-IDF, the
+/// hashed votes), and how long ranking took.
+async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let (keyframes, query_dir) = dataset_pair(args, "places KEYFRAMES QUERIES")?;
+    let work = tempfile::tempdir()?;
+    let started = Instant::now();
+    let (pool, summary) = imported(work.path(), "q", &keyframes, 2).await?;
+    let import_s = started.elapsed().as_secs_f64();
+    let started = Instant::now();
+    let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+    let load_s = started.elapsed().as_secs_f64();
+    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    let config = localize_config();
+    let cutoffs = [1usize, 5, 10, 50];
+    let near = |kf: &bimloc::store::keyframes::IndexedKeyframe, truth: &WorldFromCamera| {
+        kf.world_from_camera.distance_to(truth) <= 2.0
+            && kf.world_from_camera.angle_to_deg(truth) <= 45.0
+    };
+    let names = ["tfidf", "verified", "ratio50", "ratio_all", "votes"];
+    let mut methods: Vec<(&str, Vec<usize>, Vec<f64>)> = names
+        .iter()
+        .map(|n| (*n, vec![0; cutoffs.len()], Vec::new()))
+        .collect();
+    let (mut reachable, mut rows) = (0usize, Vec::new());
+    for frame in &set.frames {
+        let truth = frame.world_from_camera;
+        let bytes = std::fs::read(&frame.rgb)?;
+        let photo = localize::photo::decode(&bytes, Some(frame.intrinsics), 80_000_000)?;
+        let photo = PhotoFeatures::extract(&index, &photo, &config)?;
+        let any = index.keyframes.iter().any(|kf| near(kf, &truth));
+        reachable += any as usize;
+        let mut row =
+            json!({"query": frame.name, "features": photo.features.len(), "reachable": any});
+        // Ratio-test matches with `keyframes` (positions), most first.
+        let by_ratio = |keyframes: Vec<usize>| -> Vec<usize> {
+            use rayon::prelude::*;
+            let mut counted: Vec<(usize, usize)> = keyframes
+                .into_par_iter()
+                .map(|k| {
+                    let train = vision::MatchSet::new(&index.keyframes[k].features.descriptors);
+                    (
+                        k,
+                        vision::match_sets(&photo.set, &train, &config.matching).len(),
+                    )
+                })
+                .collect();
+            counted.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+            counted.into_iter().map(|(k, _)| k).collect()
+        };
+        for (name, hits, times) in methods.iter_mut() {
+            let started = Instant::now();
+            let tfidf = || {
+                index
+                    .places
+                    .as_ref()
+                    .map(|p| {
+                        p.rank(&photo.set, 50)
+                            .into_iter()
+                            .map(|(k, _)| k)
+                            .collect::<Vec<_>>()
+                    })
+                    .unwrap_or_default()
+            };
+            let ranked: Vec<usize> = match *name {
+                "tfidf" => tfidf(),
+                "verified" => localize::rank_places(&index, &photo, &config)
+                    .into_iter()
+                    .map(|(k, _)| k)
+                    .collect(),
+                "ratio50" => by_ratio(tfidf()),
+                "ratio_all" => by_ratio((0..index.keyframes.len()).collect())
+                    .into_iter()
+                    .take(50)
+                    .collect(),
+                _ => localize::retrieval::codes(&photo.set, index.sift_hasher.as_ref())
+                    .map(|codes| localize::retrieval::retrieve(&index, &codes, 50))
+                    .unwrap_or_default(),
+            };
+            times.push(started.elapsed().as_secs_f64() * 1000.0);
+            let first = ranked
+                .iter()
+                .position(|&k| near(&index.keyframes[k], &truth));
+            for (slot, &n) in cutoffs.iter().enumerate() {
+                if first.is_some_and(|r| r < n) {
+                    hits[slot] += 1;
+                }
+            }
+            row[*name] = json!(first);
+        }
+        rows.push(row);
+    }
+    let n = set.frames.len().max(1) as f64;
+    let mut out = json!({
+        "benchmark": "places",
+        "keyframes": {"dataset": keyframes, "count": summary.keyframes, "import_seconds": import_s,
+                       "index_load_seconds": load_s, "places_ms": index.places_ms,
+                       "words": index.places.as_ref().map_or(0, |p| p.vocabulary.words())},
+        "queries": {"dataset": query_dir, "count": set.frames.len(), "with_a_keyframe_within_2m_45deg": reachable},
+        "per_query": rows,
+    });
+    for (name, hits, times) in methods.iter_mut() {
+        out[*name] = json!({
+            "place_recall": cutoffs.iter().zip(hits.iter()).map(|(c, h)| (format!("@{c}"), json!(*h as f64 / n))).collect::<serde_json::Map<_, _>>(),
+            "rank_ms_p50": percentile(times, 0.5),
+        });
+    }
+    Ok(out)
+}
+
 // --- correspondences and floor: the service's own localize steps, one at a time ---------------
 
 fn arg_f64(args: &[String], name: &str, default: f64) -> f64 {
@@ -1051,6 +1161,7 @@ async fn main() -> anyhow::Result<()> {
         Some("diagnose") => diagnose(&args).await?,
         Some("correspondences") => correspondences(&args).await?,
         Some("floor") => floor(&args).await?,
+        Some("places") => places(&args).await?,
         Some("import") => {
             let dataset = PathBuf::from(
                 args.get(1)

@@ -239,6 +239,27 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_MIN_MATCHES", default_value_t = 20)]
     pub min_matches: usize,
 
+    /// Refuse a refined pose whose camera centre's standard deviation along its weakest
+    /// direction (from the final fit) exceeds this, metres (`ill_conditioned`).
+    #[arg(long, env = "BIMLOC_MAX_POSITION_STD_M", default_value_t = 0.1)]
+    pub max_position_std_m: f64,
+
+    /// Place recognition (photos without a prior): keyframes ranked and grouped into places.
+    #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 50)]
+    pub places_candidates: usize,
+
+    /// Place recognition: places matched and solved at most, best first.
+    #[arg(long, env = "BIMLOC_PLACES_TRIED", default_value_t = 3)]
+    pub places_tried: usize,
+
+    /// Place recognition: a place refined with this many inliers ends the search.
+    #[arg(long, env = "BIMLOC_PLACES_STOP_INLIERS", default_value_t = 60)]
+    pub places_stop_inliers: usize,
+
+    /// Place recognition: inliers a refined pose needs without a prior.
+    #[arg(long, env = "BIMLOC_PLACES_MIN_INLIERS", default_value_t = 30)]
+    pub places_min_inliers: usize,
+
     /// Shortlist distance: height differences count this many times (floors are opaque).
     #[arg(long, env = "BIMLOC_VERTICAL_WEIGHT", default_value_t = 3.0)]
     pub vertical_weight: f64,
@@ -356,6 +377,11 @@ impl Default for LocalizeArgs {
             degrees_per_metre: c.degrees_per_metre,
             max_view_angle_deg: c.max_view_angle_deg,
             min_matches: c.min_matches,
+            max_position_std_m: c.max_position_std_m,
+            places_candidates: c.places.candidates,
+            places_tried: c.places.tried,
+            places_stop_inliers: c.places_stop_inliers,
+            places_min_inliers: c.places_min_inliers,
             vertical_weight: c.vertical_weight,
             resample_photo: c.resample_photo,
             max_features: c.max_features,
@@ -396,8 +422,13 @@ impl LocalizeArgs {
             max_view_angle_deg: self.max_view_angle_deg.clamp(0.0, 180.0),
             min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
+            max_position_std_m: self.max_position_std_m.max(0.0),
+            places_stop_inliers: self.places_stop_inliers,
+            places_min_inliers: self.places_min_inliers,
             ..LocalizeConfig::default()
         };
+        c.places.candidates = self.places_candidates.clamp(1, 500);
+        c.places.tried = self.places_tried.clamp(1, 20);
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
         c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);
         c.pnp.iterations = self.pnp_iterations.max(1);

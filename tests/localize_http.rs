@@ -401,11 +401,11 @@ async fn failures_answer_with_codes_and_unrefinable_photos_get_the_coarse_pose()
         "image_too_large",
     )
     .await;
-    // No model and no prior.
+    // No model and no prior: place recognition alone, which finds nothing like a blank photo.
     expect_error(
         localize(&server, blank.clone(), &[], Some(&admin)).await,
         422,
-        "no_coarse_pose",
+        "place_not_found",
     )
     .await;
     // Bad JSON fields.
@@ -509,6 +509,55 @@ async fn without_a_prior_the_model_gives_the_coarse_pose() {
         expected.position()
     );
     assert!(coarse.angle_to_deg(&expected) < 1e-3);
+}
+
+/// Without a prior and without a model, place recognition finds the keyframes: the photo is
+/// refined, the coarse pose is the first ranked keyframe's, and the answer says what was ranked
+/// and tried.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_prior_or_a_model_place_recognition_finds_the_photo() {
+    let server = TestServer::start().await;
+    let room = BoxRoom::standard(24);
+    project_with_keyframes(&server, &room).await;
+    let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.5), -2.0, 0.0, 0.0);
+    let bytes = photo(&room, &truth, &PHOTO_K);
+    let admin = server.admin_token.clone();
+    let answer = expect_json(localize(&server, bytes, &[], Some(&admin)).await, 200).await;
+    assert_eq!(answer["coarse_source"], "retrieval", "{answer}");
+    assert_eq!(answer["model_sha256"], serde_json::Value::Null);
+    assert_eq!(answer["refined"], true, "{answer}");
+    let pose = pose_of(&answer["pose"]);
+    assert!(pose.distance_to(&truth) < 0.05, "{:?}", pose.position());
+    assert!(pose.angle_to_deg(&truth) < 1.0);
+    assert!(answer["position_std_m"].as_f64().unwrap() < 0.05);
+    let retrieval = &answer["retrieval"];
+    assert!(!retrieval["ranked"].as_array().unwrap().is_empty());
+    let tried = retrieval["places"].as_array().unwrap();
+    assert!(
+        tried.iter().any(|p| p["outcome"] == "refined"),
+        "{retrieval}"
+    );
+    let first = retrieval["ranked"][0].as_i64().unwrap();
+    let listed = expect_json(
+        server
+            .admin(
+                server
+                    .client
+                    .get(server.url(&format!("/v1/projects/box/keyframes?limit=1000"))),
+            )
+            .send()
+            .await
+            .unwrap(),
+        200,
+    )
+    .await;
+    let first = listed["keyframes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|k| k["id"] == first)
+        .expect("the first ranked keyframe is listed");
+    assert!(pose_of(&answer["coarse_pose"]).distance_to(&pose_of(&first["pose"])) < 1e-9);
 }
 
 /// A phone photo: stored sideways with EXIF orientation 6 and its 35 mm equivalent focal length

@@ -12,7 +12,8 @@ project, imports the keyframes as an archive (``POST .../keyframes``, then the j
 PoseNet model (``PUT .../model``) when one is given, and sends every query photo to
 ``POST .../localize`` with its camera's intrinsics, as an app would:
 
-* without a prior (the default), PoseNet gives the coarse pose;
+* without a prior (the default), place recognition over the whole set, with PoseNet's coarse pose
+  as one more place when ``--model`` is given;
 * with ``--prior-m M --prior-deg D [--prior-seed S]``, each photo's ``prior`` is its true pose
   with the camera centre moved by exactly M metres in a seeded random direction and the
   orientation turned by exactly D degrees about a seeded random axis (``harness.seeded_prior``:
@@ -26,7 +27,10 @@ for the answer (refined where refinement succeeded, else the coarse pose):
 * recall at (5 cm, 5 deg), (25 cm, 2 deg) and (1 m, 10 deg);
 * the share refined, the refined answers' median errors, and the reasons of the rest;
 * false accepts: photos answered ``refined: true`` more than 25 cm or 5 deg from the truth
-  (how many, and which).
+  (how many, and which);
+* without a prior, place recall: the share of photos with a keyframe within 2 m and 45 deg of
+  the truth among the first 1 / 5 / 10 / 50 keyframes that place recognition ranked (the
+  answer's ``retrieval.ranked``), beside the share for which the set has such a keyframe at all.
 
 Writes ``bench/results/accuracy-<name>.json`` (every query's numbers too, the prior settings, the
 feature kind, the machine's load average and core count) and prints a table. ``--controls N``
@@ -65,6 +69,54 @@ from harness import (  # bench/harness.py, shared with bench/latency and bench/p
 )
 
 PAPER = {"posenet_median_m": 5.81, "posenet_median_deg": 69.05}
+PLACE_M, PLACE_DEG = 2.0, 45.0
+PLACE_CUTOFFS = (1, 5, 10, 50)
+
+
+def keyframe_poses(client: httpx.Client, project: str) -> dict[int, dict]:
+    """Every keyframe of the project's active set: id -> pose (the listing, page by page)."""
+    poses, cursor = {}, None
+    while True:
+        params = {"limit": 500, **({"cursor": cursor} if cursor else {})}
+        page = client.get(f"/v1/projects/{project}/keyframes", params=params)
+        page.raise_for_status()
+        body = page.json()
+        poses.update({k["id"]: k["pose"] for k in body["keyframes"]})
+        cursor = body.get("next_cursor")
+        if not cursor:
+            return poses
+
+
+def place_rank(ranked: list[int], poses: dict[int, dict], truth: dict) -> int | None:
+    """The 0-based rank of the first keyframe within PLACE_M and PLACE_DEG of the truth."""
+    for rank, kf in enumerate(ranked):
+        m, deg = pose_error({"pose": poses[kf]}, truth)
+        if m <= PLACE_M and deg <= PLACE_DEG:
+            return rank
+    return None
+
+
+def place_recall(rows: list[dict], poses: dict[int, dict], queries: list[dict]) -> dict | None:
+    """Place recall at PLACE_CUTOFFS over `rows` (None when no answer has a retrieval report)."""
+    ranked = [r for r in rows if r.get("place_rank", "absent") != "absent"]
+    if not ranked:
+        return None
+    n = len(rows)
+    reachable = 0
+    for q in queries:
+        reachable += any(
+            pose_error({"pose": p}, q["truth"])[0] <= PLACE_M and pose_error({"pose": p}, q["truth"])[1] <= PLACE_DEG
+            for p in poses.values()
+        )
+    return {
+        "within_m": PLACE_M,
+        "within_deg": PLACE_DEG,
+        **{
+            f"at_{c}": sum(1 for r in ranked if r["place_rank"] is not None and r["place_rank"] < c) / n
+            for c in PLACE_CUTOFFS
+        },
+        "reachable": reachable / n,
+    }
 
 
 def with_prior(args: argparse.Namespace) -> bool:
@@ -93,6 +145,7 @@ def run(args: argparse.Namespace) -> dict:
     try:
         project = "bench"
         imported, model = set_up_rust(service, args.keyframes, args.model, work, project, args.features)
+        poses = keyframe_poses(client, project)
         rows = []
         for q in queries + controls:
             mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
@@ -116,6 +169,7 @@ def run(args: argparse.Namespace) -> dict:
             coarse = pose_error({"pose": answer["coarse_pose"]}, q["truth"])
             final = pose_error(answer, q["truth"])
             space = (answer.get("space") or {}).get("number")
+            retrieval = answer.get("retrieval")
             rows.append(
                 {
                     "name": q["name"],
@@ -134,6 +188,13 @@ def run(args: argparse.Namespace) -> dict:
                     "prior": sent_prior,
                     "client_ms": client_ms,
                     "timings_ms": answer["timings_ms"],
+                    "position_std_m": answer.get("position_std_m"),
+                    "places_tried": [
+                        {k: p[k] for k in ("source", "score", "outcome", "inliers")} for p in retrieval["places"]
+                    ]
+                    if retrieval
+                    else None,
+                    **({"place_rank": place_rank(retrieval["ranked"], poses, q["truth"])} if retrieval else {}),
                 }
             )
             if args.verbose:
@@ -170,6 +231,8 @@ def run(args: argparse.Namespace) -> dict:
         "queries": {"dataset": str(args.queries), "count": n, "camera": cam},
         "model": {"file": str(args.model), "sha256": model.get("sha256")} if args.model else None,
         **accuracy_summary(rows),
+        "place_recall": place_recall(rows, poses, queries),
+        "server_total_ms_p50": sorted(r["timings_ms"]["total"] for r in rows)[len(rows) // 2] if rows else None,
         "space_correct": (
             sum(1 for r in with_space if r["space_answered"] == r["space_true"]) / len(with_space)
             if with_space
@@ -186,17 +249,24 @@ def table(result: dict) -> str:
     coarse = (
         f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)"
         if prior
-        else "coarse (PoseNet alone)"
+        else ("coarse (PoseNet alone)" if result["model"] else "coarse (first ranked keyframe)")
     )
     load = result["machine"]["load_avg"]
     lines = [
         f"{result['name']}: {result['queries']['count']} queries, {result['keyframes']['count']} keyframes,"
         f" features {result['features'] or 'service default'},"
-        f" prior {'seed ' + str(prior['seed']) if prior else 'none (PoseNet)'};"
+        f" prior {'seed ' + str(prior['seed']) if prior else 'none'}, model {'yes' if result['model'] else 'none'};"
         f" load {load[0]:.2f} on {result['machine']['nproc']} cores",
         *summary_lines(result, coarse),
-        f"room correct: {result['space_correct']}",
+        f"room correct: {result['space_correct']}; server total p50 {result['server_total_ms_p50']:.0f} ms",
     ]
+    pr = result.get("place_recall")
+    if pr:
+        lines.append(
+            "place recall (a keyframe within 2 m / 45 deg among the first N ranked): "
+            + ", ".join(f"@{c} {100 * pr[f'at_{c}']:.0f} %" for c in PLACE_CUTOFFS)
+            + f"; reachable {100 * pr['reachable']:.0f} %"
+        )
     for c in result["controls"]:
         lines.append(
             f"control {c['name']} (a keyframe as the photo): refined {c['refined']},"
@@ -209,7 +279,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--keyframes", type=Path, help="keyframe dataset directory (format v1)")
     p.add_argument("--queries", type=Path, help="query dataset directory (role queries)")
-    p.add_argument("--model", type=Path, help="PoseNet ONNX model (posenet-v1); optional with a prior")
+    p.add_argument(
+        "--model",
+        type=Path,
+        help="PoseNet ONNX model (posenet-v1); without it and without a prior, place recognition alone",
+    )
     p.add_argument("--name", default="run")
     p.add_argument("--bin", help="the bimloc binary (default: target/release/bimloc)")
     p.add_argument("--out", type=Path, help="JSON result file (default bench/results/accuracy-NAME.json)")
@@ -242,8 +316,8 @@ def main(argv: list[str] | None = None) -> int:
             args.model = args.model or demo / "model.onnx"
         args.name = "smoke" if args.name == "run" else args.name
         args.controls = args.controls or 2
-    if not (args.keyframes and args.queries and (args.model or with_prior(args))):
-        p.error("--keyframes, --queries and --model (or --prior-m/--prior-deg) are required (or --smoke)")
+    if not (args.keyframes and args.queries):
+        p.error("--keyframes and --queries are required (or --smoke)")
     for flag, value in (("--prior-m", args.prior_m), ("--prior-deg", args.prior_deg)):
         if value is not None and value < 0:
             p.error(f"{flag} must be >= 0")

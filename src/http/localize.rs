@@ -123,24 +123,22 @@ async fn localize_photo(
         .get(&state.pool, &project)
         .await
         .map_err(index_error)?;
-    // The coarse stage: the client's prior, else the project's model.
+    // The coarse stage: the client's prior, else the project's model (when it has one), else
+    // place recognition alone.
     let model = match prior {
         Some(_) => None,
-        None => {
-            let Some(sha256) = models::sha256(&state.pool, &project).await? else {
-                return Err(ApiError::unprocessable(
-                    "no_coarse_pose",
-                    "the project has no PoseNet model: upload one (PUT .../model) or send a `prior` pose",
-                ));
-            };
-            let bytes = match state.models.lookup(&sha256) {
-                Some(_) => None,
-                None => models::get_bytes(&state.pool, &project)
-                    .await?
-                    .map(|m| m.onnx),
-            };
-            Some(ModelRef { sha256, bytes })
-        }
+        None => match models::sha256(&state.pool, &project).await? {
+            None => None,
+            Some(sha256) => {
+                let bytes = match state.models.lookup(&sha256) {
+                    Some(_) => None,
+                    None => models::get_bytes(&state.pool, &project)
+                        .await?
+                        .map(|m| m.onnx),
+                };
+                Some(ModelRef { sha256, bytes })
+            }
+        },
     };
     let job = LocalizeJob {
         project,
@@ -245,6 +243,9 @@ pub async fn localize_and_store(
                     LocalizeError::Photo(p) => photo_error(p),
                     LocalizeError::NoCoarsePose => {
                         ApiError::unprocessable("no_coarse_pose", e.to_string())
+                    }
+                    LocalizeError::PlaceNotFound => {
+                        ApiError::unprocessable("place_not_found", e.to_string())
                     }
                     LocalizeError::Model(m) => ApiError::internal(anyhow::anyhow!("PoseNet: {m}")),
                 })?;

@@ -44,6 +44,9 @@ pub struct Candidate<'a> {
     /// Its descriptors prepared for matching, once per request: the first matching and every
     /// guided round share them (clones of a candidate share them too).
     train: Arc<OnceLock<MatchSet>>,
+    /// Its matches with the request's photo (ratio test), once per request: place recognition
+    /// ranks by them and the place's matching reuses them.
+    matches: Arc<OnceLock<Vec<vision::Match>>>,
 }
 
 impl<'a> Candidate<'a> {
@@ -52,7 +55,15 @@ impl<'a> Candidate<'a> {
             keyframe,
             source,
             train: Arc::default(),
+            matches: Arc::default(),
         }
+    }
+
+    /// Its ratio-test matches with `photo` (computed on first use; a candidate serves one
+    /// request, so one photo).
+    pub fn matches(&self, photo: &PhotoFeatures, config: &LocalizeConfig) -> &[vision::Match] {
+        self.matches
+            .get_or_init(|| vision::match_sets(&photo.set, self.train(), &config.matching))
     }
 
     /// The keyframe's descriptors as the matcher takes them (packed bits, RootSIFT vectors).
@@ -244,13 +255,13 @@ pub fn match_keyframes(
     candidates: &[Candidate<'_>],
     config: &LocalizeConfig,
 ) -> Correspondences {
-    let per_candidate: Vec<Vec<vision::Match>> = candidates
+    let per_candidate: Vec<&[vision::Match]> = candidates
         .par_iter()
-        .map(|c| vision::match_sets(&photo.set, c.train(), &config.matching))
+        .map(|c| c.matches(photo, config))
         .collect();
     let mut out = Correspondences::default();
     for (k, (c, matches)) in candidates.iter().zip(&per_candidate).enumerate() {
-        for m in matches {
+        for m in matches.iter() {
             let origin = Origin {
                 candidate: k,
                 query: m.query,

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 
 use super::direct::{DirectConfig, DirectIndex};
 use super::retrieval::{self, SiftHasher};
+use super::vocabulary::{PlaceIndex, Vocabulary, VocabularyConfig};
 use crate::keyframes::FeatureConfig;
 use crate::store::{self, Pool, keyframes::IndexedKeyframe, keyframes::Space};
 use crate::vision::{FeatureKind, MatchSet, PackedDescriptor};
@@ -27,6 +28,14 @@ pub struct ProjectIndex {
     pub direct: DirectIndex,
     /// Turns RootSIFT vectors into the codes `direct` holds (SIFT sets only).
     pub sift_hasher: Option<SiftHasher>,
+    /// The set's visual vocabulary and inverted file (place recognition without a prior;
+    /// `None` for a set without descriptors).
+    pub places: Option<PlaceIndex>,
+    /// Per keyframe: the grid cells its 3D points occupy (which keyframes see the same place,
+    /// [`super::places`]).
+    pub cells: Vec<Vec<u64>>,
+    /// Milliseconds the vocabulary took to train and file (logged when the index loads).
+    pub places_ms: f64,
     /// The median focal length of the keyframes, pixels: photos are resampled to it.
     pub median_fx: f64,
     /// Keyframe id -> position in `keyframes`.
@@ -54,16 +63,43 @@ impl ProjectIndex {
                 SIFT_HASH_SEED,
             )
         });
-        let codes: Vec<Vec<PackedDescriptor>> = {
+        // The vocabulary from a seeded sample, then each keyframe's codes and words in one
+        // pass (the RootSIFT vectors of one keyframe at a time, as above).
+        let started = std::time::Instant::now();
+        let total: usize = keyframes.iter().map(|kf| kf.features.len()).sum();
+        let vocabulary = Vocabulary::train(
+            keyframes
+                .iter()
+                .map(|kf| MatchSet::new(&kf.features.descriptors)),
+            total,
+            &VocabularyConfig::default(),
+        );
+        let cells = {
+            use rayon::prelude::*;
+            keyframes
+                .par_iter()
+                .map(|kf| super::places::cells(&kf.features.points_in_world))
+                .collect()
+        };
+        let (codes, words): (Vec<Vec<PackedDescriptor>>, Vec<Vec<u32>>) = {
             use rayon::prelude::*;
             keyframes
                 .par_iter()
                 .map(|kf| {
                     let set = MatchSet::new(&kf.features.descriptors);
-                    retrieval::codes(&set, sift_hasher.as_ref()).unwrap_or_default()
+                    let words = vocabulary
+                        .as_ref()
+                        .map(|v| v.quantize(&set))
+                        .unwrap_or_default();
+                    (
+                        retrieval::codes(&set, sift_hasher.as_ref()).unwrap_or_default(),
+                        words,
+                    )
                 })
-                .collect()
+                .unzip()
         };
+        let places = vocabulary.map(|v| PlaceIndex::new(v, &words));
+        let places_ms = started.elapsed().as_secs_f64() * 1000.0;
         let in_order: Vec<(&[PackedDescriptor], &[nalgebra::Point3<f64>])> = keyframes
             .iter()
             .zip(&codes)
@@ -85,6 +121,9 @@ impl ProjectIndex {
             spaces,
             direct,
             sift_hasher,
+            places,
+            cells,
+            places_ms,
             median_fx,
             positions,
         }
@@ -93,6 +132,11 @@ impl ProjectIndex {
     /// The feature kind of the set.
     pub fn kind(&self) -> FeatureKind {
         self.feature_config.kind
+    }
+
+    /// The position in `keyframes` of the keyframe with id `id`.
+    pub fn position(&self, id: i64) -> Option<usize> {
+        self.positions.get(&id).copied()
     }
 
     /// The keyframe with id `id`.
@@ -125,7 +169,11 @@ impl ProjectIndex {
         let direct = self.direct.len()
             * (size_of::<PackedDescriptor>() + 3 * 4 + 2 * 4 + tables * 4)
             + tables * (1 << 14) * 4;
-        per_keyframe + direct + self.sift_hasher.as_ref().map_or(0, |_| 129 * 256 * 4)
+        per_keyframe
+            + direct
+            + self.sift_hasher.as_ref().map_or(0, |_| 129 * 256 * 4)
+            + self.places.as_ref().map_or(0, PlaceIndex::approx_bytes)
+            + self.cells.iter().map(|c| c.len() * 8).sum::<usize>()
     }
 }
 
@@ -257,6 +305,8 @@ impl IndexCache {
             kind = %index.kind(),
             features = index.direct.len(),
             mb = bytes as f64 / 1e6,
+            words = index.places.as_ref().map_or(0, |p| p.vocabulary.words()),
+            places_ms = index.places_ms as u64,
             ms = started.elapsed().as_millis() as u64,
             "keyframe index loaded"
         );

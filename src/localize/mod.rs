@@ -19,9 +19,11 @@ pub mod correspondences;
 pub mod direct;
 pub mod index;
 pub mod photo;
+pub mod places;
 pub mod retrieval;
 pub mod shortlist;
 pub mod solve;
+pub mod vocabulary;
 
 use std::time::Instant;
 
@@ -36,6 +38,7 @@ pub use correspondences::{
 };
 pub use index::{IndexCache, IndexError, ProjectIndex};
 pub use photo::{IntrinsicsSource, Photo, PhotoError};
+pub use places::PlacesConfig;
 pub use shortlist::shortlist;
 pub use solve::Refinement;
 
@@ -132,6 +135,18 @@ pub struct LocalizeConfig {
     pub max_features: usize,
     /// Fewer pooled correspondences than this: `too_few_matches`.
     pub min_matches: usize,
+    /// Place recognition for photos without a prior (see [`places`]).
+    pub places: PlacesConfig,
+    /// A refined pose whose camera centre is less determined than this (standard deviation
+    /// along its weakest direction, from the final fit) is refused: `ill_conditioned`.
+    pub max_position_std_m: f64,
+    /// A place refined with at least this many inliers ends the search: the places after it
+    /// are not tried.
+    pub places_stop_inliers: usize,
+    /// Without a prior, a refined pose needs at least this many inliers (more than
+    /// `pnp.min_inliers`: the best of several places is answered, and a building repeats its
+    /// rooms).
+    pub places_min_inliers: usize,
 }
 
 impl Default for LocalizeConfig {
@@ -148,6 +163,10 @@ impl Default for LocalizeConfig {
             resample_photo: true,
             max_features: 2000,
             min_matches: 20,
+            places: PlacesConfig::default(),
+            max_position_std_m: 0.1,
+            places_stop_inliers: 60,
+            places_min_inliers: 30,
         }
     }
 }
@@ -195,6 +214,8 @@ impl Default for Options {
 pub enum CoarseSource {
     Posenet,
     Prior,
+    /// Neither: the pose of the keyframe place recognition ranked first.
+    Retrieval,
 }
 
 /// How a keyframe took part.
@@ -215,6 +236,31 @@ pub struct SpaceRef {
     pub number: String,
     pub name: String,
     pub storey: String,
+}
+
+/// A place that place recognition tried.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PlaceTried {
+    /// Its keyframes, the best ranked first.
+    pub keyframes: Vec<i64>,
+    /// The sum of their retrieval scores.
+    pub score: f32,
+    /// `retrieval`, or `posenet` for the keyframes around PoseNet's coarse pose.
+    pub source: &'static str,
+    /// `refined`, or why it was not.
+    pub outcome: &'static str,
+    pub inliers: usize,
+}
+
+/// What place recognition found for a photo without a prior.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct RetrievalReport {
+    /// The keyframes it ranked, best first (`places.candidates` at most).
+    pub ranked: Vec<i64>,
+    /// The places tried, in order.
+    pub places: Vec<PlaceTried>,
+    /// Milliseconds ranking and grouping took.
+    pub ms: f64,
 }
 
 /// Per-stage wall time, milliseconds.
@@ -284,6 +330,12 @@ pub struct Answer {
     pub space: Option<SpaceRef>,
     pub timings_ms: Timings,
     pub model_sha256: Option<String>,
+    /// Place recognition's account (photos without a prior): what it ranked and which places
+    /// it tried; null with a prior.
+    pub retrieval: Option<RetrievalReport>,
+    /// The refined pose's uncertainty: the standard deviation of the camera centre along its
+    /// least determined direction, metres (from the final fit; null when not refined).
+    pub position_std_m: Option<f64>,
     /// The inliers per keyframe, best keyframe first: kept with stored localizations, not part
     /// of the answer.
     #[serde(skip)]
@@ -360,6 +412,234 @@ pub fn candidates<'a>(
     candidates
 }
 
+/// Place recognition's ranking for the photo's features: the vocabulary's best
+/// `places.candidates` keyframes (TF-IDF), re-ranked by their ratio-test matches with the photo
+/// (the TF-IDF score breaks ties), with the match counts. Measured on three buildings
+/// (docs/benchmarks.md): TF-IDF alone put a keyframe within 2 m / 45 deg first for 25-42 % of
+/// the photos, re-ranked 56-75 %; the matches are the places' correspondences too, so the
+/// re-ranking mostly moves work rather than adding it.
+pub fn rank_places(
+    index: &ProjectIndex,
+    photo: &PhotoFeatures,
+    config: &LocalizeConfig,
+) -> Vec<(usize, f32)> {
+    rank_with_candidates(index, photo, config).0
+}
+
+/// [`rank_places`], and the ranked keyframes as candidates (their matches kept).
+fn rank_with_candidates<'a>(
+    index: &'a ProjectIndex,
+    photo: &PhotoFeatures,
+    config: &LocalizeConfig,
+) -> (Vec<(usize, f32)>, Vec<Candidate<'a>>) {
+    let scores = index
+        .places
+        .as_ref()
+        .map(|p| p.scores(&photo.set))
+        .unwrap_or_default();
+    let shortlisted: Vec<Candidate<'a>> = vocabulary::ranked(&scores, config.places.candidates)
+        .iter()
+        .map(|&(k, _)| Candidate::new(&index.keyframes[k], KeyframeSource::Retrieval))
+        .collect();
+    let mut ranked: Vec<(usize, f32, f32)> = {
+        use rayon::prelude::*;
+        shortlisted
+            .par_iter()
+            .map(|c| {
+                let k = index
+                    .position(c.keyframe.id)
+                    .expect("a keyframe of the index");
+                (k, c.matches(photo, config).len() as f32, scores[k])
+            })
+            .collect()
+    };
+    ranked.sort_by(|a, b| {
+        b.1.total_cmp(&a.1)
+            .then(b.2.total_cmp(&a.2))
+            .then(a.0.cmp(&b.0))
+    });
+    (
+        ranked.into_iter().map(|(k, n, _)| (k, n)).collect(),
+        shortlisted,
+    )
+}
+
+/// Refines `photo` without a usable prior: the places that place recognition finds ([`places`]),
+/// and the keyframes around PoseNet's coarse pose when there is one (a place like the others,
+/// scored by the same retrieval scores), each matched and solved alone, best scored first, until
+/// one refines with `places_stop_inliers` or `places.tried` were tried. The refined place with
+/// the most inliers is the answer; two refined places that disagree by more than a metre with
+/// comparable support are refused (`ambiguous_place`): a building repeats its rooms.
+/// Also returns the coarse pose the answer falls back to (PoseNet's, else the pose of the first
+/// ranked keyframe) and what retrieval did.
+pub fn refine_anywhere(
+    index: &ProjectIndex,
+    photo: &Photo,
+    posenet: Option<&WorldFromCamera>,
+    config: &LocalizeConfig,
+) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
+    let mut report = RetrievalReport::default();
+    if index.keyframes.is_empty() {
+        return (Refinement::failed("no_keyframes"), posenet.copied(), report);
+    }
+    let started = Instant::now();
+    let resampled = match PhotoFeatures::extract(index, photo, config) {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!(error = %e, "feature extraction failed on the photo");
+            return (
+                Refinement::failed("features_failed"),
+                posenet.copied(),
+                report,
+            );
+        }
+    };
+    let features_ms = ms(started);
+    let started = Instant::now();
+    let (ranked, shortlisted) = rank_with_candidates(index, &resampled, config);
+    let mut found: Vec<(places::Place, &'static str)> =
+        places::group(index, &ranked, &config.places)
+            .into_iter()
+            .map(|p| (p, "retrieval"))
+            .collect();
+    if let Some(coarse) = posenet {
+        let members: Vec<usize> = shortlist(&index.keyframes, coarse, config, config.top_k)
+            .into_iter()
+            .filter_map(|kf| index.position(kf.id))
+            .collect();
+        // Scored like the others: the confirmed word matches of its keyframes (those not
+        // among the vocabulary's best count 0).
+        let score = members
+            .iter()
+            .filter_map(|&k| ranked.iter().find(|r| r.0 == k).map(|r| r.1))
+            .sum();
+        found.push((places::Place { members, score }, "posenet"));
+        found.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
+    }
+    report.ranked = ranked.iter().map(|&(k, _)| index.keyframes[k].id).collect();
+    report.ms = ms(started);
+    let coarse = posenet.copied().or_else(|| {
+        ranked
+            .first()
+            .map(|&(k, _)| index.keyframes[k].world_from_camera)
+    });
+    // The full-resolution features once, for whichever place first gets a pose.
+    let full = std::cell::OnceCell::new();
+    let full_features = || {
+        full.get_or_init(|| {
+            PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config)?
+                .inspect_err(|e| {
+                    tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo")
+                })
+                .ok()
+        })
+        .as_ref()
+    };
+    let mut best: Option<Refinement> = None;
+    // Every place's solved pose (refused ones too) with its inliers: rivals of the answer.
+    let mut solved: Vec<(WorldFromCamera, usize)> = Vec::new();
+    let mut totals = Refinement {
+        features_ms,
+        ..Refinement::default()
+    };
+    for (place, source) in found.iter().take(config.places.tried) {
+        let started = Instant::now();
+        let kind = if *source == "posenet" {
+            KeyframeSource::Shortlist
+        } else {
+            KeyframeSource::Retrieval
+        };
+        // The vocabulary's candidates keep their prepared descriptors.
+        let mut candidates: Vec<Candidate<'_>> = place
+            .members
+            .iter()
+            .map(|&k| {
+                shortlisted
+                    .iter()
+                    .find(|c| c.keyframe.id == index.keyframes[k].id)
+                    .cloned()
+                    .map(|mut c| {
+                        c.source = kind;
+                        c
+                    })
+                    .unwrap_or_else(|| Candidate::new(&index.keyframes[k], kind))
+            })
+            .collect();
+        // And the keyframes nearest the place's best ranked one, as a prior at its pose would
+        // shortlist them: those that see the same walls from nearby.
+        if let Some(&seed) = place.members.first()
+            && config.places.neighbours > 0
+        {
+            correspondences::add_candidates(
+                &mut candidates,
+                shortlist(
+                    &index.keyframes,
+                    &index.keyframes[seed].world_from_camera,
+                    config,
+                    config.places.neighbours,
+                ),
+                kind,
+            );
+        }
+        let first = correspondences::match_keyframes(&resampled, &candidates, config);
+        totals.matching_ms += ms(started);
+        let result = solve::solve(index, &resampled, full_features, candidates, first, config);
+        totals.features_ms += result.features_ms;
+        totals.pnp_ms += result.pnp_ms;
+        totals.guided_ms += result.guided_ms;
+        let mut result = result;
+        // Without a prior the best of several places is answered: it needs more support than
+        // a pose near a prior does (`places_min_inliers`).
+        if result.pose.is_some() && result.inliers < config.places_min_inliers {
+            result.pose = None;
+            result.reason = Some("too_few_inliers");
+        }
+        report.places.push(PlaceTried {
+            keyframes: place
+                .members
+                .iter()
+                .map(|&k| index.keyframes[k].id)
+                .collect(),
+            score: place.score,
+            source,
+            outcome: result.reason.unwrap_or("refined"),
+            inliers: result.inliers,
+        });
+        let stop = result.pose.is_some() && result.inliers >= config.places_stop_inliers;
+        if let Some(pose) = result.solved
+            && result.inliers >= config.pnp.min_inliers
+        {
+            solved.push((pose, result.inliers));
+        }
+        if best
+            .as_ref()
+            .is_none_or(|b| (result.pose.is_some(), result.inliers) > (b.pose.is_some(), b.inliers))
+        {
+            best = Some(result);
+        }
+        if stop {
+            break;
+        }
+    }
+    let mut result = best.unwrap_or_else(|| Refinement::failed("no_place_found"));
+    if let Some(pose) = result.pose {
+        // Another place fits the photo too, far from this one, with comparable support (even
+        // if its own checks refused it).
+        let rival = solved.iter().any(|&(p, inliers)| {
+            p.distance_to(&pose) > 1.0 && inliers as f64 >= 0.7 * result.inliers as f64
+        });
+        if rival {
+            result.pose = None;
+            result.reason = Some("ambiguous_place");
+        }
+    }
+    result.features_ms = totals.features_ms;
+    result.matching_ms = totals.matching_ms;
+    result.pnp_ms = totals.pnp_ms;
+    result.guided_ms = totals.guided_ms;
+    (result, coarse, report)
+}
+
 /// The coarse stage: PoseNet on the upright photo.
 pub type CoarseFn<'a> = &'a dyn Fn(&image::RgbImage) -> Result<WorldFromCamera, String>;
 
@@ -378,9 +658,16 @@ pub struct Request<'a> {
 pub enum LocalizeError {
     #[error(transparent)]
     Photo(#[from] PhotoError),
-    /// No model and no prior.
-    #[error("the project has no PoseNet model; send a prior pose")]
+    /// No prior, no model, and no keyframes to recognise the place in.
+    #[error(
+        "the project has no PoseNet model and no keyframes to recognise the place in; send a prior pose"
+    )]
     NoCoarsePose,
+    /// No prior, no model, and place recognition found nothing like the photo.
+    #[error(
+        "no keyframe looks like the photo (place recognition found no candidate); send a prior pose"
+    )]
+    PlaceNotFound,
     /// The model failed to run.
     #[error("the PoseNet model failed: {0}")]
     Model(String),
@@ -399,12 +686,16 @@ pub fn localize(
     let photo = photo::decode(request.image, request.intrinsics, request.max_pixels)?;
     let decode_ms = ms(started);
     let started = Instant::now();
-    let (coarse, coarse_source) = match (request.prior, posenet) {
-        (Some(prior), _) => (prior, CoarseSource::Prior),
+    // The coarse stage: the client's prior, else PoseNet's pose (a soft prior for place
+    // recognition), else place recognition alone.
+    let has_places = index.is_some_and(|i| i.places.is_some());
+    let (posenet_pose, coarse_source) = match (request.prior, posenet) {
+        (Some(prior), _) => (Some(prior), CoarseSource::Prior),
         (None, Some(model)) => (
-            model(&photo.rgb).map_err(LocalizeError::Model)?,
+            Some(model(&photo.rgb).map_err(LocalizeError::Model)?),
             CoarseSource::Posenet,
         ),
+        (None, None) if has_places && request.options.refine => (None, CoarseSource::Retrieval),
         (None, None) => return Err(LocalizeError::NoCoarsePose),
     };
     let coarse_ms = ms(started);
@@ -412,22 +703,38 @@ pub fn localize(
     if let Some(k) = request.options.top_k {
         config.top_k = k.clamp(1, 64);
     }
-    // Retrieval is for PoseNet's coarse poses, metres off. A client's prior (a tracked pose, a
-    // previous fix) is trusted: keyframes far from it add matches to points lifted from far
-    // away, which cost accuracy (measured: 39 -> 37 of 40 within 5 cm on the synthetic room).
-    if coarse_source == CoarseSource::Prior {
-        config.retrieval_k = 0;
-    }
-    if let Some(k) = request.options.retrieval_k {
-        config.retrieval_k = k.min(64);
-    }
     if let Some(n) = request.options.max_features {
         config.max_features = n.clamp(100, 10_000);
     }
-    let refinement = match (request.options.refine, index) {
-        (false, _) => Refinement::failed("refine_disabled"),
-        (true, None) => Refinement::failed("no_keyframes"),
-        (true, Some(index)) => refine(index, &photo, &coarse, &config),
+    // A client's prior (a tracked pose, a previous fix) is trusted: the keyframes around it.
+    // Without one, place recognition over the whole set, PoseNet's pose one place among them.
+    // `retrieval_k` 0 (an option) keeps to the keyframes around PoseNet's pose.
+    let retrieval_k = request.options.retrieval_k.map(|k| k.min(64));
+    let anywhere = coarse_source != CoarseSource::Prior && has_places && retrieval_k != Some(0);
+    if let Some(k) = retrieval_k {
+        config.places.candidates = k.max(1);
+    }
+    // With a prior, hashed retrieval only when the request asks for it (`retrieval_k`).
+    config.retrieval_k = match coarse_source {
+        CoarseSource::Prior => retrieval_k.unwrap_or(0),
+        _ => 0,
+    };
+    let (refinement, coarse, retrieval) = match (request.options.refine, index) {
+        (false, _) => (Refinement::failed("refine_disabled"), posenet_pose, None),
+        (true, None) => (Refinement::failed("no_keyframes"), posenet_pose, None),
+        (true, Some(index)) if anywhere => {
+            let (r, coarse, report) =
+                refine_anywhere(index, &photo, posenet_pose.as_ref(), &config);
+            (r, coarse, Some(report))
+        }
+        (true, Some(index)) => {
+            let coarse = posenet_pose.expect("a prior or PoseNet's pose");
+            (refine(index, &photo, &coarse, &config), Some(coarse), None)
+        }
+    };
+    // Without a prior and a model, a photo that shares no visual word with any keyframe.
+    let Some(coarse) = coarse else {
+        return Err(LocalizeError::PlaceNotFound);
     };
     let pose = refinement.pose.unwrap_or(coarse);
     let space = index
@@ -477,8 +784,10 @@ pub fn localize(
         },
         model_sha256: match coarse_source {
             CoarseSource::Posenet => request.model_sha256.clone(),
-            CoarseSource::Prior => None,
+            CoarseSource::Prior | CoarseSource::Retrieval => None,
         },
+        retrieval,
+        position_std_m: refinement.position_std_m,
         matches: refinement.matches,
     };
     Ok((answer, photo))

@@ -28,6 +28,10 @@ pub struct Refinement {
     pub inliers: usize,
     pub correspondences: usize,
     pub reprojection_error_px: Option<f64>,
+    /// The camera centre's standard deviation along its least determined direction, metres.
+    pub position_std_m: Option<f64>,
+    /// The pose that was solved, also when the checks refused it (`pose` is then `None`).
+    pub solved: Option<WorldFromCamera>,
     pub keyframes: Vec<KeyframeUse>,
     pub matches: Vec<KeyframeMatches>,
     /// Guided re-matching rounds run (0: none).
@@ -191,6 +195,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     result.correspondences = correspondences.len();
     result.keyframes = uses(&candidates, &correspondences, &solution.inliers);
     result.inliers = solution.inliers.len();
+    result.solved = Some(solution.camera_from_world.inverse());
     if solution.inliers.len() < config.pnp.min_inliers {
         result.reason = Some("too_few_inliers");
         return result;
@@ -207,6 +212,28 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         && occupied_cells(current, &correspondences, &solution.inliers) < config.guided.min_cells
     {
         result.reason = Some("inliers_clustered");
+        return result;
+    }
+    // How well the inliers determine the position (see `vision::centre_covariance`).
+    let r = solution
+        .camera_from_world
+        .0
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    let t = solution.camera_from_world.0.translation.vector;
+    let position_std_m = vision::centre_covariance(
+        &r,
+        &t,
+        &current.intrinsics,
+        &correspondences.points_in_world,
+        &correspondences.uv_in_image,
+        &solution.inliers,
+    )
+    .map(|c| c.symmetric_eigenvalues().max().max(0.0).sqrt());
+    result.position_std_m = position_std_m;
+    if position_std_m.is_none_or(|s| s > config.max_position_std_m) {
+        result.reason = Some("ill_conditioned");
         return result;
     }
     let mut matches: Vec<KeyframeMatches> = candidates

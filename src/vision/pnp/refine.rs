@@ -134,6 +134,55 @@ pub fn refine_lm(
     (r, t)
 }
 
+/// The uncertainty of a fitted pose: the covariance of the camera centre in world coordinates
+/// (m²), `σ² G (JᵀJ)⁻¹ Gᵀ`, where `J` is the Jacobian of the reprojection residuals of `subset`
+/// with respect to the left update of `(rotation, translation)` (camera from world), `σ²` the
+/// residuals' variance as measured (sum of squares over `2n - 6`), and `G` the derivative of
+/// the centre `C = -Rᵀt` with respect to that update. The marginal of the position includes its
+/// coupling with the rotation, which is what leaves a pose on one planar wall weakly determined
+/// (a small turn and a shift along the wall explain the same pixels). `None` for fewer than 4
+/// points, a point behind the camera, or a singular `JᵀJ`.
+pub fn centre_covariance(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    k: &Intrinsics,
+    points: &[Point3<f64>],
+    uv: &[Point2<f64>],
+    subset: &[usize],
+) -> Option<Matrix3<f64>> {
+    if subset.len() < 4 {
+        return None;
+    }
+    let mut jtj = Matrix6::<f64>::zeros();
+    let mut squares = 0.0;
+    for &i in subset {
+        let rp = rotation * points[i].coords;
+        let q = rp + translation;
+        if q.z <= 1e-9 {
+            return None;
+        }
+        let iz = 1.0 / q.z;
+        let (x, y) = (q.x * iz, q.y * iz);
+        let ru = k.fx * x + k.cx - uv[i].x;
+        let rv = k.fy * y + k.cy - uv[i].y;
+        squares += ru * ru + rv * rv;
+        let du = Vector3::new(k.fx * iz, 0.0, -k.fx * x * iz);
+        let dv = Vector3::new(0.0, k.fy * iz, -k.fy * y * iz);
+        let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
+        let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
+        jtj += ju * ju.transpose() + jv * jv.transpose();
+    }
+    let variance = squares / (2 * subset.len() - 6) as f64;
+    let covariance = jtj.try_inverse()? * variance;
+    // C' = -R'ᵀ t' with R' = exp([ω]x) R, t' = t + δt: dC/dω = -Rᵀ [t]x, dC/dδt = -Rᵀ.
+    let rt = rotation.transpose();
+    let mut g = nalgebra::Matrix3x6::<f64>::zeros();
+    g.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&(-rt * translation.cross_matrix()));
+    g.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-rt));
+    Some(g * covariance * g.transpose())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -256,5 +305,88 @@ mod tests {
         );
         // Both moved off the noise-free truth by the same noise, not to it.
         assert!((t - translation).norm() > 1e-5);
+    }
+
+    /// The predicted spread of the camera centre matches the spread of fits to seeded noisy
+    /// data (1 px), within 25 %; points on one far wall leave it far wider than points spread
+    /// in depth.
+    #[test]
+    fn centre_covariance_predicts_the_spread_of_fits() {
+        let k = Intrinsics {
+            fx: 300.0,
+            fy: 300.0,
+            cx: 159.5,
+            cy: 119.5,
+        };
+        let rotation = Rotation3::from_euler_angles(0.2, -0.4, 0.7).into_inner();
+        let translation = Vector3::new(-0.3, 0.2, 1.0);
+        let centre = -rotation.transpose() * translation;
+        let mut rng = Rng::new(31);
+        let scene = |rng: &mut Rng, depth: (f64, f64)| -> Vec<Point3<f64>> {
+            (0..150)
+                .map(|_| {
+                    let q = Vector3::new(
+                        rng.range(-1.5, 1.5),
+                        rng.range(-1.0, 1.0),
+                        rng.range(depth.0, depth.1),
+                    );
+                    Point3::from(rotation.transpose() * (q - translation))
+                })
+                .collect()
+        };
+        let project = |p: &Point3<f64>| {
+            let q = rotation * p.coords + translation;
+            Point2::new(k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy)
+        };
+        let spread_of = |points: &[Point3<f64>], rng: &mut Rng| -> (f64, f64) {
+            let subset: Vec<usize> = (0..points.len()).collect();
+            let (mut predicted, mut squares) = (0.0, 0.0);
+            let trials = 200;
+            for _ in 0..trials {
+                let uv: Vec<Point2<f64>> = points
+                    .iter()
+                    .map(|p| {
+                        let uv = project(p);
+                        Point2::new(uv.x + rng.normal(), uv.y + rng.normal())
+                    })
+                    .collect();
+                let (r, t) = refine_lm(
+                    &rotation,
+                    &translation,
+                    &k,
+                    points,
+                    &uv,
+                    &subset,
+                    20,
+                    Loss::Squared,
+                );
+                let c = -r.transpose() * t;
+                squares += (c - centre).norm_squared();
+                predicted += centre_covariance(&r, &t, &k, points, &uv, &subset)
+                    .expect("covariance")
+                    .trace();
+            }
+            (
+                (predicted / trials as f64).sqrt(),
+                (squares / trials as f64).sqrt(),
+            )
+        };
+        let deep = scene(&mut rng, (2.0, 8.0));
+        let wall = scene(&mut rng, (6.0, 6.05));
+        let (deep_predicted, deep_measured) = spread_of(&deep, &mut rng);
+        let (wall_predicted, wall_measured) = spread_of(&wall, &mut rng);
+        for (predicted, measured) in [
+            (deep_predicted, deep_measured),
+            (wall_predicted, wall_measured),
+        ] {
+            assert!(
+                (predicted / measured - 1.0).abs() < 0.25,
+                "predicted {predicted:.4} m, measured {measured:.4} m"
+            );
+        }
+        assert!(
+            wall_predicted > 3.0 * deep_predicted,
+            "wall {wall_predicted:.4} m, deep {deep_predicted:.4} m"
+        );
     }
 }
