@@ -1035,12 +1035,13 @@ components:
         storey: {type: string}
     Timings:
       type: object
-      required: [decode, coarse, features, matching, pnp, guided, total]
+      required: [decode, coarse, features, retrieval, matching, pnp, guided, total]
       description: Milliseconds per stage.
       properties:
         decode: {type: number}
         coarse: {type: number}
         features: {type: number}
+        retrieval: {type: number, description: 'Place recognition (without a prior): the vocabulary''s ranking and its re-ranking by ratio-test matches; 0 with a prior.'}
         matching: {type: number}
         pnp: {type: number, description: The first PnP-RANSAC.}
         guided: {type: number, description: Guided re-matching and its re-solves (0 when it did not run).}
@@ -1059,7 +1060,7 @@ components:
         refined: {type: boolean, description: Whether PnP refined the pose; false means `pose` is the coarse pose.}
         reason:
           type: [string, 'null']
-          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 20 after it, `--min-inliers`), `weak_support` (after guided re-matching fewer than 20 % of the re-matched correspondences agree with the pose), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `ill_conditioned` (the inliers leave the camera position undetermined: its standard deviation along the weakest direction over `--max-position-std-m`, 0.1 m by default; e.g. points on one flat wall), `ambiguous_place` (without a prior: two places far apart both fit the photo with comparable support), `no_place_found` (without a prior: no place tried gave a pose), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
+          description: 'Why it was not refined: `no_keyframes` (the project has none), `too_few_matches` (fewer than 20 correspondences), `too_few_inliers` (no pose with enough inliers: 12 to start guided re-matching, 30 after it, `--min-inliers`), `weak_support` (after guided re-matching fewer than 20 % of the re-matched correspondences agree with the pose), `inliers_clustered` (the inliers cover fewer than 4 cells of a 6 x 4 grid over the photo), `ill_conditioned` (the inliers leave the camera position undetermined: its standard deviation along the weakest direction over `--max-position-std-m`, 0.1 m by default; e.g. points on one flat wall), `ambiguous_place` (without a prior: two places far apart both fit the photo with comparable support), `no_place_found` (without a prior: no place tried gave a pose), `pnp_failed`, `features_failed`, `refine_disabled` (`options.refine` false).'
         coarse_pose: {$ref: '#/components/schemas/Pose'}
         coarse_source:
           type: string
@@ -1123,7 +1124,7 @@ components:
               source: {type: string, enum: [retrieval, posenet], description: '`posenet`: the keyframes around the model''s coarse pose.'}
               outcome: {type: string, description: '`refined`, or why not (the reasons of `reason`).'}
               inliers: {type: integer, minimum: 0}
-        ms: {type: number, description: Milliseconds ranking and grouping took.}
+        ms: {type: number, description: Milliseconds ranking, re-ranking and grouping took.}
     LocalizationPage:
       type: object
       required: [localizations, next_cursor]

@@ -9,6 +9,7 @@
 //! cargo run --release --example bench -- correspondences --synthetic --out FILE [--frames 60] [--queries 20] [--variant-points 1000] [--fractions 0,30,60,80,90] [--noise-px 1] [--repeat 5]
 //! cargo run --release --example bench -- floor KEYFRAMES_DIR QUERIES_DIR [--query 0] [--model demo/model.onnx] [--repeat 50] [--out FILE]
 //! cargo run --release --example bench -- floor --synthetic [--frames 60] [--model demo/model.onnx] [--repeat 50] [--out FILE]
+//! cargo run --release --example bench -- places KEYFRAMES_DIR QUERIES_DIR
 //! ```
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
@@ -401,8 +402,10 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
 }
 
 /// Place recall: per query photo, whether a keyframe within 2 m and 45 deg of the truth is among
-/// the first 1 / 5 / 10 / 50 keyframes that each retrieval ranks (the vocabulary's TF-IDF, the
-/// hashed votes), and how long ranking took.
+/// the first 1 / 5 / 10 / 50 keyframes that each ranking puts first, and how long ranking took:
+/// `tfidf` (the vocabulary alone), `service` (`localize::rank_places`: the vocabulary's best
+/// re-ranked by ratio-test matches; `BIMLOC_PLACES_CANDIDATES` of them), `ratio_all` (every
+/// keyframe ranked by its ratio-test matches: the exhaustive reference, slow).
 async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let (keyframes, query_dir) = dataset_pair(args, "places KEYFRAMES QUERIES")?;
     let work = tempfile::tempdir()?;
@@ -419,7 +422,7 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
         kf.world_from_camera.distance_to(truth) <= 2.0
             && kf.world_from_camera.angle_to_deg(truth) <= 45.0
     };
-    let names = ["tfidf", "verified", "ratio50", "ratio_all", "votes"];
+    let names = ["tfidf", "service", "ratio_all"];
     let mut methods: Vec<(&str, Vec<usize>, Vec<f64>)> = names
         .iter()
         .map(|n| (*n, vec![0; cutoffs.len()], Vec::new()))
@@ -466,18 +469,14 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
             };
             let ranked: Vec<usize> = match *name {
                 "tfidf" => tfidf(),
-                "verified" => localize::rank_places(&index, &photo, &config)
+                "service" => localize::rank_places(&index, &photo, &config)
                     .into_iter()
                     .map(|(k, _)| k)
                     .collect(),
-                "ratio50" => by_ratio(tfidf()),
-                "ratio_all" => by_ratio((0..index.keyframes.len()).collect())
+                _ => by_ratio((0..index.keyframes.len()).collect())
                     .into_iter()
                     .take(50)
                     .collect(),
-                _ => localize::retrieval::codes(&photo.set, index.sift_hasher.as_ref())
-                    .map(|codes| localize::retrieval::retrieve(&index, &codes, 50))
-                    .unwrap_or_default(),
             };
             times.push(started.elapsed().as_secs_f64() * 1000.0);
             let first = ranked
@@ -1174,7 +1173,7 @@ async fn main() -> anyhow::Result<()> {
                    "threads": threads, "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}})
         }
         _ => anyhow::bail!(
-            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D] | bench correspondences (KEYFRAMES QUERIES | --synthetic) --out FILE | bench floor (KEYFRAMES QUERIES | --synthetic) [--model FILE] [--out FILE]"
+            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D] | bench correspondences (KEYFRAMES QUERIES | --synthetic) --out FILE | bench floor (KEYFRAMES QUERIES | --synthetic) [--model FILE] [--out FILE] | bench places KEYFRAMES QUERIES"
         ),
     };
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -221,9 +221,9 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_TOP_K", default_value_t = 6)]
     pub top_k: usize,
 
-    /// Keyframes added by retrieval for PoseNet's coarse poses (0 turns it off; requests with
-    /// a prior default to 0).
-    #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 6)]
+    /// With a prior: keyframes that place recognition ranks first, matched besides those near
+    /// the prior (0: the prior is trusted). Without one, place recognition always runs.
+    #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 0)]
     pub retrieval_k: usize,
 
     /// Shortlist score: this many degrees of viewing-angle difference weigh as much as 1 m.
@@ -256,10 +256,6 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PLACES_STOP_INLIERS", default_value_t = 60)]
     pub places_stop_inliers: usize,
 
-    /// Place recognition: inliers a refined pose needs without a prior.
-    #[arg(long, env = "BIMLOC_PLACES_MIN_INLIERS", default_value_t = 30)]
-    pub places_min_inliers: usize,
-
     /// Shortlist distance: height differences count this many times (floors are opaque).
     #[arg(long, env = "BIMLOC_VERTICAL_WEIGHT", default_value_t = 3.0)]
     pub vertical_weight: f64,
@@ -286,8 +282,9 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PNP_ITERATIONS", default_value_t = 10_000)]
     pub pnp_iterations: i32,
 
-    /// Inliers a refined pose needs.
-    #[arg(long, env = "BIMLOC_MIN_INLIERS", default_value_t = 20)]
+    /// Inliers a refined pose needs (30: no correct refined pose measured had fewer than 37,
+    /// a wrong one 26; docs/benchmarks.md section 0c).
+    #[arg(long, env = "BIMLOC_MIN_INLIERS", default_value_t = 30)]
     pub min_inliers: usize,
 
     /// PnP minimal solver: `lambda_twist` (native), or OpenCV's `ap3p` or `p3p` (slower; for
@@ -381,7 +378,6 @@ impl Default for LocalizeArgs {
             places_candidates: c.places.candidates,
             places_tried: c.places.tried,
             places_stop_inliers: c.places_stop_inliers,
-            places_min_inliers: c.places_min_inliers,
             vertical_weight: c.vertical_weight,
             resample_photo: c.resample_photo,
             max_features: c.max_features,
@@ -424,7 +420,6 @@ impl LocalizeArgs {
             resample_photo: self.resample_photo,
             max_position_std_m: self.max_position_std_m.max(0.0),
             places_stop_inliers: self.places_stop_inliers,
-            places_min_inliers: self.places_min_inliers,
             ..LocalizeConfig::default()
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);

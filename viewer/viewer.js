@@ -1016,7 +1016,7 @@
     head.append(badge);
     const when = document.createElement('span');
     when.className = 'muted';
-    when.textContent = `  ${new Date(d.created_at).toLocaleString()} · coarse pose from ${d.coarse_source === 'prior' ? 'a prior' : 'PoseNet'}`;
+    when.textContent = `  ${new Date(d.created_at).toLocaleString()} · coarse pose from ${{ prior: 'a prior', posenet: 'PoseNet', retrieval: 'place recognition' }[d.coarse_source] || d.coarse_source}`;
     head.append(when);
     body.append(head);
     if (!d.refined && d.reason) body.append(paragraph('hint warn', `Not refined: ${REASONS[d.reason] || d.reason}.`));

@@ -77,7 +77,7 @@ from harness import (  # bench/harness.py, shared with bench/accuracy
 TWIN_DIR = ROOT / "bench" / "python_twin"
 PEER_DIR = ROOT / "bench" / "peer"
 COMPARATORS = ("twin", "peer")
-STAGES = ("decode", "coarse", "features", "matching", "pnp", "total")
+STAGES = ("decode", "coarse", "features", "retrieval", "matching", "pnp", "total")
 
 
 # --- small helpers --------------------------------------------------------------------------
@@ -333,7 +333,7 @@ def summarize(records, photos, name):
         "http_errors": len(records) - len(ok),
         "refined_share": len(refined) / len(first) if first else 0.0,
         "client_ms": percentiles([r[name]["client_ms"] for r in records]),
-        "server_ms": {st: percentiles([a["answer"]["timings_ms"][st] for a in ok]) for st in STAGES},
+        "server_ms": {st: percentiles([a["answer"]["timings_ms"].get(st, 0.0) for a in ok]) for st in STAGES},
         "photos": len(first),
         "refined": len(refined),
         "failed": len(first) - len(refined),

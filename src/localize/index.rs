@@ -5,15 +5,10 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use super::direct::{DirectConfig, DirectIndex};
-use super::retrieval::{self, SiftHasher};
 use super::vocabulary::{PlaceIndex, Vocabulary, VocabularyConfig};
 use crate::keyframes::FeatureConfig;
 use crate::store::{self, Pool, keyframes::IndexedKeyframe, keyframes::Space};
-use crate::vision::{FeatureKind, MatchSet, PackedDescriptor};
-
-/// Seed of the RootSIFT hash directions (fixed: the same set always hashes the same way).
-const SIFT_HASH_SEED: u64 = 0x5179_4a5b;
+use crate::vision::{FeatureKind, MatchSet};
 
 /// A project's keyframes with their features and its spaces.
 #[derive(Debug)]
@@ -24,10 +19,6 @@ pub struct ProjectIndex {
     /// The features' extraction settings (the photo gets the same kind and settings).
     pub feature_config: FeatureConfig,
     pub spaces: Vec<Space>,
-    /// Every keyframe feature, hashed for retrieval (keyframe positions are into `keyframes`).
-    pub direct: DirectIndex,
-    /// Turns RootSIFT vectors into the codes `direct` holds (SIFT sets only).
-    pub sift_hasher: Option<SiftHasher>,
     /// The set's visual vocabulary and inverted file (place recognition without a prior;
     /// `None` for a set without descriptors).
     pub places: Option<PlaceIndex>,
@@ -43,28 +34,16 @@ pub struct ProjectIndex {
 }
 
 impl ProjectIndex {
-    /// An index over `keyframes` (hashes their features for retrieval).
+    /// An index over `keyframes` (trains their vocabulary for place recognition).
     pub fn new(
         set_id: String,
         keyframes: Vec<IndexedKeyframe>,
         feature_config: FeatureConfig,
         spaces: Vec<Space>,
     ) -> Self {
-        // One keyframe's RootSIFT vectors at a time (512 bytes a feature: all of a large set's
-        // at once would be hundreds of MB), once for the mean and once for the codes.
-        let sift_hasher = (feature_config.kind == FeatureKind::Sift).then(|| {
-            SiftHasher::new(
-                keyframes
-                    .iter()
-                    .filter_map(|kf| match MatchSet::new(&kf.features.descriptors) {
-                        MatchSet::Sift(v) => Some(v),
-                        MatchSet::Orb(_) => None,
-                    }),
-                SIFT_HASH_SEED,
-            )
-        });
-        // The vocabulary from a seeded sample, then each keyframe's codes and words in one
-        // pass (the RootSIFT vectors of one keyframe at a time, as above).
+        // The vocabulary from a seeded sample, then each keyframe's words; the RootSIFT vectors
+        // of one keyframe at a time (512 bytes a feature: all of a large set's at once would
+        // be hundreds of MB).
         let started = std::time::Instant::now();
         let total: usize = keyframes.iter().map(|kf| kf.features.len()).sum();
         let vocabulary = Vocabulary::train(
@@ -81,31 +60,18 @@ impl ProjectIndex {
                 .map(|kf| super::places::cells(&kf.features.points_in_world))
                 .collect()
         };
-        let (codes, words): (Vec<Vec<PackedDescriptor>>, Vec<Vec<u32>>) = {
-            use rayon::prelude::*;
-            keyframes
-                .par_iter()
-                .map(|kf| {
-                    let set = MatchSet::new(&kf.features.descriptors);
-                    let words = vocabulary
-                        .as_ref()
-                        .map(|v| v.quantize(&set))
-                        .unwrap_or_default();
-                    (
-                        retrieval::codes(&set, sift_hasher.as_ref()).unwrap_or_default(),
-                        words,
-                    )
-                })
-                .unzip()
+        let words: Vec<Vec<u32>> = match &vocabulary {
+            Some(v) => {
+                use rayon::prelude::*;
+                keyframes
+                    .par_iter()
+                    .map(|kf| v.quantize(&MatchSet::new(&kf.features.descriptors)))
+                    .collect()
+            }
+            None => Vec::new(),
         };
         let places = vocabulary.map(|v| PlaceIndex::new(v, &words));
         let places_ms = started.elapsed().as_secs_f64() * 1000.0;
-        let in_order: Vec<(&[PackedDescriptor], &[nalgebra::Point3<f64>])> = keyframes
-            .iter()
-            .zip(&codes)
-            .map(|(kf, c)| (c.as_slice(), kf.features.points_in_world.as_slice()))
-            .collect();
-        let direct = DirectIndex::build(&in_order, DirectConfig::default());
         let mut focal: Vec<f64> = keyframes.iter().map(|kf| kf.intrinsics.fx).collect();
         focal.sort_by(f64::total_cmp);
         let median_fx = focal.get(focal.len() / 2).copied().unwrap_or(0.0);
@@ -119,8 +85,6 @@ impl ProjectIndex {
             keyframes,
             feature_config,
             spaces,
-            direct,
-            sift_hasher,
             places,
             cells,
             places_ms,
@@ -144,9 +108,8 @@ impl ProjectIndex {
         self.positions.get(&id).map(|&i| &self.keyframes[i])
     }
 
-    /// About how many bytes of memory the index holds: the keyframes' features and the
-    /// retrieval index (per feature its code, point, owner and one slot per hash table; the
-    /// tables' run starts), not counting allocator overhead.
+    /// About how many bytes of memory the index holds: the keyframes' features, the vocabulary
+    /// and its inverted file, and the keyframes' grid cells, not counting allocator overhead.
     pub fn approx_bytes(&self) -> usize {
         use std::mem::size_of;
         let per_keyframe: usize = self
@@ -165,13 +128,7 @@ impl ProjectIndex {
                     + size_of::<IndexedKeyframe>()
             })
             .sum();
-        let tables = DirectConfig::default().tables;
-        let direct = self.direct.len()
-            * (size_of::<PackedDescriptor>() + 3 * 4 + 2 * 4 + tables * 4)
-            + tables * (1 << 14) * 4;
         per_keyframe
-            + direct
-            + self.sift_hasher.as_ref().map_or(0, |_| 129 * 256 * 4)
             + self.places.as_ref().map_or(0, PlaceIndex::approx_bytes)
             + self.cells.iter().map(|c| c.len() * 8).sum::<usize>()
     }
@@ -303,7 +260,7 @@ impl IndexCache {
             project = project_id,
             keyframes = index.keyframes.len(),
             kind = %index.kind(),
-            features = index.direct.len(),
+            features = index.keyframes.iter().map(|kf| kf.features.len()).sum::<usize>(),
             mb = bytes as f64 / 1e6,
             words = index.places.as_ref().map_or(0, |p| p.vocabulary.words()),
             places_ms = index.places_ms as u64,

@@ -1,13 +1,14 @@
 //! One photo's way, as stages that can each be called alone:
 //!
-//! 1. decode ([`photo`]) and the coarse pose (PoseNet, or the client's prior);
+//! 1. decode ([`photo`]) and the coarse pose (the client's prior, or PoseNet's, or none);
 //! 2. [`correspondences::PhotoFeatures::extract`]: the photo's features, of the keyframe set's
 //!    kind (ORB or RootSIFT), once;
-//! 3. [`shortlist`]: the keyframes near the coarse pose, plus for PoseNet's coarse poses
-//!    [`retrieval`]: those that look most like the photo (hashed matching against the whole set,
-//!    votes per keyframe; [`direct`]);
+//! 3. the keyframes to match: with a prior, [`shortlist`], those near it ([`refine`]); without
+//!    one, place recognition over the whole set ([`vocabulary`], [`rank_places`], [`places`]):
+//!    places, each a few keyframes that see the same 3D cells, best first, PoseNet's
+//!    neighbourhood one place among them ([`refine_anywhere`]);
 //! 4. [`correspondences::match_keyframes`]: descriptor matches against them, pooled into 2D-3D
-//!    correspondences;
+//!    correspondences (per place without a prior);
 //! 5. [`solve`]: PnP-RANSAC, guided re-matching with the first pose until the inlier set
 //!    settles, and the checks a refined pose must pass;
 //! 6. the answer ([`answer`]: the room the pose lies in).
@@ -16,11 +17,9 @@
 
 pub mod answer;
 pub mod correspondences;
-pub mod direct;
 pub mod index;
 pub mod photo;
 pub mod places;
-pub mod retrieval;
 pub mod shortlist;
 pub mod solve;
 pub mod vocabulary;
@@ -114,9 +113,8 @@ impl GuidedConfig {
 pub struct LocalizeConfig {
     /// Keyframes matched against, nearest to the coarse pose first.
     pub top_k: usize,
-    /// Further keyframes matched against: those with the most votes when the photo's features
-    /// are matched against every keyframe feature of the set at once ([`direct`]), whatever
-    /// the coarse pose says. 0 turns this retrieval off; requests with a prior default to 0.
+    /// With a prior: further keyframes matched against, those place recognition ranks first
+    /// ([`rank_places`]) whatever the prior says. 0 (the default) trusts the prior.
     pub retrieval_k: usize,
     /// Shortlist score = position distance (m) + viewing-angle difference (deg) / this: with 30,
     /// 30 degrees of rotation weigh as much as 1 m of distance.
@@ -143,17 +141,13 @@ pub struct LocalizeConfig {
     /// A place refined with at least this many inliers ends the search: the places after it
     /// are not tried.
     pub places_stop_inliers: usize,
-    /// Without a prior, a refined pose needs at least this many inliers (more than
-    /// `pnp.min_inliers`: the best of several places is answered, and a building repeats its
-    /// rooms).
-    pub places_min_inliers: usize,
 }
 
 impl Default for LocalizeConfig {
     fn default() -> Self {
         Self {
             top_k: 6,
-            retrieval_k: 6,
+            retrieval_k: 0,
             degrees_per_metre: 30.0,
             vertical_weight: 3.0,
             max_view_angle_deg: 100.0,
@@ -166,7 +160,6 @@ impl Default for LocalizeConfig {
             places: PlacesConfig::default(),
             max_position_std_m: 0.1,
             places_stop_inliers: 60,
-            places_min_inliers: 30,
         }
     }
 }
@@ -181,7 +174,8 @@ pub struct Options {
     /// Keyframes to match against.
     #[serde(default)]
     pub top_k: Option<usize>,
-    /// Keyframes added by retrieval (0 turns retrieval off).
+    /// Without a prior: keyframes place recognition ranks (0 turns it off: only those around
+    /// PoseNet's pose). With a prior: keyframes it adds to those near the prior.
     #[serde(default)]
     pub retrieval_k: Option<usize>,
     /// Features of the photo, at most.
@@ -259,7 +253,7 @@ pub struct RetrievalReport {
     pub ranked: Vec<i64>,
     /// The places tried, in order.
     pub places: Vec<PlaceTried>,
-    /// Milliseconds ranking and grouping took.
+    /// Milliseconds ranking, re-ranking and grouping took.
     pub ms: f64,
 }
 
@@ -269,6 +263,9 @@ pub struct Timings {
     pub decode: f64,
     pub coarse: f64,
     pub features: f64,
+    /// Place recognition: the vocabulary's ranking and its re-ranking by ratio-test matches
+    /// (0 with a prior).
+    pub retrieval: f64,
     pub matching: f64,
     pub pnp: f64,
     /// Guided re-matching and its re-solves.
@@ -399,13 +396,14 @@ pub fn candidates<'a>(
         shortlist(&index.keyframes, coarse, config, config.top_k),
         KeyframeSource::Shortlist,
     );
-    if config.retrieval_k > 0
-        && let Some(codes) = retrieval::codes(&photo.set, index.sift_hasher.as_ref())
-    {
-        let found = retrieval::retrieve(index, &codes, config.retrieval_k);
+    if config.retrieval_k > 0 {
+        let found = rank_places(index, photo, config);
         correspondences::add_candidates(
             &mut candidates,
-            found.into_iter().map(|k| &index.keyframes[k]),
+            found
+                .into_iter()
+                .take(config.retrieval_k)
+                .map(|(k, _)| &index.keyframes[k]),
             KeyframeSource::Retrieval,
         );
     }
@@ -587,13 +585,6 @@ pub fn refine_anywhere(
         totals.features_ms += result.features_ms;
         totals.pnp_ms += result.pnp_ms;
         totals.guided_ms += result.guided_ms;
-        let mut result = result;
-        // Without a prior the best of several places is answered: it needs more support than
-        // a pose near a prior does (`places_min_inliers`).
-        if result.pose.is_some() && result.inliers < config.places_min_inliers {
-            result.pose = None;
-            result.reason = Some("too_few_inliers");
-        }
         report.places.push(PlaceTried {
             keyframes: place
                 .members
@@ -714,9 +705,9 @@ pub fn localize(
     if let Some(k) = retrieval_k {
         config.places.candidates = k.max(1);
     }
-    // With a prior, hashed retrieval only when the request asks for it (`retrieval_k`).
+    // With a prior, place recognition's keyframes only when asked for (`retrieval_k`).
     config.retrieval_k = match coarse_source {
-        CoarseSource::Prior => retrieval_k.unwrap_or(0),
+        CoarseSource::Prior => retrieval_k.unwrap_or(config.retrieval_k),
         _ => 0,
     };
     let (refinement, coarse, retrieval) = match (request.options.refine, index) {
@@ -777,6 +768,7 @@ pub fn localize(
             decode: decode_ms,
             coarse: coarse_ms,
             features: refinement.features_ms,
+            retrieval: retrieval.as_ref().map_or(0.0, |r| r.ms),
             matching: refinement.matching_ms,
             pnp: refinement.pnp_ms,
             guided: refinement.guided_ms,

@@ -115,7 +115,7 @@ impl Default for PnpConfig {
             iterations: 10_000,
             reprojection_threshold_px: 2.0,
             confidence: 0.9999,
-            min_inliers: 20,
+            min_inliers: 30,
             refine: true,
             prosac: true,
             sprt: true,
