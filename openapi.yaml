@@ -483,7 +483,7 @@ paths:
         keyframe set's kind: ORB or RootSIFT) against the keyframes nearest it, PnP-RANSAC, and
         guided re-matching with the first pose until the inlier set settles. Without one: place
         recognition over every keyframe of the set (a visual vocabulary trained on the set's
-        own descriptors, TF-IDF scores, the 50 best keyframes grouped into places by the 3D
+        own descriptors, TF-IDF scores, the 100 best re-ranked by their matches with the photo's strongest features and grouped into places by the 3D
         points they share; the keyframes around the PoseNet model's coarse pose, when the
         project has a model, are one more place scored the same way), then each place matched
         and solved alone, best first (3 at most; `retrieval` in the answer says which). A photo
@@ -1000,7 +1000,7 @@ components:
       properties:
         refine: {type: boolean, default: true, description: Refine the coarse pose with feature matching + PnP.}
         top_k: {type: integer, minimum: 1, description: Keyframes shortlisted around the coarse pose.}
-        retrieval_k: {type: integer, minimum: 0, description: "Without a prior: the keyframes place recognition ranks and groups into places (default 50); 0 turns place recognition off (only the keyframes around PoseNet's coarse pose). With a prior: further keyframes matched against, those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed); default 0 (the client's pose is trusted)."}
+        retrieval_k: {type: integer, minimum: 0, description: "Without a prior: the keyframes place recognition ranks and groups into places (default 100); 0 turns place recognition off (only the keyframes around PoseNet's coarse pose). With a prior: further keyframes matched against, those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed); default 0 (the client's pose is trusted)."}
         max_features: {type: integer, minimum: 100, description: Features (of the keyframe set's kind) extracted from the photo.}
         store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
     UsedIntrinsics:
@@ -1108,7 +1108,7 @@ components:
       properties:
         ranked:
           type: array
-          description: Keyframe ids ranked by place recognition, best first (50 at most).
+          description: Keyframe ids ranked by place recognition, best first (`--places-candidates`, 100 by default, at most).
           items: {type: integer, format: int64}
         places:
           type: array

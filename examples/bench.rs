@@ -405,7 +405,8 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
 /// the first 1 / 5 / 10 / 50 keyframes that each ranking puts first, and how long ranking took:
 /// `tfidf` (the vocabulary alone), `service` (`localize::rank_places`: the vocabulary's best
 /// re-ranked by ratio-test matches; `BIMLOC_PLACES_CANDIDATES` of them), `ratio_all` (every
-/// keyframe ranked by its ratio-test matches: the exhaustive reference, slow).
+/// keyframe ranked by its ratio-test matches: the exhaustive reference, slow; with
+/// `BENCH_RATIO_ALL=1`).
 async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let (keyframes, query_dir) = dataset_pair(args, "places KEYFRAMES QUERIES")?;
     let work = tempfile::tempdir()?;
@@ -422,7 +423,12 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
         kf.world_from_camera.distance_to(truth) <= 2.0
             && kf.world_from_camera.angle_to_deg(truth) <= 45.0
     };
-    let names = ["tfidf", "service", "ratio_all"];
+    // The exhaustive reference matches every keyframe: minutes on a large set, so on request.
+    let names: &[&str] = if std::env::var_os("BENCH_RATIO_ALL").is_some() {
+        &["tfidf", "service", "ratio_all"]
+    } else {
+        &["tfidf", "service"]
+    };
     let mut methods: Vec<(&str, Vec<usize>, Vec<f64>)> = names
         .iter()
         .map(|n| (*n, vec![0; cutoffs.len()], Vec::new()))

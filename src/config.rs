@@ -245,8 +245,12 @@ pub struct LocalizeArgs {
     pub max_position_std_m: f64,
 
     /// Place recognition (photos without a prior): keyframes ranked and grouped into places.
-    #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 50)]
+    #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 100)]
     pub places_candidates: usize,
+
+    /// Place recognition: the photo's strongest features that re-rank the candidates.
+    #[arg(long, env = "BIMLOC_PLACES_RANK_FEATURES", default_value_t = 500)]
+    pub places_rank_features: usize,
 
     /// Place recognition: places matched and solved at most, best first.
     #[arg(long, env = "BIMLOC_PLACES_TRIED", default_value_t = 3)]
@@ -376,6 +380,7 @@ impl Default for LocalizeArgs {
             min_matches: c.min_matches,
             max_position_std_m: c.max_position_std_m,
             places_candidates: c.places.candidates,
+            places_rank_features: c.places.rank_features,
             places_tried: c.places.tried,
             places_stop_inliers: c.places_stop_inliers,
             vertical_weight: c.vertical_weight,
@@ -424,6 +429,7 @@ impl LocalizeArgs {
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);
         c.places.tried = self.places_tried.clamp(1, 20);
+        c.places.rank_features = self.places_rank_features.max(50);
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
         c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);
         c.pnp.iterations = self.pnp_iterations.max(1);

@@ -543,7 +543,7 @@ async fn without_a_prior_or_a_model_place_recognition_finds_the_photo() {
             .admin(
                 server
                     .client
-                    .get(server.url(&format!("/v1/projects/box/keyframes?limit=1000"))),
+                    .get(server.url("/v1/projects/box/keyframes?limit=1000")),
             )
             .send()
             .await

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::{Intrinsics, WorldFromCamera};
 use crate::store::keyframes::PoseJson;
-use crate::vision::{FeatureKind, MatchConfig, PnpConfig};
+use crate::vision::{self, FeatureKind, MatchConfig, PnpConfig};
 pub use answer::space_at;
 pub use correspondences::{
     Candidate, Correspondences, KeyframeSource, PhotoFeatures, resampled_gray,
@@ -414,8 +414,9 @@ pub fn candidates<'a>(
 /// `places.candidates` keyframes (TF-IDF), re-ranked by their ratio-test matches with the photo
 /// (the TF-IDF score breaks ties), with the match counts. Measured on three buildings
 /// (docs/benchmarks.md): TF-IDF alone put a keyframe within 2 m / 45 deg first for 25-42 % of
-/// the photos, re-ranked 56-75 %; the matches are the places' correspondences too, so the
-/// re-ranking mostly moves work rather than adding it.
+/// the photos, re-ranked 56-75 %. The re-ranking matches the photo's `places.rank_features`
+/// strongest features only (when it has more, their matches are not the place's: those use
+/// every feature).
 pub fn rank_places(
     index: &ProjectIndex,
     photo: &PhotoFeatures,
@@ -439,6 +440,14 @@ fn rank_with_candidates<'a>(
         .iter()
         .map(|&(k, _)| Candidate::new(&index.keyframes[k], KeyframeSource::Retrieval))
         .collect();
+    // The photo's strongest features only: re-ranking costs a matching per candidate.
+    let subset = (photo.set.len() > config.places.rank_features).then(|| {
+        let mut rows: Vec<usize> = (0..photo.set.len()).collect();
+        let response = |i: usize| photo.features.keypoints[i].response;
+        rows.sort_by(|&a, &b| response(b).total_cmp(&response(a)).then(a.cmp(&b)));
+        rows.truncate(config.places.rank_features);
+        photo.set.subset(&rows)
+    });
     let mut ranked: Vec<(usize, f32, f32)> = {
         use rayon::prelude::*;
         shortlisted
@@ -447,7 +456,11 @@ fn rank_with_candidates<'a>(
                 let k = index
                     .position(c.keyframe.id)
                     .expect("a keyframe of the index");
-                (k, c.matches(photo, config).len() as f32, scores[k])
+                let matches = match &subset {
+                    Some(s) => vision::match_sets(s, c.train(), &config.matching).len(),
+                    None => c.matches(photo, config).len(),
+                };
+                (k, matches as f32, scores[k])
             })
             .collect()
     };

@@ -19,6 +19,9 @@ use super::index::ProjectIndex;
 pub struct PlacesConfig {
     /// Keyframes ranked by the vocabulary that are grouped into places.
     pub candidates: usize,
+    /// The photo's strongest features (by detector response) that re-rank the vocabulary's
+    /// candidates, at most (the place's own matching uses them all).
+    pub rank_features: usize,
     /// Keyframes of a place matched against at most.
     pub max_members: usize,
     /// Keyframes nearest the place's best ranked one (by the shortlist's score at its pose)
@@ -34,7 +37,8 @@ pub struct PlacesConfig {
 impl Default for PlacesConfig {
     fn default() -> Self {
         Self {
-            candidates: 50,
+            candidates: 100,
+            rank_features: 500,
             max_members: 6,
             neighbours: 6,
             tried: 3,

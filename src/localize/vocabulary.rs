@@ -3,7 +3,9 @@
 //!
 //! - **Vocabulary.** A tree of k-means clusters of the set's own descriptors (hierarchical
 //!   k-means, Nistér & Stewénius 2006): `branching` clusters of a seeded sample, each split again,
-//!   `depth` levels down; the leaves are the words (up to `branching ^ depth`, 10^4 by default).
+//!   `depth` levels down; the leaves are the words (up to `branching ^ depth`; 10 x 5 levels gave
+//!   the Institute's 1416 keyframes 34,660 words, which ranked a place within 2 m / 45 deg among
+//!   the first 50 for 45 % of its photos against 40 % with 4 levels, 9,991 words).
 //!   RootSIFT clusters by Euclidean distance and means; ORB by Hamming distance and per-bit
 //!   majority (k-majority, as DBoW2 does). A descriptor's word is found by descending the tree
 //!   to the nearest child at each level: `branching x depth` distances, not one per word.
@@ -42,7 +44,7 @@ impl Default for VocabularyConfig {
     fn default() -> Self {
         Self {
             branching: 10,
-            depth: 4,
+            depth: 5,
             training_descriptors: 150_000,
             iterations: 8,
             seed: 0x0b0c_ab01,
@@ -297,8 +299,11 @@ pub struct Vocabulary {
     words: usize,
 }
 
+/// A flattened tree: per node its centroid, (first child, children), word; and the word count.
+type Flat<P> = (Vec<P>, Vec<(u32, u32)>, Vec<u32>, usize);
+
 /// Flattens `root` breadth first: node i's children at `children[i].0 ..`.
-fn flatten<P: Clone>(root: Built<P>) -> (Vec<P>, Vec<(u32, u32)>, Vec<u32>, usize) {
+fn flatten<P: Clone>(root: Built<P>) -> Flat<P> {
     let mut points = Vec::new();
     let mut children = Vec::new();
     let mut word_of = Vec::new();
@@ -428,9 +433,10 @@ impl Vocabulary {
             if count == 0 {
                 return self.word_of[node];
             }
-            let (mut best, mut best_d) = (first as usize, u32::MAX);
-            for c in first as usize..(first + count) as usize {
-                let d = hamming(x, &points[c]);
+            let (first, count) = (first as usize, count as usize);
+            let (mut best, mut best_d) = (first, u32::MAX);
+            for (c, point) in points.iter().enumerate().skip(first).take(count) {
+                let d = hamming(x, point);
                 if d < best_d {
                     (best, best_d) = (c, d);
                 }

@@ -95,6 +95,19 @@ impl MatchSet {
         }
     }
 
+    /// The descriptors of `rows`, in that order.
+    pub fn subset(&self, rows: &[usize]) -> Self {
+        match self {
+            Self::Orb(d) => Self::Orb(rows.iter().map(|&r| d[r]).collect()),
+            Self::Sift(v) => Self::Sift(RootSift {
+                data: rows
+                    .iter()
+                    .flat_map(|&r| v.row(r).iter().copied())
+                    .collect(),
+            }),
+        }
+    }
+
     /// The cap on a match's distance that `config` sets for this kind.
     pub fn max_distance(&self, config: &MatchConfig) -> f32 {
         match self {
