@@ -520,14 +520,28 @@ async fn without_a_prior_or_a_model_place_recognition_finds_the_photo() {
     let room = BoxRoom::standard(24);
     project_with_keyframes(&server, &room).await;
     let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.5), -2.0, 0.0, 0.0);
-    let bytes = photo(&room, &truth, &PHOTO_K);
+    let k = PHOTO_K;
+    let bytes = photo(&room, &truth, &k);
     let admin = server.admin_token.clone();
-    let answer = expect_json(localize(&server, bytes, &[], Some(&admin)).await, 200).await;
+    let intrinsics = [(
+        "intrinsics",
+        json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+    )];
+    let answer = expect_json(
+        localize(&server, bytes, &intrinsics, Some(&admin)).await,
+        200,
+    )
+    .await;
     assert_eq!(answer["coarse_source"], "retrieval", "{answer}");
     assert_eq!(answer["model_sha256"], serde_json::Value::Null);
     assert_eq!(answer["refined"], true, "{answer}");
     let pose = pose_of(&answer["pose"]);
-    assert!(pose.distance_to(&truth) < 0.05, "{:?}", pose.position());
+    assert!(
+        pose.distance_to(&truth) < 0.05,
+        "{:?} {}",
+        pose.position(),
+        serde_json::json!({"retrieval": answer["retrieval"], "inliers": answer["inliers"], "keyframes": answer["keyframes"], "std": answer["position_std_m"]})
+    );
     assert!(pose.angle_to_deg(&truth) < 1.0);
     assert!(answer["position_std_m"].as_f64().unwrap() < 0.05);
     let retrieval = &answer["retrieval"];
