@@ -997,8 +997,13 @@
 
   const REASONS = {
     no_keyframes: 'the project has no keyframes',
-    too_few_matches: 'too few ORB matches with the keyframes near the starting pose',
+    too_few_matches: 'too few feature matches with the keyframes tried',
     too_few_inliers: 'no pose agreed with enough matches',
+    weak_support: 'too few of the re-matched features agree with the pose',
+    inliers_clustered: 'the agreeing matches cover too little of the photo',
+    ill_conditioned: 'the matches leave the camera position undetermined',
+    ambiguous_place: 'two places fit the photo equally well',
+    no_place_found: 'place recognition found no place that fits',
     pnp_failed: 'PnP failed',
     features_failed: 'no features could be extracted',
     refine_disabled: 'refinement was turned off',
@@ -1190,11 +1195,10 @@
 
   function updatePriorOptions() {
     const hasModel = !!(state.project && state.project.model);
-    $('prior-model').disabled = !hasModel;
     $('prior-keyframe').disabled = state.selectedKf === null;
     let mode = priorMode();
-    if (!mode || (mode === 'model' && !hasModel) || (mode === 'keyframe' && state.selectedKf === null)) {
-      mode = hasModel ? 'model' : state.selectedKf !== null ? 'keyframe' : 'plan';
+    if (!mode || (mode === 'keyframe' && state.selectedKf === null)) {
+      mode = 'model';
       $(`prior-${mode}`).checked = true;
     }
     $('prior-plan-fields').hidden = mode !== 'plan';
