@@ -408,6 +408,19 @@ async fn failures_answer_with_codes_and_unrefinable_photos_get_the_coarse_pose()
         "place_not_found",
     )
     .await;
+    // ... and with refinement turned off there is nothing to answer with.
+    expect_error(
+        localize(
+            &server,
+            blank.clone(),
+            &[("options", r#"{"refine": false}"#.into())],
+            Some(&admin),
+        )
+        .await,
+        422,
+        "no_coarse_pose",
+    )
+    .await;
     // Bad JSON fields.
     expect_error(
         localize(

@@ -662,9 +662,9 @@ pub struct Request<'a> {
 pub enum LocalizeError {
     #[error(transparent)]
     Photo(#[from] PhotoError),
-    /// No prior, no model, and no keyframes to recognise the place in.
+    /// No prior, no model, and no place recognition (no keyframes, or refinement turned off).
     #[error(
-        "the project has no PoseNet model and no keyframes to recognise the place in; send a prior pose"
+        "no prior, no PoseNet model, and no place recognition to run (the project has no keyframes, or `refine` is false); send a prior pose"
     )]
     NoCoarsePose,
     /// No prior, no model, and place recognition found nothing like the photo.
