@@ -397,15 +397,20 @@ pub fn candidates<'a>(
         KeyframeSource::Shortlist,
     );
     if config.retrieval_k > 0 {
-        let found = rank_places(index, photo, config);
-        correspondences::add_candidates(
-            &mut candidates,
-            found
-                .into_iter()
-                .take(config.retrieval_k)
-                .map(|(k, _)| &index.keyframes[k]),
-            KeyframeSource::Retrieval,
-        );
+        // The ranked keyframes' own candidates: their matches (when re-ranking used every
+        // photo feature) are not computed again.
+        let (ranked, ranked_candidates) = rank_with_candidates(index, photo, config);
+        for (k, _) in ranked.into_iter().take(config.retrieval_k) {
+            if candidates
+                .iter()
+                .any(|c| c.keyframe.id == index.keyframes[k].id)
+            {
+                continue;
+            }
+            if let Some((_, c)) = ranked_candidates.iter().find(|(p, _)| *p == k) {
+                candidates.push(c.clone());
+            }
+        }
     }
     candidates
 }
@@ -425,20 +430,28 @@ pub fn rank_places(
     rank_with_candidates(index, photo, config).0
 }
 
-/// [`rank_places`], and the ranked keyframes as candidates (their matches kept).
+/// The vocabulary's candidates by keyframe position (their matches kept).
+type Ranked<'a> = Vec<(usize, Candidate<'a>)>;
+
+/// [`rank_places`], and the ranked keyframes as candidates.
 fn rank_with_candidates<'a>(
     index: &'a ProjectIndex,
     photo: &PhotoFeatures,
     config: &LocalizeConfig,
-) -> (Vec<(usize, f32)>, Vec<Candidate<'a>>) {
+) -> (Vec<(usize, f32)>, Ranked<'a>) {
     let scores = index
         .places
         .as_ref()
         .map(|p| p.scores(&photo.set))
         .unwrap_or_default();
-    let shortlisted: Vec<Candidate<'a>> = vocabulary::ranked(&scores, config.places.candidates)
+    let shortlisted: Ranked<'a> = vocabulary::ranked(&scores, config.places.candidates)
         .iter()
-        .map(|&(k, _)| Candidate::new(&index.keyframes[k], KeyframeSource::Retrieval))
+        .map(|&(k, _)| {
+            (
+                k,
+                Candidate::new(&index.keyframes[k], KeyframeSource::Retrieval),
+            )
+        })
         .collect();
     // The photo's strongest features only: re-ranking costs a matching per candidate.
     let subset = (photo.set.len() > config.places.rank_features).then(|| {
@@ -452,10 +465,7 @@ fn rank_with_candidates<'a>(
         use rayon::prelude::*;
         shortlisted
             .par_iter()
-            .map(|c| {
-                let k = index
-                    .position(c.keyframe.id)
-                    .expect("a keyframe of the index");
+            .map(|&(k, ref c)| {
                 let matches = match &subset {
                     Some(s) => vision::match_sets(s, c.train(), &config.matching).len(),
                     None => c.matches(photo, config).len(),
@@ -567,9 +577,9 @@ pub fn refine_anywhere(
             .map(|&k| {
                 shortlisted
                     .iter()
-                    .find(|c| c.keyframe.id == index.keyframes[k].id)
-                    .cloned()
-                    .map(|mut c| {
+                    .find(|(p, _)| *p == k)
+                    .map(|(_, c)| {
+                        let mut c = c.clone();
                         c.source = kind;
                         c
                     })

@@ -24,7 +24,7 @@ use std::borrow::Borrow;
 use rayon::prelude::*;
 
 use crate::synthetic::Rng;
-use crate::vision::{MatchSet, PackedDescriptor, SIFT_DIM};
+use crate::vision::{MatchSet, PackedDescriptor, SIFT_DIM, hamming};
 
 /// How the vocabulary is trained.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,14 +65,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     lanes.iter().sum()
-}
-
-#[inline(always)]
-fn hamming(a: &PackedDescriptor, b: &PackedDescriptor) -> u32 {
-    (a[0] ^ b[0]).count_ones()
-        + (a[1] ^ b[1]).count_ones()
-        + (a[2] ^ b[2]).count_ones()
-        + (a[3] ^ b[3]).count_ones()
 }
 
 /// What k-means needs of a descriptor space: distances to centroids and the centroid of a

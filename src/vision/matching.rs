@@ -156,8 +156,9 @@ impl RootSift {
     }
 }
 
+/// Bits in which two packed descriptors differ.
 #[inline(always)]
-fn hamming(a: &PackedDescriptor, b: &PackedDescriptor) -> u32 {
+pub fn hamming(a: &PackedDescriptor, b: &PackedDescriptor) -> u32 {
     (a[0] ^ b[0]).count_ones()
         + (a[1] ^ b[1]).count_ones()
         + (a[2] ^ b[2]).count_ones()

@@ -12,7 +12,7 @@ mod sift;
 
 pub use features::{Descriptor, Descriptors, FeatureKind, Features, Keypoint, SiftDescriptor};
 pub use matching::{
-    Match, MatchConfig, MatchSet, PackedDescriptor, RootSift, SIFT_DIM, match_descriptors,
+    Match, MatchConfig, MatchSet, PackedDescriptor, RootSift, SIFT_DIM, hamming, match_descriptors,
     match_packed, match_root_sift, match_sets, pack,
 };
 pub use orb::{OrbConfig, extract_orb};

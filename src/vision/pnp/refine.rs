@@ -58,6 +58,30 @@ fn cost(
     sum
 }
 
+/// A correspondence's pixel residual `(u, v)` (projection minus observation) and its rows of
+/// the Jacobian with respect to the left update `(ω, δt)` of `(rotation, translation)`.
+fn residual_and_jacobian(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    k: &Intrinsics,
+    point: &Point3<f64>,
+    uv: &Point2<f64>,
+) -> (f64, f64, Vector6<f64>, Vector6<f64>) {
+    let rp = rotation * point.coords;
+    let q = rp + translation;
+    let iz = 1.0 / q.z;
+    let (x, y) = (q.x * iz, q.y * iz);
+    let ru = k.fx * x + k.cx - uv.x;
+    let rv = k.fy * y + k.cy - uv.y;
+    // d(u, v) / dq
+    let du = Vector3::new(k.fx * iz, 0.0, -k.fx * x * iz);
+    let dv = Vector3::new(0.0, k.fy * iz, -k.fy * y * iz);
+    // dq/dω = -[rp]x, so d/dω = rp x d(u,v)/dq; dq/dδt = I.
+    let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
+    let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
+    (ru, rv, ju, jv)
+}
+
 /// Refines `(rotation, translation)` on the correspondences `subset` by Levenberg-Marquardt
 /// (reweighted for a robust `loss`), at most `iterations` steps; returns the input when it
 /// cannot improve it.
@@ -85,18 +109,7 @@ pub fn refine_lm(
         let mut jtj = Matrix6::<f64>::zeros();
         let mut jtr = Vector6::<f64>::zeros();
         for &i in subset {
-            let rp = r * points[i].coords;
-            let q = rp + t;
-            let iz = 1.0 / q.z;
-            let (x, y) = (q.x * iz, q.y * iz);
-            let ru = k.fx * x + k.cx - uv[i].x;
-            let rv = k.fy * y + k.cy - uv[i].y;
-            // d(u, v) / dq
-            let du = Vector3::new(k.fx * iz, 0.0, -k.fx * x * iz);
-            let dv = Vector3::new(0.0, k.fy * iz, -k.fy * y * iz);
-            // dq/dω = -[rp]x, so d/dω = rp x d(u,v)/dq; dq/dδt = I.
-            let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
-            let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
+            let (ru, rv, ju, jv) = residual_and_jacobian(&r, &t, k, &points[i], &uv[i]);
             let w = loss.weight(ru * ru + rv * rv);
             jtj += (ju * ju.transpose() + jv * jv.transpose()) * w;
             jtr += (ju * ru + jv * rv) * w;
@@ -156,20 +169,11 @@ pub fn centre_covariance(
     let mut jtj = Matrix6::<f64>::zeros();
     let mut squares = 0.0;
     for &i in subset {
-        let rp = rotation * points[i].coords;
-        let q = rp + translation;
-        if q.z <= 1e-9 {
+        if (rotation * points[i].coords + translation).z <= 1e-9 {
             return None;
         }
-        let iz = 1.0 / q.z;
-        let (x, y) = (q.x * iz, q.y * iz);
-        let ru = k.fx * x + k.cx - uv[i].x;
-        let rv = k.fy * y + k.cy - uv[i].y;
+        let (ru, rv, ju, jv) = residual_and_jacobian(rotation, translation, k, &points[i], &uv[i]);
         squares += ru * ru + rv * rv;
-        let du = Vector3::new(k.fx * iz, 0.0, -k.fx * x * iz);
-        let dv = Vector3::new(0.0, k.fy * iz, -k.fy * y * iz);
-        let ju = Vector6::from_iterator(rp.cross(&du).iter().chain(du.iter()).copied());
-        let jv = Vector6::from_iterator(rp.cross(&dv).iter().chain(dv.iter()).copied());
         jtj += ju * ju.transpose() + jv * jv.transpose();
     }
     let variance = squares / (2 * subset.len() - 6) as f64;
