@@ -55,6 +55,13 @@ class ViewpointConfig:
     """Free radius around the camera's body (tested at :attr:`probe_heights`)."""
     probe_heights: tuple[float, ...] = (0.5, 1.1)
     """Heights above the floor (besides the camera's) where clearance is tested."""
+    inner_offset: float | None = 2.5
+    """A room whose footprint still has area this far in gets a second loop there, its views
+    facing the walls; ``None``: the wall loop only (the seed paper's path)."""
+    shift_step: float = 0.25
+    """A position without clearance steps this far inward at a time (``0``: it is dropped)."""
+    max_shift: float = 2.5
+    """... up to this far from where the loop put it, metres."""
     max_positions: int | None = None
     """Keep only the first N positions of the path (tests)."""
 

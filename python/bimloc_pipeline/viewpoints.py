@@ -8,17 +8,30 @@ The seed paper's Revit algorithm, made explicit:
 2. **Walk.** The offset outline is walked counter-clockwise from the vertex nearest to where the
    path arrives. A loop of length ``L`` gets ``n = ceil(L / spacing)`` positions spaced evenly
    ``L / n <= spacing`` apart, the first on that vertex.
-3. **Clearance.** A position is kept only if the camera has free space around it: a
-   :data:`ClearanceTest` tests it against the model's geometry (walls, furniture, a floor under
-   the camera, see :class:`ModelClearance`) or, in tests, against obstacle polygons.
-4. **Orient.** Each position gets ``orientations`` view directions, their yaw spread evenly over
-   ``±yaw_spread`` about the inward normal (with ±90° the extreme views look along the path);
-   their pitch cycles through ``0, +pitch, -pitch`` (shifted by one per position). No roll.
-   The camera stands ``height`` above the room's floor (the space's lowest point).
-5. **Order.** One inspection path per storey, lowest storey first, path ids from 0. Rooms
+3. **Inner loop.** A room with space for it (its footprint offset inward by ``inner_offset``
+   is not empty) gets a second loop there, walked the same way, whose views look *outward*, at
+   the walls: from the wall path a wall is only ever seen from across the room, and a photo
+   taken in a large room's middle, facing the near wall, would have no keyframe like it (the
+   FZK-Haus attic's two photos had none).
+4. **Clearance.** A position is kept only if the camera has free space around it: a
+   :data:`ClearanceTest` tests it against the model's geometry (walls, furniture, headroom, a
+   floor under the camera, see :class:`ModelClearance`) or, in tests, against obstacle
+   polygons. A blocked position steps inward along its loop's inward normal, ``shift_step`` at
+   a time up to ``max_shift``, and is kept at the first free spot that is still ``offset``
+   inside the footprint and not within half a ``spacing`` of a kept position of its own loop
+   kind (wall or inner: those face the other way, so they are no duplicate): under a
+   sloped roof the path moves in to where a person can stand instead of losing that side of
+   the room, and a camera blocked by a cabinet stands in front of it.
+5. **Orient.** Each position gets ``orientations`` view directions, their yaw spread evenly over
+   ``±yaw_spread`` about the inward normal (the outward one on an inner loop; with ±90° the
+   extreme views look along the path); their pitch cycles through ``0, +pitch, -pitch``
+   (shifted by one per position). No roll. The camera stands ``height`` above the room's floor
+   (the space's lowest point).
+6. **Order.** One inspection path per storey, lowest storey first, path ids from 0. Rooms
    (corridors included) are visited nearest-first: from the storey's south-west corner, the next
    room is the one whose offset outline has the vertex nearest to the current position; the walk
-   around it starts at that vertex and the path goes on from its last position. Frames are numbered
+   around it starts at that vertex, goes on to its inner loop (from the vertex nearest to where
+   the wall loop ended) and the path goes on from its last position. Frames are numbered
    along their path (``index``), orientations of a position consecutively.
 
 Poses are ``world_from_camera`` in OpenCV axes (see :mod:`bimloc_pipeline.frames`).
@@ -72,6 +85,7 @@ class PathPosition:
     tangent: np.ndarray  # unit, along the walk
     inward: np.ndarray  # unit, into the room (left of the tangent on a CCW loop)
     full_circle: bool = False  # fallback position: look all around
+    outward: bool = False  # on an inner loop: the views face the walls
 
 
 def inward_loops(footprint: Polygon, offset: float) -> list[np.ndarray]:
@@ -148,33 +162,90 @@ def orientation_angles(
     return [(float(y), cycle[(position_index + j) % 3]) for j, y in enumerate(yaws)]
 
 
+def _walk_loops(
+    loops: list[np.ndarray], spacing: float, start: np.ndarray | None, outward: bool = False
+) -> list[PathPosition]:
+    """Walk each loop in turn, the next one from the vertex nearest to where the last ended."""
+    positions: list[PathPosition] = []
+    current = start
+    remaining = list(loops)
+    while remaining:
+        if current is None:
+            loop = min(remaining, key=lambda lp: tuple(default_start(lp)[::-1]))
+        else:
+            loop = min(remaining, key=lambda lp: float(np.min(np.linalg.norm(lp - current, axis=1))))
+        remaining = [lp for lp in remaining if lp is not loop]
+        walk = walk_loop(loop, spacing, current)
+        for p in walk:
+            p.outward = outward
+        positions.extend(walk)
+        current = walk[-1].xy
+    return positions
+
+
+def inner_loops(footprint: Polygon, inner_offset: float | None) -> list[np.ndarray]:
+    """The footprint offset inward by ``inner_offset`` (no fallback), or ``[]``."""
+    if inner_offset is None or inner_offset <= 0:
+        return []
+    inset = footprint.buffer(-inner_offset, join_style="mitre")
+    if inset.is_empty or inset.area < 1e-6:
+        return []
+    parts = list(inset.geoms) if isinstance(inset, MultiPolygon) else [inset]
+    return [_drop_collinear(np.asarray(orient(Polygon(p.exterior), 1.0).exterior.coords)[:-1]) for p in parts]
+
+
+def _place(
+    p: PathPosition,
+    allowed: Polygon,
+    kept: list[np.ndarray],
+    cfg: ViewpointConfig,
+    is_free: Callable[[np.ndarray], bool],
+) -> PathPosition | None:
+    """The first free spot stepping inward from the blocked ``p``, or ``None``."""
+    if p.full_circle or cfg.shift_step <= 0:
+        return None
+    steps = math.floor(cfg.max_shift / cfg.shift_step + 1e-9)
+    for k in range(1, steps + 1):
+        xy = p.xy + p.inward * (k * cfg.shift_step)
+        if not allowed.covers(Point(xy[0], xy[1])):
+            return None
+        if any(np.linalg.norm(xy - q) < 0.5 * cfg.spacing for q in kept):
+            return None
+        if is_free(xy):
+            return PathPosition(xy, p.tangent, p.inward, p.full_circle, p.outward)
+    return None
+
+
 def room_positions(
     room: Room, cfg: ViewpointConfig, start: np.ndarray | None, clearance: ClearanceTest | None
 ) -> list[PathPosition]:
-    """The kept positions of one room, in walking order."""
+    """The kept positions of one room, in walking order: its wall loop, then its inner loop."""
     loops = inward_loops(room.footprint, cfg.offset)
-    positions: list[PathPosition] = []
     if not loops:
         p = room.footprint.representative_point()
-        positions = [PathPosition(np.array([p.x, p.y]), np.array([1.0, 0.0]), np.array([0.0, 1.0]), True)]
+        candidates = [PathPosition(np.array([p.x, p.y]), np.array([1.0, 0.0]), np.array([0.0, 1.0]), True)]
     else:
-        current = start
-        remaining = list(loops)
-        while remaining:
-            if current is None:
-                loop = min(remaining, key=lambda lp: tuple(default_start(lp)[::-1]))
-            else:
-                loop = min(remaining, key=lambda lp: float(np.min(np.linalg.norm(lp - current, axis=1))))
-            remaining = [lp for lp in remaining if lp is not loop]
-            walk = walk_loop(loop, cfg.spacing, current)
-            positions.extend(walk)
-            current = walk[-1].xy
+        candidates = _walk_loops(loops, cfg.spacing, start)
+        inner = inner_loops(room.footprint, cfg.inner_offset)
+        if inner:
+            candidates += _walk_loops(inner, cfg.spacing, candidates[-1].xy, outward=True)
+    if clearance is None:
+        return candidates
     floor = room.z_min
-    if clearance is not None:
-        positions = [
-            p for p in positions if clearance(np.array([p.xy[0], p.xy[1], floor + cfg.height]), floor)
-        ]
-    return positions
+    allowed = room.footprint.buffer(-cfg.offset + 1e-9, join_style="mitre")
+
+    def is_free(xy: np.ndarray) -> bool:
+        return clearance(np.array([xy[0], xy[1], floor + cfg.height]), floor)
+
+    # the free positions first, so that a shifted one never crowds one that needed no shift
+    placed: dict[int, PathPosition] = {i: p for i, p in enumerate(candidates) if is_free(p.xy)}
+    for i, p in enumerate(candidates):
+        if i not in placed:
+            facing_alike = [q.xy for q in placed.values() if q.outward == p.outward]
+            moved = _place(p, allowed, facing_alike, cfg, is_free)
+            if moved is not None:
+                placed[i] = moved
+    return [placed[i] for i in sorted(placed)]
 
 
 def _safe(text: str) -> str:
@@ -217,7 +288,8 @@ def generate(
             for p in positions:
                 if cfg.max_positions is not None and total_positions >= cfg.max_positions:
                     break
-                heading = math.degrees(math.atan2(p.inward[1], p.inward[0]))
+                facing = -p.inward if p.outward else p.inward
+                heading = math.degrees(math.atan2(facing[1], facing[0]))
                 for j, (dyaw, pitch) in enumerate(orientation_angles(cfg, pos_index, p.full_circle)):
                     yaw = heading + dyaw
                     R = rotation_from_yaw_pitch(math.radians(yaw), math.radians(pitch))

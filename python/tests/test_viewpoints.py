@@ -125,13 +125,62 @@ def test_narrow_corridor_falls_back_to_half_the_offset_then_to_one_position():
     assert sorted(round(v.yaw_deg) for v in tiny) == [-126, -54, 18, 90, 162]  # the full circle from +y
 
 
-def test_clearance_removes_positions_near_obstacles():
+def test_a_blocked_position_steps_inward_until_it_is_clear():
     column = Point(2.5, 0.5).buffer(0.1)
     views = generate([room("A", box(0, 0, 4, 4))], CFG, PolygonObstacles([column], radius=0.3))
     pos = positions(views)
-    assert len(pos) == 11
-    assert np.min(np.linalg.norm(pos - [2.5, 0.5], axis=1)) == pytest.approx(1.0)
-    assert [v.position for v in views[::5]] == list(range(11))  # positions renumbered along the path
+    assert len(pos) == 12
+    np.testing.assert_allclose(pos[2], [2.5, 1.0])  # 0.5 m in: the first 0.25 m step clear of the column
+    assert [v.position for v in views[::5]] == list(range(12))
+
+
+def test_clearance_removes_positions_that_cannot_step_clear():
+    wall = box(2.0, 0.0, 3.0, 4.0)  # a block across the whole room: no inward step frees (2.5, y)
+    views = generate([room("A", box(0, 0, 4, 4))], CFG, PolygonObstacles([wall], radius=0.3))
+    pos = positions(views)
+    assert len(pos) == 10  # (2.5, 0.5) and (2.5, 3.5) gone; (1.5, y) is 0.5 m from the block, free
+    assert np.min(np.abs(pos[:, 0] - 2.5)) >= 1.0
+    no_shift = generate(
+        [room("A", box(0, 0, 4, 4))],
+        ViewpointConfig(**{**CFG.__dict__, "shift_step": 0.0}),
+        PolygonObstacles([Point(2.5, 0.5).buffer(0.1)], radius=0.3),
+    )
+    assert len(positions(no_shift)) == 11  # without shifting the blocked position is dropped
+    assert [v.position for v in no_shift[::5]] == list(range(11))  # positions renumbered along the path
+
+
+def test_a_shifted_position_never_lands_on_one_already_kept():
+    # everything within 1.2 m of the south wall is blocked: the south side's positions step to
+    # y = 1.25; (0.5, 1.25) would crowd the west side's free (0.5, 1.5) and is dropped, the corner
+    # (3.5, 0.5) steps west along the blocked strip and is dropped, (1.5|2.5, 1.25) are kept
+    low = box(0.0, 0.0, 4.0, 0.9)
+    views = generate([room("A", box(0, 0, 4, 4))], CFG, PolygonObstacles([low], radius=0.3))
+    pos = positions(views)
+    south = pos[np.isclose(pos[:, 1], 1.25)]
+    np.testing.assert_allclose(sorted(south[:, 0]), [1.5, 2.5])
+    for i in range(len(pos)):
+        others = np.delete(pos, i, axis=0)
+        assert np.min(np.linalg.norm(others - pos[i], axis=1)) >= 0.5 - 1e-9
+
+
+def test_a_large_room_gets_an_inner_loop_facing_the_walls():
+    views = generate([room("H", box(0, 0, 8, 6))], ViewpointConfig(orientations=1, pitch_deg=0.0))
+    outer = [v for v in views if min(v.pose.t[0], 8 - v.pose.t[0], v.pose.t[1], 6 - v.pose.t[1]) < 1.0]
+    inner = [v for v in views if v not in outer]
+    assert len(outer) == 24  # the 7 x 5 m wall loop, every <= 1 m
+    assert len(inner) == 8  # the 3 x 1 m loop 2.5 m in
+    for v in inner:
+        x, y = v.pose.t[:2]
+        assert 2.5 - 1e-9 <= x <= 5.5 + 1e-9 and 2.5 - 1e-9 <= y <= 3.5 + 1e-9
+        # facing outward: the view's direction takes it nearer the walls
+        ahead = v.pose.t[:2] + 0.5 * v.pose.forward[:2] / np.linalg.norm(v.pose.forward[:2])
+        assert min(ahead[0], 8 - ahead[0], ahead[1], 6 - ahead[1]) < min(x, 8 - x, y, 6 - y)
+    assert [v.index for v in views] == list(range(len(views)))  # walked after the wall loop
+    assert views.index(inner[0]) == len(outer)
+    wall_loop_only = ViewpointConfig(orientations=1, inner_offset=None)
+    assert len(generate([room("H", box(0, 0, 8, 6))], wall_loop_only)) == 24
+    no_room_for_it = generate([room("S", box(0, 0, 5, 5))], ViewpointConfig(orientations=1))
+    assert len(no_room_for_it) == 16
 
 
 @pytest.mark.parametrize(("k", "yaws"), [(1, [0.0]), (2, [-90.0, 90.0]), (3, [-90.0, 0.0, 90.0])])
