@@ -33,7 +33,8 @@ use tokio::sync::{Notify, watch};
 use tokio::time::Instant;
 use tower::ServiceExt;
 
-/// How often the accept loop looks whether many connections have closed.
+/// How often the accept loop looks whether many connections have closed, or memory was freed
+/// elsewhere ([`crate::memory::note_freed`]), to give the freed memory back.
 const TRIM_EVERY: Duration = Duration::from_secs(10);
 /// This many fewer open connections than at the peak since the last look: give the freed
 /// memory back.
@@ -200,8 +201,9 @@ pub async fn serve(
             _ = trim.tick() => {
                 let open = registry.lock().expect("connection registry lock").open.len();
                 if peak_open >= open + TRIM_AFTER_CLOSED {
-                    tokio::task::spawn_blocking(crate::memory::release_freed_memory);
+                    crate::memory::note_freed();
                 }
+                tokio::task::spawn_blocking(crate::memory::release_if_freed);
                 peak_open = open;
                 continue;
             }

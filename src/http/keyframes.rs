@@ -177,6 +177,8 @@ async fn import_archive(
         if let Some(set_id) = active {
             index.keep_only(&imported, set_id);
         }
+        // The import's photos, depth maps and features are freed: give them back now.
+        tokio::task::spawn_blocking(crate::memory::release_freed_memory);
     };
     let job = import::spawn_job(
         state.pool.clone(),

@@ -202,7 +202,7 @@ pub async fn localize_and_store(
         model,
     } = job;
     let store = options.store;
-    let (answer, thumbnail) = state
+    let result = state
         .cpu
         .run(move || {
             let (model_sha256, net) = match model {
@@ -252,7 +252,10 @@ pub async fn localize_and_store(
             let thumbnail = store.then(|| thumbnail_jpeg(&photo.rgb)).flatten();
             Ok((answer, thumbnail))
         })
-        .await?;
+        .await;
+    // The photo's pixels, features and matches are freed: the accept loop gives them back.
+    crate::memory::note_freed();
+    let (answer, thumbnail) = result?;
     tracing::info!(
         %project,
         refined = answer.refined,
