@@ -172,11 +172,11 @@ class Service:
                 self.process.wait()
 
 
-def start_rust(binary, tmp, cpu_workers=None):
+def start_rust(binary, tmp, cpu_workers=None, env=None):
     """``bimloc serve`` on a free loopback port with a fresh database in ``tmp``; ``cpu_workers``
-    unset leaves the service's default (one per core)."""
+    unset leaves the service's default (one per core); ``env`` adds variables to its environment."""
     port = free_port()
-    env = dict(os.environ)
+    env = {**os.environ, **(env or {})}
     env.setdefault("ORT_DYLIB_PATH", str(ROOT / ".ort" / "lib" / "libonnxruntime.so"))
     (tmp / "work").mkdir(exist_ok=True)
     command = [

@@ -6,17 +6,19 @@ latency. Not a test: it takes minutes and reports numbers.
     nice .venv-bench/bin/python bench/soak/run.py --minutes 1 --skip-checks --name quick
 
 It starts the service (--bin, default the newest build under CARGO_TARGET_DIR; a fresh database
-and work dir in a temporary directory) and runs, in order:
+and work dir in a temporary directory; --cpu-workers 3 by default: one per localize client and
+one for the imports, which otherwise would rarely find a worker free) and runs, in order:
 
 1. `slow`: 5000 connections that send half a request line and stop. /healthz latency while they
    are open, when the service has closed them all, RSS before and after.
 2. `big_png`: four concurrent 8000 x 8000 PNGs (a few hundred KB each) sent to localize: their
    statuses and codes, peak RSS (sampled every 10 ms) during them.
-3. `projects`: three projects each imported (demo/keyframes), localized and deleted: RSS before
-   the first import (cold, and warm after a first such project), after each step, after the
-   last delete.
+3. `projects`: three projects each imported (demo/keyframes), localized and deleted
+   (bench/memory/run.py's steps): RSS before the first import (cold, and warm after a first such
+   project), after each step, peak, after the last delete.
 4. `soak`: for --minutes, at once: two localize clients (demo query photos, half stored; every
-   tenth a truncated JPEG; after a 503 they wait its Retry-After), an import/localize/delete cycle on throw-away projects, slow
+   tenth a truncated JPEG; after a 503 they wait its Retry-After), an import/localize/delete
+   cycle on throw-away projects (an import refused 503 is sent again after its Retry-After), slow
    clients (bursts of half request lines and silent connections, a few hundred open at a time),
    and /healthz every 0.5 s. Errors by route kind and status, RSS every 5 s.
 
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import socket
 import statistics
@@ -44,6 +47,7 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import harness  # noqa: E402
+from memory import run as memory_run  # noqa: E402
 
 ROOT = harness.ROOT
 DEMO = ROOT / "demo"
@@ -201,35 +205,10 @@ def localize(client, project, photo_bytes, store=False):
 
 
 def check_projects(service, archive, model):
-    """RSS before, during and after three projects imported, localized and deleted; measured
-    cold (nothing loaded yet) and warm (after one such project, which loads ONNX Runtime's
-    session and arena, the thread pools and the SQLite caches, that stay)."""
-    client = httpx.Client(base_url=service.base, timeout=600)
-    shots = [p.read_bytes() for p in photos()[:4]]
-    steps = [{"step": "cold start", "rss_mib": rss(service)}]
-    import_project(client, "warm-up", archive)
-    with open(model, "rb") as f:
-        client.put("/v1/projects/warm-up/model", files={"model": ("model.onnx", f)}).raise_for_status()
-    statuses = [localize(client, "warm-up", shot, store=True).status_code for shot in shots]
-    client.delete("/v1/projects/warm-up").raise_for_status()
-    time.sleep(2)
-    steps.append({"step": "warm: one project imported, localized, deleted", "statuses": statuses, "rss_mib": rss(service)})
-    for i in range(3):
-        project = f"three-{i}"
-        import_project(client, project, archive)
-        with open(model, "rb") as f:
-            client.put(f"/v1/projects/{project}/model", files={"model": ("model.onnx", f)}).raise_for_status()
-        statuses = [localize(client, project, shot, store=True).status_code for shot in shots]
-        steps.append({"step": f"imported and localized {project}", "statuses": statuses, "rss_mib": rss(service)})
-    for i in range(3):
-        client.delete(f"/v1/projects/three-{i}").raise_for_status()
-    time.sleep(2)
-    steps.append({"step": "deleted all three", "rss_mib": rss(service)})
-    return {
-        "steps": steps,
-        "rss_end_vs_cold_start": round(steps[-1]["rss_mib"] / steps[0]["rss_mib"], 3),
-        "rss_end_vs_warm_start": round(steps[-1]["rss_mib"] / steps[1]["rss_mib"], 3),
-    }
+    """RSS before, during and after three projects imported, localized and deleted (the steps of
+    bench/memory/run.py): cold (nothing loaded yet) and warm (after one such project, which loads
+    ONNX Runtime's session and arena, the thread pools and the SQLite caches, that stay)."""
+    return memory_run.measure(service, archive, model)
 
 
 def backoff(res):
@@ -254,9 +233,13 @@ class Tally:
                 self.bad.append({"kind": kind, "status": res.status_code, "body": res.text[:300]})
 
 
+LOCALIZE_CLIENTS = 2
+
+
 def soak(service, port, archive, model, minutes):
     tally = Tally()
     stop = threading.Event()
+    import_waits = []
     rss_series, health = [], []
     shots = [p.read_bytes() for p in photos()]
     main_project = "soak-main"
@@ -288,11 +271,18 @@ def soak(service, port, archive, model, minutes):
             n += 1
             try:
                 tally.add("create", c.post("/v1/projects", json={"name": project, "id": project}))
-                with open(archive, "rb") as f:
-                    res = c.post(f"/v1/projects/{project}/keyframes", files={"archive": ("set.tar", f)})
-                tally.add("import", res)
-                backoff(res)
+                asked = time.monotonic()
+                while True:
+                    # Unpacking takes a CPU worker: when all are busy, 503 + Retry-After, and
+                    # this client tries again after it, as a well-behaved one would.
+                    with open(archive, "rb") as f:
+                        res = c.post(f"/v1/projects/{project}/keyframes", files={"archive": ("set.tar", f)})
+                    tally.add("import", res)
+                    if res.status_code != 503 or stop.is_set():
+                        break
+                    backoff(res)
                 if res.status_code == 202:
+                    import_waits.append(time.monotonic() - asked)
                     job = res.json()["id"]
                     while not stop.is_set():
                         body = c.get(f"/v1/jobs/{job}").json()
@@ -334,7 +324,7 @@ def soak(service, port, archive, model, minutes):
             time.sleep(0.5)
 
     threads = [threading.Thread(target=f) for f in (cycler, slow_clients, sampler, prober)]
-    threads += [threading.Thread(target=localizer, args=(s,)) for s in (1, 2)]
+    threads += [threading.Thread(target=localizer, args=(s,)) for s in range(1, LOCALIZE_CLIENTS + 1)]
     for t in threads:
         t.start()
     time.sleep(minutes * 60)
@@ -351,6 +341,11 @@ def soak(service, port, archive, model, minutes):
     return {
         "minutes": minutes,
         "answers": {f"{k} {s}": n for (k, s), n in sorted(tally.counts.items())},
+        "imports_accepted": len(import_waits),
+        "import_seconds_to_accept": {
+            "p50": round(statistics.median(import_waits), 1) if import_waits else None,
+            "max": round(max(import_waits), 1) if import_waits else None,
+        },
         "server_errors_without_retry_after": tally.bad[:50],
         "server_errors_without_retry_after_count": len(tally.bad),
         "healthz": {
@@ -374,13 +369,24 @@ def main():
     parser.add_argument("--slow-connections", type=int, default=5000)
     parser.add_argument("--skip-checks", action="store_true")
     parser.add_argument("--checks", default="slow,big_png,projects", help="which checks to run, comma-separated")
+    parser.add_argument(
+        "--cpu-workers",
+        type=int,
+        default=LOCALIZE_CLIENTS + 1,
+        help="the service's --cpu-workers (default: one per localize client, and one for the imports)",
+    )
     args = parser.parse_args()
     binary = args.bin or harness.default_binary()
     name = args.name or f"{args.minutes:g}min"
-    report = {"binary": str(binary), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    report = {
+        "binary": str(binary),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cpu_workers": args.cpu_workers,
+        "load_average_before": os.getloadavg(),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        service = harness.start_rust(binary, tmp)
+        service = harness.start_rust(binary, tmp, cpu_workers=args.cpu_workers)
         port = int(service.base.rsplit(":", 1)[1])
         archive = harness.tar_of(DEMO / "keyframes", tmp)
         model = DEMO / "model.onnx"
@@ -408,6 +414,7 @@ def main():
             report["peak_rss_mib"] = harness.proc_status(service.process.pid, "VmHWM")
         finally:
             service.stop()
+    report["load_average_after"] = os.getloadavg()
     out = ROOT / "bench" / "results" / f"soak-{name}.json"
     out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {out}")
