@@ -152,6 +152,19 @@ pub struct IndexCache {
     inner: Arc<Mutex<Cached>>,
     /// Serialises loads so that concurrent first requests load once.
     loading: Arc<tokio::sync::Mutex<()>>,
+    /// Tests: where the next load waits, once: between reading the set's feature config and
+    /// its keyframes.
+    #[cfg(test)]
+    after_reads: Arc<Mutex<Option<Arc<Pause>>>>,
+}
+
+/// A point where a test holds a load: `reached` is signalled, then the load waits for
+/// `proceed`.
+#[cfg(test)]
+#[derive(Default)]
+struct Pause {
+    reached: tokio::sync::Notify,
+    proceed: tokio::sync::Notify,
 }
 
 impl Default for IndexCache {
@@ -215,37 +228,85 @@ impl IndexCache {
                 ..Cached::default()
             })),
             loading: Arc::default(),
+            #[cfg(test)]
+            after_reads: Arc::default(),
         }
     }
 
     /// The project's index for its active set, or `None` when it has no keyframes.
+    ///
+    /// A set replaced while its index loads is deleted under the load: the reads (feature
+    /// config, keyframes, spaces) can then find it gone, or find the new set's spaces. So once
+    /// they are done the set must still be active, else they are thrown away and the new set is
+    /// loaded. That check suffices because a set that stops being active is deleted and never
+    /// becomes active again: active after the reads means active during all of them.
     pub async fn get(
         &self,
         pool: &Pool,
         project_id: &str,
     ) -> Result<Option<Arc<ProjectIndex>>, IndexError> {
-        let Some(set_id) = store::keyframes::active_set_id(pool, project_id).await? else {
+        for _ in 0..Self::LOAD_TRIES {
+            let Some(set_id) = store::keyframes::active_set_id(pool, project_id).await? else {
+                self.forget(project_id);
+                return Ok(None);
+            };
+            if let Some(hit) = self.cached(project_id, &set_id) {
+                return Ok(Some(hit));
+            }
+            let _loading = self.loading.lock().await;
+            if let Some(hit) = self.cached(project_id, &set_id) {
+                return Ok(Some(hit));
+            }
+            // A replaced set's index goes before the new one is built, not after.
             self.forget(project_id);
-            return Ok(None);
-        };
-        if let Some(hit) = self.cached(project_id, &set_id) {
-            return Ok(Some(hit));
+            if let Some(index) = self.load(pool, project_id, set_id).await? {
+                return Ok(Some(index));
+            }
+            tracing::info!(
+                project = project_id,
+                "keyframe set replaced while its index loaded: loading the new one"
+            );
         }
-        let _loading = self.loading.lock().await;
-        if let Some(hit) = self.cached(project_id, &set_id) {
-            return Ok(Some(hit));
-        }
-        // A replaced set's index goes before the new one is built, not after.
-        self.forget(project_id);
+        Err(IndexError::Database(sqlx::Error::Protocol(format!(
+            "the keyframe set of project {project_id} was replaced {} times while its index loaded",
+            Self::LOAD_TRIES
+        ))))
+    }
+
+    /// Times [`Self::get`] loads before it gives up on a set replaced under each load.
+    const LOAD_TRIES: usize = 4;
+
+    /// Loads and caches the index of set `set_id`; `None` when the set was no longer active once
+    /// everything was read (nothing is cached then).
+    async fn load(
+        &self,
+        pool: &Pool,
+        project_id: &str,
+        set_id: String,
+    ) -> Result<Option<Arc<ProjectIndex>>, IndexError> {
         let started = std::time::Instant::now();
         let feature_config = match store::keyframes::feature_config(pool, &set_id).await? {
             Some(Ok(config)) => config,
             Some(Err(reason)) => return Err(IndexError::Unreadable { set_id, reason }),
-            // Replaced between the two reads: the next request sees the new set.
             None => return Ok(None),
         };
+        #[cfg(test)]
+        {
+            let pause = self.after_reads.lock().expect("test hook").take();
+            if let Some(pause) = pause {
+                pause.reached.notify_one();
+                pause.proceed.notified().await;
+            }
+        }
         let keyframes = store::keyframes::load_features(pool, &set_id, feature_config.kind).await?;
         let spaces = store::keyframes::spaces(pool, project_id).await?;
+        if store::keyframes::active_set_id(pool, project_id)
+            .await?
+            .as_deref()
+            != Some(set_id.as_str())
+        {
+            return Ok(None);
+        }
         let index = tokio::task::spawn_blocking(move || {
             ProjectIndex::new(set_id, keyframes, feature_config, spaces)
         })
@@ -345,5 +406,93 @@ fn release(removed: Option<Entry>) {
         if last {
             crate::memory::release_freed_memory();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Intrinsics;
+    use crate::keyframes::import::{ImportOptions, import_path};
+    use crate::synthetic::{BoxRoom, ring_keyframes, write_dataset};
+
+    /// Imports a small ORB set of the room into `project`; the set's id.
+    async fn import_set(
+        pool: &Pool,
+        project: &str,
+        dir: &std::path::Path,
+        positions: usize,
+    ) -> String {
+        let room = BoxRoom::standard(21);
+        let k = Intrinsics {
+            fx: 260.0,
+            fy: 260.0,
+            cx: 159.5,
+            cy: 119.5,
+        };
+        let frames = ring_keyframes(&room, positions, 3, k);
+        write_dataset(dir, &room, &frames, 320, 240, "keyframes").unwrap();
+        let mut options = ImportOptions {
+            features: FeatureConfig::of_kind(FeatureKind::Orb),
+            threads: 1,
+            ..Default::default()
+        };
+        options.job_lease = std::time::Duration::from_secs(30);
+        import_path(pool, project, dir, dir.parent().unwrap(), &options)
+            .await
+            .unwrap()
+            .keyframe_set
+    }
+
+    /// The race of a set replaced while its index loads: the load has read the old set's feature
+    /// config, then the set is replaced (and deleted) before its keyframes are read, which then
+    /// finds none. Before the fix that request was answered from an empty index; now it is
+    /// answered from the new set, whole, and that is what stays cached.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_set_replaced_while_its_index_loads_is_not_served() {
+        let work = tempfile::tempdir().unwrap();
+        let pool = store::open(&store::Location::Sqlite(work.path().join("db.sqlite")))
+            .await
+            .unwrap();
+        store::projects::create(
+            &pool,
+            &store::projects::NewProject {
+                id: "p",
+                name: "p",
+                description: "",
+            },
+        )
+        .await
+        .unwrap()
+        .unwrap();
+        let old = import_set(&pool, "p", &work.path().join("old"), 2).await;
+
+        let cache = IndexCache::default();
+        let pause = Arc::new(Pause::default());
+        *cache.after_reads.lock().unwrap() = Some(pause.clone());
+        let loading = {
+            let (cache, pool) = (cache.clone(), pool.clone());
+            tokio::spawn(async move { cache.get(&pool, "p").await })
+        };
+        pause.reached.notified().await;
+        // The old set's config is read; now it is replaced (and deleted) before its keyframes are.
+        let new = import_set(&pool, "p", &work.path().join("new"), 3).await;
+        assert_ne!(old, new);
+        pause.proceed.notify_one();
+        let index = loading
+            .await
+            .unwrap()
+            .unwrap()
+            .expect("the project has keyframes");
+        assert_eq!(index.set_id, new);
+        assert_eq!(index.keyframes.len(), 9);
+        assert!(index.keyframes.iter().all(|kf| !kf.features.is_empty()));
+        assert_eq!(cache.usage().0, 1);
+        let again = cache.get(&pool, "p").await.unwrap().unwrap();
+        assert!(
+            Arc::ptr_eq(&index, &again),
+            "the new set's index is the cached one"
+        );
+        pool.close().await;
     }
 }
