@@ -3,8 +3,9 @@
 #   BIMLOC_ADMIN_TOKEN=change-me BIMLOC_CLIENT_TOKEN=reader docker compose up --build
 #   curl -s http://127.0.0.1:8080/healthz
 #
-# Every replica serves every project; a keyframe import runs on the replica that received its
-# upload, and if that replica dies the other fails the job as `interrupted` within a lease.
+# Every replica serves every project; a keyframe import's archive is stored in PostgreSQL with its
+# job, either replica may run it, and if the one running it dies the other takes the job back
+# within a lease and runs it again from the stored archive.
 name: bimloc
 services:
   db:

@@ -285,7 +285,11 @@ paths:
         `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`; the
         message names the file and, for poses.csv, the line. Failures while features are
         extracted (e.g. `image_invalid`, also for a truncated or corrupt JPEG; `depth_invalid`)
-        fail the job with that code. The job waits, `queued`, for a CPU worker.
+        fail the job with that code. The archive is stored with the job in the database before the
+        answer, so any replica may run it: the job waits, `queued`, for an import worker of any
+        replica (`--import-workers`) and a CPU worker there. When the replica running it stops, the
+        job goes back to the queue and runs again from the stored archive (`attempts`, at most 3
+        runs; then it fails as `interrupted`).
       security: [{bearerAuth: []}]
       requestBody:
         required: true
@@ -954,7 +958,7 @@ components:
 
     Job:
       type: object
-      required: [id, kind, project, status, progress, error, result, created_at, started_at, finished_at]
+      required: [id, kind, project, status, progress, error, result, created_at, started_at, finished_at, attempts]
       properties:
         id: {type: string}
         kind: {type: string, description: 'e.g. `keyframe_import`.'}
@@ -967,7 +971,7 @@ components:
           oneOf:
             - $ref: '#/components/schemas/ErrorDetail'
             - type: 'null'
-          description: 'Why it failed (e.g. `interrupted` when the service, or the replica running it, stopped meanwhile).'
+          description: 'Why it failed (e.g. `interrupted` when the service, or the replica running it, stopped meanwhile and the job could not run again: no complete stored upload, or 3 runs).'
         result:
           oneOf:
             - type: object
@@ -977,6 +981,13 @@ components:
         created_at: {type: string, format: date-time}
         started_at: {type: [string, 'null'], format: date-time}
         finished_at: {type: [string, 'null'], format: date-time}
+        attempts:
+          type: integer
+          minimum: 0
+          description: >-
+            How many times a replica started running the job: 0 while it waits in the queue, 2 or 3
+            when the replica running it stopped and another (or the restarted service) ran it again
+            from the archive stored with it. `started_at` is the first start.
     JobProgress:
       type: object
       required: [phase, done, total]

@@ -175,9 +175,15 @@ pub struct Config {
     #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
     pub import_threads: Option<usize>,
 
+    /// Imports this replica runs at a time, each holding a CPU worker. 0: it accepts imports
+    /// (validates them and queues them with their archive in the database) and leaves them to
+    /// other replicas; only with PostgreSQL, where other replicas can run them.
+    #[arg(long, env = "BIMLOC_IMPORT_WORKERS", default_value_t = 1)]
+    pub import_workers: usize,
+
     /// Seconds a job is held without a renewal (renewed every third of it). Replicas sharing a
-    /// database end the jobs of a dead replica as `interrupted` this long after its last renewal
-    /// (they look every third of it).
+    /// database take back the jobs of a dead replica this long after its last renewal (they look
+    /// every third of it): an import goes back to the queue to run again from its stored upload.
     #[arg(long, env = "BIMLOC_JOB_LEASE_SECS", default_value_t = 30)]
     pub job_lease_secs: u64,
 
@@ -482,6 +488,7 @@ impl Config {
             max_archive_expanded_bytes: 8 << 30,
             work_dir: None,
             import_threads: None,
+            import_workers: 1,
             job_lease_secs: 30,
             ort_dylib_path: None,
             onnx_threads: 1,

@@ -58,11 +58,18 @@ where
     }
     posenet::init_runtime(config.ort_dylib_path.as_deref())
         .context("loading ONNX Runtime (needed for PoseNet models)")?;
+    if config.import_workers == 0 && config.db.engine() == store::Engine::Sqlite {
+        bail!(
+            "--import-workers 0 leaves imports to other replicas, and a SQLite database has none: \
+             use it with a PostgreSQL database that replicas share"
+        );
+    }
     let pool = store::open(&config.db).await?;
     let recovered = store::recover(&pool).await.context("start-up recovery")?;
     if recovered != store::Recovered::default() {
         tracing::warn!(
             interrupted_jobs = recovered.interrupted_jobs,
+            requeued_jobs = recovered.requeued_jobs,
             staging_sets = recovered.staging_sets,
             "recovered from an unclean stop"
         );
@@ -88,8 +95,9 @@ where
         // which then serve the first requests warm.
         demo::seed(&state, dir).await;
     }
+    let workers = import_workers(&state);
     let config = &state.config;
-    tracing::info!(%addr, db = %config.db, cpu_workers = config.cpu_workers(), "serving");
+    tracing::info!(%addr, db = %config.db, cpu_workers = config.cpu_workers(), import_workers = config.import_workers, "serving");
     let limits = http::conn::ConnLimits::from_config(config);
     let app = http::router(state);
 
@@ -111,9 +119,41 @@ where
         () = bound => tracing::warn!(grace_secs = grace.as_secs(), "grace period over: dropping the remaining connections"),
     }
     reaper.abort();
+    for worker in workers {
+        worker.abort();
+    }
     pool.close().await;
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Starts this replica's `--import-workers` loops on the shared import queue
+/// ([`keyframes::queue`]); each holds a CPU worker while it imports, and a set it makes active
+/// replaces the project's cached index.
+fn import_workers(state: &http::AppState) -> Vec<tokio::task::JoinHandle<()>> {
+    let config = state.config.clone();
+    let options: keyframes::queue::OptionsFn =
+        std::sync::Arc::new(move |force, kind| config.import_options(force, Some(kind)));
+    let index = state.index.clone();
+    let finished: keyframes::queue::FinishedFn =
+        std::sync::Arc::new(move |project, set_id| index.keep_only(project, set_id));
+    (0..state.imports.workers())
+        .map(|_| {
+            let cpu = state.cpu.clone();
+            let gate = move || {
+                let cpu = cpu.clone();
+                async move { cpu.acquire().await }
+            };
+            tokio::spawn(state.imports.clone().work(
+                state.pool.clone(),
+                state.config.job_lease(),
+                state.config.work_dir(),
+                options.clone(),
+                gate,
+                finished.clone(),
+            ))
+        })
+        .collect()
 }
 
 /// Runs [`store::reap`] every third of `lease`, for ever.
@@ -125,8 +165,9 @@ async fn reap_forever(pool: store::Pool, lease: Duration) {
         match store::reap(&pool).await {
             Ok(r) if r != store::Recovered::default() => tracing::warn!(
                 interrupted_jobs = r.interrupted_jobs,
+                requeued_jobs = r.requeued_jobs,
                 staging_sets = r.staging_sets,
-                "ended the jobs of a replica that stopped"
+                "took back the jobs of a replica that stopped"
             ),
             Ok(_) => {}
             Err(e) => tracing::warn!(error = %e, "could not look for the jobs of stopped replicas"),

@@ -612,9 +612,13 @@ async fn jobs_store_lifecycle() {
         .unwrap();
     assert_eq!(job.status, jobs::JobStatus::Queued);
     jobs::set_running(&pool, &job.id).await.unwrap();
-    jobs::succeed(&pool, &job.id, &json!({"keyframes": 12}))
-        .await
-        .unwrap();
+    let mut conn = pool.acquire().await.unwrap();
+    assert!(
+        jobs::succeed(&mut conn, &job.id, &json!({"keyframes": 12}))
+            .await
+            .unwrap()
+    );
+    drop(conn);
     // Finished jobs stay finished.
     jobs::fail(&pool, &job.id, "late", "ignored").await.unwrap();
     let done = s.get_json(&format!("/v1/jobs/{}", job.id), 200).await;
@@ -622,6 +626,7 @@ async fn jobs_store_lifecycle() {
     assert_eq!(done["result"], json!({"keyframes": 12}));
     assert_eq!(done["error"], json!(null));
     assert_eq!(done["project"], "p");
+    assert_eq!(done["attempts"], 1);
     let other = jobs::create(&pool, "keyframe_import", Some("p"), lease)
         .await
         .unwrap();

@@ -313,9 +313,13 @@ async fn a_failed_import_leaves_the_previous_set_intact() {
     pool.close().await;
 }
 
+/// An import whose process stops under it (the server's runtime dropped mid-import, as a crash
+/// leaves it) runs again after the restart from the archive stored with its job: its half-written
+/// staging set is deleted, the old set serves until the new one is complete, and afterwards
+/// the database holds the new set alone and no stored upload.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_import_interrupted_by_a_crash_is_cleaned_up_at_start() {
-    // A short lease: on PostgreSQL, a restart ends a job once its lease has expired.
+async fn an_import_interrupted_by_a_crash_runs_again_after_the_restart() {
+    // A short lease: on PostgreSQL, a restart takes a job back once its lease has expired.
     let server = TestServer::start_with(|c| {
         c.import_threads = Some(1);
         c.job_lease_secs = 1;
@@ -332,6 +336,8 @@ async fn an_import_interrupted_by_a_crash_is_cleaned_up_at_start() {
     dataset(&big, 6, 60);
     let job = expect_json(post_archive(&server, "box", tar_gz(&big), false).await, 202).await;
     let id = job["id"].as_str().unwrap().to_string();
+    assert_eq!(job["status"], "queued");
+    assert_eq!(job["attempts"], 0);
     // Wait until it is writing, then stop the process under it.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
@@ -344,20 +350,35 @@ async fn an_import_interrupted_by_a_crash_is_cleaned_up_at_start() {
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let server = server.restart().await;
-    let deadline = Instant::now() + Duration::from_secs(5);
+    // Until the new set is complete, the old one serves.
+    assert_eq!(keyframe_names(&server, "box").await, before);
+    let deadline = Instant::now() + Duration::from_secs(180);
     let job = loop {
         let job = server.get_json(&format!("/v1/jobs/{id}"), 200).await;
-        if job["status"] != "running" || Instant::now() > deadline {
+        if job["status"] == "succeeded" || job["status"] == "failed" {
             break job;
         }
+        assert!(Instant::now() < deadline, "{job}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
-    assert_eq!(job["status"], "failed");
-    assert_eq!(job["error"]["code"], "interrupted");
-    assert_eq!(keyframe_names(&server, "box").await, before);
-    // A re-run works.
-    import_ok(&server, "box", &big).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    assert_eq!(job["result"]["keyframes"], 120, "{job}");
     assert_eq!(keyframe_names(&server, "box").await.len(), 120);
+
+    let pool = bimloc::store::open(&server.database()).await.unwrap();
+    let sets: Vec<(String, i64)> = sqlx::query_as("select state, keyframe_count from keyframe_set")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    assert_eq!(sets, vec![("active".to_string(), 120)]);
+    let left: (i64, i64) =
+        sqlx::query_as("select (select count(*) from keyframe), (select count(*) from job_upload)")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+    assert_eq!(left, (120, 0), "keyframes, stored upload chunks");
+    pool.close().await;
 }
 
 /// Writes `dir` as a dataset, lets `spoil` change it, and returns the import's answer.

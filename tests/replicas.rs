@@ -1,7 +1,9 @@
 //! Two replicas on one PostgreSQL database, each a real `bimloc serve` process: projects, jobs
 //! and keyframe sets written through one are seen through the other at once, their caches follow
-//! the other's imports, and when the one importing is killed (SIGKILL, mid-import) the other ends
-//! its job `failed` / `interrupted` within a lease, keeping the previous active set.
+//! the other's imports, an import queued through one that does not import is run by the other,
+//! and when the one importing is killed (SIGKILL, mid-import) the other takes the job back
+//! within a lease and runs it again from its stored upload, keeping the previous active set
+//! until the new one is complete.
 //!
 //! PostgreSQL is always needed here (a throw-away server unless `BIMLOC_TEST_POSTGRES_URL` is
 //! set; see `tests/support`): without it these tests fail, they do not skip.
@@ -31,6 +33,11 @@ struct Replica {
 
 impl Replica {
     async fn start(db: &Location, log_dir: &Path, name: &str) -> Replica {
+        Self::start_with(db, log_dir, name, &[]).await
+    }
+
+    /// A replica with `extra` arguments to `bimloc serve`.
+    async fn start_with(db: &Location, log_dir: &Path, name: &str, extra: &[&str]) -> Replica {
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .unwrap()
@@ -43,6 +50,7 @@ impl Replica {
             .args(["--admin-token", ADMIN_TOKEN, "--client-token", CLIENT_TOKEN])
             .args(["--job-lease-secs", &LEASE_SECS.to_string()])
             .args(["--import-threads", "1", "--cpu-workers", "2"])
+            .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log).unwrap())
@@ -168,6 +176,11 @@ impl Replica {
             .send()
             .await
             .unwrap()
+    }
+
+    /// The process id (the middle part of its job owner name, `host/pid/random`).
+    fn pid(&self) -> u32 {
+        self.child.id()
     }
 
     /// SIGKILL: no shutdown, no cleanup.
@@ -316,12 +329,125 @@ async fn two_replicas_see_each_others_projects_jobs_sets_and_deletes() {
     .await;
 }
 
+/// The database's keyframe sets (id, state, keyframes), and counts of keyframes, feature rows,
+/// stored upload chunks; and the jobs (id, status, attempts) in the order they were created.
+#[allow(clippy::type_complexity)]
+async fn database_contents(
+    db: &Location,
+) -> (
+    Vec<(String, String, i64)>,
+    (i64, i64, i64),
+    Vec<(String, String, i64)>,
+) {
+    let pool = bimloc::store::open(db).await.unwrap();
+    let sets = sqlx::query_as("select id, state, keyframe_count from keyframe_set order by id")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    let counts = sqlx::query_as(
+        "select (select count(*) from keyframe), (select count(*) from keyframe_feature), \
+         (select count(*) from job_upload)",
+    )
+    .fetch_one(&pool)
+    .await
+    .unwrap();
+    let jobs = sqlx::query_as("select id, status, attempts from job order by created_at, id")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    (sets, counts, jobs)
+}
+
+/// The owner column of job `id` (`host/pid/random`, or null when queued without one).
+async fn job_owner(db: &Location, id: &str) -> Option<String> {
+    let pool = bimloc::store::open(db).await.unwrap();
+    let owner = sqlx::query_scalar("select owner from job where id = $1")
+        .bind(id)
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    owner
+}
+
+fn owned_by(owner: &Option<String>, replica: &Replica) -> bool {
+    owner
+        .as_deref()
+        .is_some_and(|o| o.contains(&format!("/{}/", replica.pid())))
+}
+
+/// A replica started with `--import-workers 0` accepts an import (validates it, stores the
+/// archive with the job) and never runs it; the other replica claims it from the queue and
+/// completes it. Afterwards the database holds the one set, the one job, and no stored upload.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_replica_killed_mid_import_loses_its_job_to_a_live_one() {
+async fn an_import_queued_on_a_replica_that_does_not_import_is_run_by_another() {
+    let db = support::new_postgres_database().await;
+    let logs = tempfile::tempdir().unwrap();
+    let a = Replica::start_with(&db, logs.path(), "a", &["--import-workers", "0"]).await;
+    let b = Replica::start(&db, logs.path(), "b").await;
+    let room = BoxRoom::standard(21);
+    let (photo, prior) = photo_and_prior(&room);
+
+    a.create_project("box").await;
+    let queued = a
+        .post_keyframes("box", keyframe_archive(&room, 8, 320, 240), "orb")
+        .await;
+    assert_eq!(queued["status"], "queued", "{queued}");
+    assert_eq!(queued["attempts"], 0, "{queued}");
+    let id = queued["id"].as_str().unwrap().to_string();
+    let running = a
+        .wait_job(&id, Duration::from_secs(120), |j| j["status"] != "queued")
+        .await;
+    let owner = job_owner(&db, &id).await;
+    assert!(
+        running["status"] == "succeeded" || owned_by(&owner, &b),
+        "run by {owner:?}, not by b (pid {}): {running}",
+        b.pid()
+    );
+    let done = a.wait_job(&id, Duration::from_secs(120), succeeded).await;
+    assert_eq!(done["result"]["keyframes"], 48, "{done}");
+    assert_eq!(done["attempts"], 1, "{done}");
+    assert!(owned_by(&job_owner(&db, &id).await, &b));
+    let set = done["result"]["keyframe_set"].as_str().unwrap().to_string();
+
+    // Both replicas localize from it.
+    for replica in [&a, &b] {
+        let answer = expect_json(replica.localize("box", photo.clone(), &prior).await, 200).await;
+        assert_eq!(answer["refined"], true, "{answer}");
+    }
+    let (sets, counts, jobs) = database_contents(&db).await;
+    assert_eq!(sets, vec![(set, "active".to_string(), 48)]);
+    assert_eq!(counts, (48, 48, 0), "keyframes, features, upload chunks");
+    assert_eq!(jobs, vec![(id, "succeeded".to_string(), 1)]);
+
+    // A replica that does not import refuses to start on SQLite, where no other one could.
+    let sqlite = logs.path().join("alone.db");
+    let out = Command::new(env!("CARGO_BIN_EXE_bimloc"))
+        .arg("serve")
+        .args(["--bind", "127.0.0.1:0", "--db"])
+        .arg(&sqlite)
+        .args(["--import-workers", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--import-workers 0"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The replica running an import is killed (SIGKILL) once it has written its first chunk of
+/// keyframes; the live one takes the job back within a lease, runs it again from the archive
+/// stored with it, and the old set serves until the new one is complete. Afterwards the database
+/// holds the new set alone, both jobs succeeded (the second in two runs), and no stored upload.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_killed_mid_import_loses_its_job_to_a_live_one_that_runs_it_again() {
     let db = support::new_postgres_database().await;
     let logs = tempfile::tempdir().unwrap();
     let mut a = Replica::start(&db, logs.path(), "a").await;
-    let b = Replica::start(&db, logs.path(), "b").await;
+    let mut b = Replica::start(&db, logs.path(), "b").await;
     let room = BoxRoom::standard(21);
     let (photo, prior) = photo_and_prior(&room);
 
@@ -336,18 +462,19 @@ async fn a_replica_killed_mid_import_loses_its_job_to_a_live_one() {
             succeeded,
         )
         .await;
+    let first_id = first["id"].as_str().unwrap().to_string();
     let kept_set = first["result"]["keyframe_set"]
         .as_str()
         .unwrap()
         .to_string();
 
-    // A slow import through A (96 SIFT frames at 640x480 on one thread), killed once it has
-    // written its first chunk of keyframes.
+    // A slow import (96 SIFT frames at 640x480 on one thread) posted to A; either replica may
+    // claim it. The one running it is killed once it has written its first chunk of keyframes.
     let second = a
         .post_keyframes("box", keyframe_archive(&room, 16, 640, 480), "sift")
         .await;
     let second_id = second["id"].as_str().unwrap().to_string();
-    let running = b
+    let running = a
         .wait_job(&second_id, Duration::from_secs(120), |j| {
             assert!(
                 j["status"] != "succeeded" && j["status"] != "failed",
@@ -357,75 +484,67 @@ async fn a_replica_killed_mid_import_loses_its_job_to_a_live_one() {
         })
         .await;
     assert_eq!(running["progress"]["total"], 96);
-    a.kill_9();
+    assert_eq!(running["attempts"], 1);
+    let owner = job_owner(&db, &second_id).await;
+    let (dead, live) = if owned_by(&owner, &a) {
+        (&mut a, &b)
+    } else {
+        assert!(owned_by(&owner, &b), "owner {owner:?}");
+        (&mut b, &a)
+    };
+    eprintln!("killing the replica running the import: {owner:?}");
+    dead.kill_9();
     let killed = Instant::now();
 
-    let failed = b
+    // Taken back within a lease (plus a third until the live one looks), run again from the
+    // stored archive by the live replica.
+    let again = live
         .wait_job(&second_id, Duration::from_secs(60), |j| {
-            j["status"] != "running"
+            assert_ne!(j["status"], "failed", "{j}");
+            j["attempts"] == 2 && j["status"] == "running"
         })
         .await;
-    let ended_after = killed.elapsed();
-    assert_eq!(failed["status"], "failed", "{failed}");
-    assert_eq!(failed["error"]["code"], "interrupted", "{failed}");
-    // A lease, plus a third of one until B looks, plus the polling (and room for a busy machine).
+    let taken_back = killed.elapsed();
+    assert!(owned_by(&job_owner(&db, &second_id).await, live));
     assert!(
-        ended_after < Duration::from_secs(LEASE_SECS * 3),
-        "ended after {ended_after:?}"
+        taken_back < Duration::from_secs(LEASE_SECS * 3),
+        "taken back after {taken_back:?}: {again}"
     );
     eprintln!(
-        "the killed replica's job was failed by the live one {ended_after:?} after the kill (lease {LEASE_SECS} s)"
+        "the killed replica's job was running again on the live one {taken_back:?} after the kill (lease {LEASE_SECS} s)"
     );
-
-    // The old set still serves, through the live replica.
-    let answer = expect_json(b.localize("box", photo, &prior).await, 200).await;
+    // Until the new set is complete, the old one serves, through the live replica.
+    let answer = expect_json(live.localize("box", photo.clone(), &prior).await, 200).await;
     assert_eq!(
         (answer["refined"].clone(), answer["feature_kind"].clone()),
         (json!(true), json!("orb")),
         "{answer}"
     );
+    let done = live
+        .wait_job(&second_id, Duration::from_secs(300), succeeded)
+        .await;
+    eprintln!("run again to the end {:?} after the kill", killed.elapsed());
+    assert_eq!(done["result"]["keyframes"], 96, "{done}");
+    assert_eq!(done["attempts"], 2, "{done}");
+    let new_set = done["result"]["keyframe_set"].as_str().unwrap().to_string();
+    assert_ne!(new_set, kept_set);
+    let answer = expect_json(live.localize("box", photo, &prior).await, 200).await;
+    assert_eq!(
+        (answer["refined"].clone(), answer["feature_kind"].clone()),
+        (json!(true), json!("sift")),
+        "{answer}"
+    );
 
-    // Exactly what should be there: the first set (active, its 48 keyframes and features), no
-    // staging set, the two jobs as they ended.
-    let pool = bimloc::store::open(&db).await.unwrap();
-    let sets: Vec<(String, String, i64)> =
-        sqlx::query_as("select id, state, keyframe_count from keyframe_set")
-            .fetch_all(&pool)
-            .await
-            .unwrap();
-    assert_eq!(sets, vec![(kept_set.clone(), "active".to_string(), 48)]);
-    let counts: (i64, i64) = sqlx::query_as(
-        "select (select count(*) from keyframe), (select count(*) from keyframe_feature)",
-    )
-    .fetch_one(&pool)
-    .await
-    .unwrap();
-    assert_eq!(counts, (48, 48));
-    let jobs: Vec<(String, String)> =
-        sqlx::query_as("select id, status from job order by created_at")
-            .fetch_all(&pool)
-            .await
-            .unwrap();
+    // Exactly what should be there: the new set (active, its 96 keyframes and features), no
+    // staging set (the killed run's was deleted), no stored upload, the two jobs as they ended.
+    let (sets, counts, jobs) = database_contents(&db).await;
+    assert_eq!(sets, vec![(new_set, "active".to_string(), 96)]);
+    assert_eq!(counts, (96, 96, 0), "keyframes, features, upload chunks");
     assert_eq!(
         jobs,
         vec![
-            (
-                first["id"].as_str().unwrap().to_string(),
-                "succeeded".to_string()
-            ),
-            (second_id, "failed".to_string())
+            (first_id, "succeeded".to_string(), 1),
+            (second_id, "succeeded".to_string(), 2)
         ]
     );
-    pool.close().await;
-
-    // And the live replica imports the next set.
-    let third = b
-        .post_keyframes("box", keyframe_archive(&room, 8, 320, 240), "sift")
-        .await;
-    b.wait_job(
-        third["id"].as_str().unwrap(),
-        Duration::from_secs(120),
-        succeeded,
-    )
-    .await;
 }

@@ -87,8 +87,8 @@ async fn require_project(state: &AppState, project: &str) -> ApiResult<()> {
     }
 }
 
-/// Streams the `archive` field to a temporary file, validates the dataset, and starts the
-/// import job: 202 with the job. Field `force` (`true`) imports despite a BIM mismatch; field
+/// Streams the `archive` field to a temporary file, validates the dataset, stores the archive
+/// with a new import job in the queue that replicas share, and answers 202 with the job. Field `force` (`true`) imports despite a BIM mismatch; field
 /// `features` (`orb` or `sift`) chooses the feature kind (default: the service's `--features`).
 async fn import_archive(
     State(state): State<AppState>,
@@ -151,42 +151,35 @@ async fn import_archive(
     })?;
     let options = state.config.import_options(force, features);
     let prepare_options = options.clone();
+    let archive = std::sync::Arc::new(archive);
+    let unpack = archive.clone();
     let prepared = state
         .cpu
         .run(move || {
-            let prepared = import::prepare(archive.path(), &work_dir, &prepare_options);
-            drop(archive); // the unpacked copy is what the import reads
-            prepared.map_err(import_error)
+            import::prepare(unpack.path(), &work_dir, &prepare_options).map_err(import_error)
         })
         .await?;
     import::check(&state.pool, &project, &prepared.dataset, force)
         .await
         .map_err(import_error)?;
-    tracing::info!(%project, frames = prepared.dataset.frames.len(), "keyframe import accepted");
-    // One import at a time, and it holds a CPU worker while it runs (it waits for one, queued,
-    // rather than failing when localize requests hold them all).
-    let (imports, cpu) = (state.imports.clone(), state.cpu.clone());
-    let gate = async move {
-        let turn = imports.acquire_owned().await;
-        let worker = cpu.acquire().await;
-        (turn, worker)
-    };
-    // The replaced set's index is not kept in memory until the next localize.
-    let (index, imported) = (state.index.clone(), project.clone());
-    let finished = move |active: Option<&str>| {
-        if let Some(set_id) = active {
-            index.keep_only(&imported, set_id);
-        }
-    };
-    let job = import::spawn_job(
-        state.pool.clone(),
-        project,
-        prepared,
-        options,
-        gate,
-        finished,
-    )
-    .await?;
+    let frames = prepared.dataset.frames.len();
+    // The archive goes into the database with its job, so that any replica can run the import
+    // (this one's import workers use the dataset it just unpacked when they claim it first).
+    let job = state
+        .imports
+        .enqueue(
+            &state.pool,
+            &project,
+            archive.path(),
+            prepared,
+            force,
+            options.features.kind,
+            state.config.job_lease(),
+        )
+        .await?
+        .ok_or_else(|| ApiError::project_not_found(&project))?;
+    drop(archive);
+    tracing::info!(%project, frames, job_id = %job.id, "keyframe import accepted and queued");
     let location = format!("/v1/jobs/{}", job.id);
     let mut response = (StatusCode::ACCEPTED, Json(job)).into_response();
     if let Ok(value) = HeaderValue::from_str(&location) {

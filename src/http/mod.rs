@@ -208,13 +208,14 @@ pub fn state(
     let config_onnx_threads = config.onnx_threads;
     let index = crate::localize::IndexCache::new(config.index_cache_bytes);
     let localize = Arc::new(config.localize.config());
+    let imports = crate::keyframes::queue::ImportQueue::new(config.import_workers);
     AppState {
         pool,
         config: Arc::new(config),
         cpu,
         metrics: Arc::new(metrics::Metrics::default()),
         tokens: Arc::new(tokens),
-        imports: Arc::new(tokio::sync::Semaphore::new(1)),
+        imports,
         index,
         models: crate::posenet::ModelCache::new(
             crate::posenet::ModelCache::DEFAULT_CAPACITY,

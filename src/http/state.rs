@@ -12,7 +12,7 @@ use super::metrics::Metrics;
 /// The handlers' shared state (cheap to clone).
 #[derive(Clone)]
 pub struct AppState {
-    /// The SQLite pool.
+    /// The database pool (SQLite or PostgreSQL).
     pub pool: Pool,
     /// The configuration the service started with.
     pub config: Arc<Config>,
@@ -22,8 +22,9 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// The configured bearer tokens.
     pub tokens: Arc<Tokens>,
-    /// One keyframe import runs at a time; later ones wait as `queued` jobs.
-    pub imports: Arc<tokio::sync::Semaphore>,
+    /// The import queue replicas share: uploads are stored with their jobs, and this replica's
+    /// `--import-workers` loops claim queued imports.
+    pub imports: crate::keyframes::queue::ImportQueue,
     /// Loaded PoseNet models, keyed by the ONNX file's sha256.
     pub models: crate::posenet::ModelCache,
     /// Per-project keyframe indexes for localize, reloaded when the active set changes.

@@ -4,9 +4,10 @@
 //! input is refused before any work starts. [`run`] then extracts and lifts the features of every
 //! frame in parallel, writes them into a staging set chunk by chunk, and activates it in one
 //! transaction, which also marks the import's job `succeeded`. Any failure deletes the staging
-//! set; a crash leaves one that recovery deletes with its job (at start-up on SQLite; on
-//! PostgreSQL, any replica once the job's lease has expired: `store::reap`). The previous active
-//! set stays untouched until the final transaction.
+//! set; a crash leaves one that recovery deletes when it takes the job back (at start-up on
+//! SQLite; on PostgreSQL, any replica once the job's lease has expired: `store::reap`). The
+//! previous active set stays untouched until the final transaction. HTTP imports go through the
+//! queue that replicas share ([`super::queue`]); [`run`] imports where it is called.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -37,7 +38,7 @@ impl ImportError {
         }
     }
 
-    fn server(message: impl std::fmt::Display) -> Self {
+    pub(crate) fn server(message: impl std::fmt::Display) -> Self {
         Self {
             code: "import_failed",
             message: message.to_string(),
@@ -241,7 +242,7 @@ pub const JOB_KIND: &str = "keyframe_import";
 /// Runs the import as the job `job_id`, whose lease `lease` holds: marks it `running`, records
 /// progress, and ends it `succeeded` (in the transaction that activates the set) or `failed` with
 /// the error's code and message.
-async fn run_job(
+pub(crate) async fn run_job(
     pool: &Pool,
     job_id: &str,
     lease: &store::jobs::Lease,
@@ -481,52 +482,6 @@ pub async fn check(
         ));
     }
     Ok(())
-}
-
-/// Runs the import as a background job recorded in the `job` table: `queued` until `gate`
-/// completes (the caller's turn: one import at a time, a CPU worker), then `running` with
-/// progress, holding what `gate` gave until it ends, then `succeeded` with the summary or
-/// `failed` with the error's code and message; `finished` is called last, with the id of the
-/// set made active when the import succeeded. This replica holds the job's lease from now on
-/// (the prepared files are here). Returns the job as created.
-pub async fn spawn_job<G, P>(
-    pool: Pool,
-    project_id: String,
-    prepared: Prepared,
-    options: ImportOptions,
-    gate: G,
-    finished: impl FnOnce(Option<&str>) + Send + 'static,
-) -> Result<store::jobs::Job, sqlx::Error>
-where
-    G: std::future::Future<Output = P> + Send + 'static,
-    P: Send + 'static,
-{
-    let job = store::jobs::create(&pool, JOB_KIND, Some(&project_id), options.job_lease).await?;
-    let lease = store::jobs::Lease::hold(pool.clone(), job.id.clone(), options.job_lease);
-    let job_id = job.id.clone();
-    tokio::spawn(async move {
-        let turn = gate.await;
-        if lease.is_lost() {
-            finished(None);
-            return;
-        }
-        let quiet: ProgressFn = Arc::new(|_, _, _| {});
-        let outcome = run_job(
-            &pool,
-            &job_id,
-            &lease,
-            &project_id,
-            prepared,
-            &options,
-            quiet,
-        )
-        .await;
-        // The outcome is recorded (a success in the transaction that activates the set): the
-        // turn ends, then the caller hears which set is active.
-        drop(turn);
-        finished(outcome.as_ref().ok().map(|s| s.keyframe_set.as_str()));
-    });
-    Ok(job)
 }
 
 /// [`prepare`] and [`run`] in one call, without progress reporting: for tools, benchmarks and

@@ -8,6 +8,7 @@ pub mod depth;
 pub mod import;
 pub mod isaac;
 pub mod lift;
+pub mod queue;
 
 use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};

@@ -195,7 +195,7 @@ pub async fn activate(
         }
     }
     super::projects::touch(&mut *tx, project_id).await?;
-    if !super::jobs::succeed(&mut *tx, job_id, result).await? {
+    if !super::jobs::succeed(&mut tx, job_id, result).await? {
         tx.rollback().await?;
         return Ok(None);
     }

@@ -198,9 +198,13 @@ pub async fn begin(pool: &Pool) -> Result<Transaction, sqlx::Error> {
 /// What recovery cleaned up.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct Recovered {
-    /// Jobs whose replica is gone (on SQLite at start-up: every unfinished job); now `failed` /
+    /// Jobs whose replica is gone (on SQLite at start-up: every unfinished job with an owner)
+    /// that could not be run again (no complete stored upload, or run too often); now `failed` /
     /// `interrupted`.
     pub interrupted_jobs: u64,
+    /// Jobs whose replica is gone that went back to the queue, to be run again from their stored
+    /// upload by any replica.
+    pub requeued_jobs: u64,
     /// Staging keyframe sets of those jobs (on SQLite at start-up: every staging set); deleted
     /// with their rows.
     pub staging_sets: u64,
@@ -210,6 +214,7 @@ impl Recovered {
     fn add(self, other: Recovered) -> Recovered {
         Recovered {
             interrupted_jobs: self.interrupted_jobs + other.interrupted_jobs,
+            requeued_jobs: self.requeued_jobs + other.requeued_jobs,
             staging_sets: self.staging_sets + other.staging_sets,
         }
     }
@@ -218,49 +223,65 @@ impl Recovered {
 /// Crash recovery, run at start-up before serving.
 ///
 /// A SQLite file belongs to one process, so at start-up no job and no staging keyframe set can
-/// be alive: every unfinished job fails with code `interrupted` and every staging set is deleted
-/// (an import writes a staging set and activates it in one transaction, so one left at start-up
-/// is always the remains of an interrupted import). A PostgreSQL database is shared by replicas
-/// that may be importing right now: only the jobs whose lease has expired are ended, as
-/// [`reap`] does.
+/// be alive: every job with an owner is treated as one whose lease expired (put back in the
+/// queue when its upload is stored, else failed with code `interrupted`, as [`reap`] does), and
+/// every staging set is deleted (an import writes a staging set and activates it in one
+/// transaction, so one left at start-up is always the remains of an interrupted import). A
+/// PostgreSQL database is shared by replicas that may be importing right now: only the jobs
+/// whose lease has expired are taken back, as [`reap`] does.
 pub async fn recover(pool: &Pool) -> Result<Recovered, sqlx::Error> {
     match engine(pool) {
         Engine::Sqlite => {
-            let interrupted_jobs = jobs::fail_unfinished(pool).await?;
-            let staging_sets = sqlx::query("delete from keyframe_set where state = 'staging'")
-                .execute(pool)
-                .await?
-                .rows_affected();
-            Ok(Recovered {
-                interrupted_jobs,
-                staging_sets,
-            })
+            let mut recovered = reap_before(pool, i64::MAX).await?;
+            recovered.staging_sets +=
+                sqlx::query("delete from keyframe_set where state = 'staging'")
+                    .execute(pool)
+                    .await?
+                    .rows_affected();
+            Ok(recovered)
         }
         Engine::Postgres => reap(pool).await,
     }
 }
 
-/// Ends the jobs of replicas that are gone: every `queued` or `running` job whose lease expired
-/// fails with code `interrupted`, and the staging set it was writing is deleted, one transaction
-/// per job. Every replica runs this every few seconds (and at start-up); two replicas reaping at
-/// once end each job once.
+/// Takes back the jobs of replicas that are gone: every unfinished job with an owner whose
+/// lease expired goes back to the queue when its upload is stored and it has run fewer than
+/// [`jobs::MAX_ATTEMPTS`] times, and fails with code `interrupted` otherwise; either way the
+/// staging set it was writing is deleted, one transaction per job. Every replica runs this every
+/// third of a lease (and at start-up); two replicas reaping at once take each job back once.
 pub async fn reap(pool: &Pool) -> Result<Recovered, sqlx::Error> {
+    reap_before(pool, now_ms()).await
+}
+
+/// [`reap`] for the leases that ended before `cutoff_ms`.
+async fn reap_before(pool: &Pool, cutoff_ms: i64) -> Result<Recovered, sqlx::Error> {
     let mut recovered = Recovered::default();
-    for job_id in jobs::expired(pool).await? {
+    for job_id in jobs::expired(pool, cutoff_ms).await? {
         let mut tx = begin(pool).await?;
-        if jobs::fail_expired(&mut *tx, &job_id).await? {
-            let sets =
-                sqlx::query("delete from keyframe_set where job_id = $1 and state = 'staging'")
-                    .bind(&job_id)
-                    .execute(&mut *tx)
-                    .await?
-                    .rows_affected();
-            recovered = recovered.add(Recovered {
+        let outcome = if jobs::requeue_expired(&mut tx, &job_id, cutoff_ms).await? {
+            Recovered {
+                requeued_jobs: 1,
+                ..Recovered::default()
+            }
+        } else if jobs::fail_expired(&mut tx, &job_id, cutoff_ms).await? {
+            Recovered {
                 interrupted_jobs: 1,
-                staging_sets: sets,
-            });
-        }
+                ..Recovered::default()
+            }
+        } else {
+            tx.rollback().await?;
+            continue;
+        };
+        let sets = sqlx::query("delete from keyframe_set where job_id = $1 and state = 'staging'")
+            .bind(&job_id)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
         tx.commit().await?;
+        recovered = recovered.add(Recovered {
+            staging_sets: sets,
+            ..outcome
+        });
     }
     Ok(recovered)
 }
