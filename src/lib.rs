@@ -35,10 +35,11 @@ use crate::config::{Config, LogFormat};
 /// Before serving: reads the tokens, refuses an open (token-less) service on a non-loopback
 /// address unless `--insecure-open`, loads ONNX Runtime (`--ort-dylib-path`; a missing library
 /// is an error naming the path tried), opens and migrates the database, and recovers from a crash
-/// (unfinished jobs fail as `interrupted`, staging keyframe sets are deleted: on SQLite all of
-/// them, on PostgreSQL those of replicas whose job leases expired, which every replica goes on
-/// looking for while it serves; the temporary uploads and unpacked archives of a stopped process
-/// are removed from the work directory).
+/// (unfinished jobs go back to the queue when their upload is stored, else fail as
+/// `interrupted`, and their staging keyframe sets are deleted: on SQLite all of them, on
+/// PostgreSQL those of replicas whose job leases expired, which every replica goes on looking
+/// for while it serves; the temporary uploads and unpacked archives of a stopped process are
+/// removed from the work directory). Then it starts its `--import-workers` loops on the queue.
 pub async fn serve<F>(config: Config, listener: TcpListener, shutdown: F) -> anyhow::Result<()>
 where
     F: Future<Output = ()> + Send + 'static,

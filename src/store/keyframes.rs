@@ -132,9 +132,9 @@ pub async fn insert(
 /// Makes the staging set `set_id` the project's active set, removing the previous one, replaces
 /// the project's spaces when `spaces` is given, and marks the import job `job_id` succeeded with
 /// `result`. One transaction: the set is active exactly when its job succeeded. Returns the
-/// set's keyframe count, or `None` (and changes nothing) when the job or the staging set is gone:
-/// another replica failed the job as `interrupted` (its lease had expired), or the project was
-/// deleted.
+/// set's keyframe count, or `None` (and changes nothing) when the job is no longer this
+/// replica's or the staging set is gone: another replica took the job back (its lease had
+/// expired: it was put back in the queue or failed as `interrupted`), or the project was deleted.
 pub async fn activate(
     pool: &Pool,
     project_id: &str,
