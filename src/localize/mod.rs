@@ -48,7 +48,7 @@ pub struct GuidedConfig {
     /// Rounds of re-matching and re-solving at most (fewer once the pose settles).
     pub rounds: usize,
     /// A keyframe point re-matches photo features within this many pixels of where the pose
-    /// projects it (twice this in the first round).
+    /// projects it (4x this in the first round, 2x in the second).
     pub radius_px: f64,
     /// Keyframes near the first pose added to the candidates (those that see the same walls).
     pub keyframes: usize,

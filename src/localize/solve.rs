@@ -151,6 +151,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         // Radii are in the resampled photo's pixels; the full-resolution one has more.
         let pixels = rematch.scale / photo.scale;
         let started = Instant::now();
+        let mut solution_at_final_radius = false;
         for round in 0..config.guided.rounds {
             let pose = solution.camera_from_world.inverse();
             let mut around = candidates.clone();
@@ -159,12 +160,12 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
                 shortlist(&index.keyframes, &pose, config, config.guided.keyframes),
                 KeyframeSource::Guided,
             );
-            // The first pose may be a few pixels off at the image's edges: a wider search first.
-            let radius = if round == 0 {
-                2.0 * config.guided.radius_px
-            } else {
-                config.guided.radius_px
-            } * pixels;
+            // Coarse to fine: the first pose may be tens of pixels off at the image's edges
+            // (a degree at a few metres), and matches sought only within a few pixels of a
+            // wrong pose pull it to a nearby wrong one that they support well. So the radius
+            // starts at 4x and halves each round down to `radius_px`.
+            let shrink = guided_shrink(round);
+            let radius = shrink * config.guided.radius_px * pixels;
             let found = correspondences::guided(
                 rematch,
                 &around,
@@ -180,13 +181,16 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             let moved = next.camera_from_world.inverse();
             let settled =
                 moved.distance_to(&previous) < 1e-3 && moved.angle_to_deg(&previous) < 0.01;
-            // Keep the re-matched pose only when it is supported by more inliers.
-            if next.inliers.len() < solution.inliers.len() {
+            // Once a pose came from the final radius, keep a re-matched one only when it is
+            // supported by more inliers. While the radius shrinks the counts are not comparable
+            // (a wider radius admits more matches), so each round's pose is taken.
+            if solution_at_final_radius && next.inliers.len() < solution.inliers.len() {
                 break;
             }
+            solution_at_final_radius = shrink <= 1.0;
             (solution, correspondences, candidates) = (next, found, around);
             rematched = Some(rematch);
-            if settled {
+            if settled && shrink <= 1.0 {
                 break;
             }
         }
@@ -260,6 +264,16 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     result.reprojection_error_px = Some(solution.median_reprojection_error_px / current.scale);
     result.pose = Some(solution.camera_from_world.inverse());
     result
+}
+
+/// The guided search radius of `round` (from 0) as a multiple of `GuidedConfig::radius_px`:
+/// 4, 2, then 1.
+fn guided_shrink(round: usize) -> f64 {
+    match round {
+        0 => 4.0,
+        1 => 2.0,
+        _ => 1.0,
+    }
 }
 
 /// How each candidate took part: its matches and inliers.
