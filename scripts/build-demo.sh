@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Rebuilds demo/ (the project `make run` imports on first start) from the FZK-Haus IFC file:
 # renders the pipeline's `demo` preset at 640x480, denser than the preset (a position every
-# 1.25 m of the path, 4 orientations: 288 keyframes) with 12 photoreal query renders, keeps it
-# small enough to commit (RGB as JPEG quality 92, depth and semantic images as rendered), and
-# trains the demo's PoseNet model.
+# 1.25 m of the path, 4 orientations; with the attic's inner loop, 404 keyframes) with 12
+# photoreal query renders, keeps it small enough to commit (RGB as JPEG quality 92, depth and
+# semantic images as rendered), and trains the demo's PoseNet model. 97 min on the 2-core
+# machine with other work beside it (load 5-15).
 #   bash scripts/build-demo.sh [IFC]   (default ../shared/data/bim/AC20-FZK-Haus.ifc)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
