@@ -125,9 +125,10 @@ impl TestServer {
             stop: Some(stop),
             thread: Some(thread),
         };
-        // Generous: a start with a demo directory imports 288 keyframes first, which took over
-        // a minute in a debug build on a loaded 2-core machine.
-        let deadline = Instant::now() + Duration::from_secs(240);
+        // Generous: a start with a demo directory imports its 404 keyframes first (the
+        // 288-keyframe demo before took over a minute in a debug build on a loaded 2-core
+        // machine).
+        let deadline = Instant::now() + Duration::from_secs(420);
         loop {
             if server.thread.as_ref().is_some_and(|t| t.is_finished()) {
                 let result = server.thread.take().expect("thread").join();
