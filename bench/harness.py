@@ -221,12 +221,17 @@ def set_up_rust(rust, keyframes, model, tmp, project, features=None):
     res.raise_for_status()
     archive = tar_of(keyframes, tmp)
     started = time.perf_counter()
-    with open(archive, "rb") as f:
-        res = client.post(
-            f"/v1/projects/{project}/keyframes",
-            files={"archive": (archive.name, f)},
-            data={"features": features} if features else None,
-        )
+    while True:
+        with open(archive, "rb") as f:
+            res = client.post(
+                f"/v1/projects/{project}/keyframes",
+                files={"archive": (archive.name, f)},
+                data={"features": features} if features else None,
+            )
+        if res.status_code != 503:
+            break
+        # Busy (every CPU worker taken, e.g. under the soak's load): as a client should.
+        time.sleep(float(res.headers.get("retry-after", 1)))
     if res.status_code != 202:
         raise RuntimeError(f"import refused: {res.status_code} {res.text}")
     job_id = res.json()["id"]

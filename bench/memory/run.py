@@ -165,28 +165,6 @@ class PeakSampler:
         self.thread.join()
 
 
-def import_project(client, project, archive, model):
-    client.post("/v1/projects", json={"name": project, "id": project}).raise_for_status()
-    while True:
-        with open(archive, "rb") as f:
-            res = client.post(f"/v1/projects/{project}/keyframes", files={"archive": ("set.tar", f)})
-        if res.status_code != 503:
-            break
-        time.sleep(float(res.headers.get("retry-after", 1)))
-    if res.status_code != 202:
-        raise RuntimeError(f"import refused: {res.status_code} {res.text}")
-    job = res.json()["id"]
-    while True:
-        body = client.get(f"/v1/jobs/{job}").json()
-        if body["status"] in ("succeeded", "failed"):
-            break
-        time.sleep(0.1)
-    if body["status"] != "succeeded":
-        raise RuntimeError(f"import failed: {body}")
-    with open(model, "rb") as f:
-        client.put(f"/v1/projects/{project}/model", files={"model": ("model.onnx", f)}).raise_for_status()
-
-
 def localize(client, project, photo_bytes, store=True):
     return client.post(
         f"/v1/projects/{project}/localize",
@@ -200,14 +178,14 @@ def measure(service, archive, model, projects=3, settle=10.0, photos=4):
     client = httpx.Client(base_url=service.base, timeout=600)
     shots = [p.read_bytes() for p in sorted((DEMO / "queries" / "rgb").glob("*.jpg"))[:photos]]
     steps = [snapshot(service, "cold start")]
-    import_project(client, "warm-up", archive, model)
+    harness.set_up_rust(service, archive, model, archive.parent, "warm-up")
     statuses = [localize(client, "warm-up", s).status_code for s in shots]
     client.delete("/v1/projects/warm-up").raise_for_status()
     time.sleep(2)
     steps.append(snapshot(service, "warm: one project imported, localized, deleted", statuses=statuses))
     with PeakSampler(service) as peak:
         for i in range(projects):
-            import_project(client, f"three-{i}", archive, model)
+            harness.set_up_rust(service, archive, model, archive.parent, f"three-{i}")
             statuses = [localize(client, f"three-{i}", s).status_code for s in shots]
             steps.append(snapshot(service, f"imported and localized three-{i}", statuses=statuses))
         for i in range(projects):

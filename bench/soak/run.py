@@ -175,33 +175,8 @@ def check_big_png(service, project):
 PRIOR = {"position": {"x": 5.32, "y": 2.62, "z": 1.75}, "orientation": {"qw": 0.32, "qx": -0.374, "qy": 0.667, "qz": -0.559}}
 
 
-def import_project(client, project, archive):
-    client.post("/v1/projects", json={"name": project, "id": project}).raise_for_status()
-    with open(archive, "rb") as f:
-        res = client.post(f"/v1/projects/{project}/keyframes", files={"archive": ("set.tar", f)})
-    if res.status_code != 202:
-        raise RuntimeError(f"import refused: {res.status_code} {res.text}")
-    job = res.json()["id"]
-    while True:
-        body = client.get(f"/v1/jobs/{job}").json()
-        if body["status"] in ("succeeded", "failed"):
-            return body
-        time.sleep(0.1)
-
-
 def photos():
     return sorted((DEMO / "queries" / "rgb").glob("*.jpg"))
-
-
-def localize(client, project, photo_bytes, store=False):
-    return client.post(
-        f"/v1/projects/{project}/localize",
-        files={"image": ("photo.jpg", photo_bytes, "image/jpeg")},
-        data={
-            "intrinsics": json.dumps({"fx": 554.256258, "fy": 554.256258, "cx": 319.5, "cy": 239.5}),
-            "options": json.dumps({"store": store}),
-        },
-    )
 
 
 def check_projects(service, archive, model):
@@ -243,10 +218,7 @@ def soak(service, port, archive, model, minutes):
     rss_series, health = [], []
     shots = [p.read_bytes() for p in photos()]
     main_project = "soak-main"
-    client = httpx.Client(base_url=service.base, timeout=600)
-    import_project(client, main_project, archive)
-    with open(model, "rb") as f:
-        client.put(f"/v1/projects/{main_project}/model", files={"model": ("model.onnx", f)}).raise_for_status()
+    harness.set_up_rust(service, archive, model, archive.parent, main_project)
     started = time.monotonic()
 
     def localizer(seed):
@@ -257,7 +229,7 @@ def soak(service, port, archive, model, minutes):
             if rng.random() < 0.1:
                 shot = shot[: len(shot) // 3]
             try:
-                res = localize(c, main_project, shot, store=rng.random() < 0.5)
+                res = memory_run.localize(c, main_project, shot, store=rng.random() < 0.5)
                 tally.add("localize", res)
                 backoff(res)
             except httpx.HTTPError as e:
@@ -291,7 +263,7 @@ def soak(service, port, archive, model, minutes):
                             break
                         time.sleep(0.2)
                 for shot in shots[:2]:
-                    tally.add("localize_cycle", localize(c, project, shot, store=True))
+                    tally.add("localize_cycle", memory_run.localize(c, project, shot, store=True))
                 tally.add("delete", c.delete(f"/v1/projects/{project}"))
             except httpx.HTTPError as e:
                 tally.add("cycle", error=e)

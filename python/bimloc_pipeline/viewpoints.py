@@ -40,6 +40,7 @@ Poses are ``world_from_camera`` in OpenCV axes (see :mod:`bimloc_pipeline.frames
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import re
 from collections.abc import Callable, Sequence
@@ -94,16 +95,19 @@ def inward_loops(footprint: Polygon, offset: float) -> list[np.ndarray]:
     Tries ``offset``, then ``offset / 2``; returns ``[]`` when the room is narrower than that.
     """
     for off in (offset, offset / 2.0):
-        inset = footprint.buffer(-off, join_style="mitre")
-        if inset.is_empty or inset.area < 1e-6:
-            continue
-        parts = list(inset.geoms) if isinstance(inset, MultiPolygon) else [inset]
-        loops = []
-        for part in parts:
-            ring = np.asarray(orient(Polygon(part.exterior), 1.0).exterior.coords)[:-1]
-            loops.append(_drop_collinear(ring))
-        return loops
+        loops = _inset_loops(footprint, off)
+        if loops:
+            return loops
     return []
+
+
+def _inset_loops(footprint: Polygon, offset: float) -> list[np.ndarray]:
+    """The footprint offset inward by ``offset`` as counter-clockwise loops, or ``[]``."""
+    inset = footprint.buffer(-offset, join_style="mitre")
+    if inset.is_empty or inset.area < 1e-6:
+        return []
+    parts = list(inset.geoms) if isinstance(inset, MultiPolygon) else [inset]
+    return [_drop_collinear(np.asarray(orient(Polygon(p.exterior), 1.0).exterior.coords)[:-1]) for p in parts]
 
 
 def _drop_collinear(ring: np.ndarray, eps: float = 1e-9) -> np.ndarray:
@@ -187,11 +191,7 @@ def inner_loops(footprint: Polygon, inner_offset: float | None) -> list[np.ndarr
     """The footprint offset inward by ``inner_offset`` (no fallback), or ``[]``."""
     if inner_offset is None or inner_offset <= 0:
         return []
-    inset = footprint.buffer(-inner_offset, join_style="mitre")
-    if inset.is_empty or inset.area < 1e-6:
-        return []
-    parts = list(inset.geoms) if isinstance(inset, MultiPolygon) else [inset]
-    return [_drop_collinear(np.asarray(orient(Polygon(p.exterior), 1.0).exterior.coords)[:-1]) for p in parts]
+    return _inset_loops(footprint, inner_offset)
 
 
 def _place(
@@ -212,7 +212,7 @@ def _place(
         if any(np.linalg.norm(xy - q) < 0.5 * cfg.spacing for q in kept):
             return None
         if is_free(xy):
-            return PathPosition(xy, p.tangent, p.inward, p.full_circle, p.outward)
+            return dataclasses.replace(p, xy=xy)
     return None
 
 

@@ -432,12 +432,11 @@ mod tests {
         };
         let frames = ring_keyframes(&room, positions, 3, k);
         write_dataset(dir, &room, &frames, 320, 240, "keyframes").unwrap();
-        let mut options = ImportOptions {
+        let options = ImportOptions {
             features: FeatureConfig::of_kind(FeatureKind::Orb),
             threads: 1,
             ..Default::default()
         };
-        options.job_lease = std::time::Duration::from_secs(30);
         import_path(pool, project, dir, dir.parent().unwrap(), &options)
             .await
             .unwrap()

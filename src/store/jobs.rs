@@ -253,11 +253,7 @@ pub async fn succeed(
     .bind(replica_id())
     .execute(&mut *tx)
     .await?;
-    if done.rows_affected() != 1 {
-        return Ok(false);
-    }
-    delete_upload(&mut *tx, id).await?;
-    Ok(true)
+    ended(tx, id, done).await
 }
 
 /// Marks the job `failed` with an error `code` (snake_case) and a human `message`, and deletes
@@ -276,9 +272,7 @@ pub async fn fail(pool: &Pool, id: &str, code: &str, message: &str) -> Result<()
     .bind(replica_id())
     .execute(&mut *tx)
     .await?;
-    if done.rows_affected() == 1 {
-        delete_upload(&mut *tx, id).await?;
-    }
+    ended(&mut tx, id, done).await?;
     tx.commit().await
 }
 
@@ -364,11 +358,24 @@ pub async fn fail_expired(
     .bind(cutoff_ms)
     .execute(&mut *tx)
     .await?;
-    if done.rows_affected() != 1 {
-        return Ok(false);
+    ended(tx, id, done).await
+}
+
+/// After `update`, the statement that ends job `id` in `tx`: when it took (one row), deletes the
+/// job's stored upload in the same transaction; whether it took.
+async fn ended(
+    tx: &mut sqlx::AnyConnection,
+    id: &str,
+    update: sqlx::any::AnyQueryResult,
+) -> Result<bool, sqlx::Error> {
+    let took = update.rows_affected() == 1;
+    if took {
+        sqlx::query("delete from job_upload where job_id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
     }
-    delete_upload(&mut *tx, id).await?;
-    Ok(true)
+    Ok(took)
 }
 
 /// Bytes of an upload per `job_upload` row.
@@ -397,18 +404,6 @@ pub async fn upload_chunk(pool: &Pool, id: &str, seq: u64) -> Result<Option<Vec<
         .bind(seq as i64)
         .fetch_optional(pool)
         .await
-}
-
-/// Deletes the stored upload of job `id`.
-pub async fn delete_upload<'e, E>(executor: E, id: &str) -> Result<u64, sqlx::Error>
-where
-    E: sqlx::Executor<'e, Database = sqlx::Any>,
-{
-    sqlx::query("delete from job_upload where job_id = $1")
-        .bind(id)
-        .execute(executor)
-        .await
-        .map(|r| r.rows_affected())
 }
 
 /// Lets go of the queued job `id` whose upload this replica has written: records `params` (what
