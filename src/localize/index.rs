@@ -60,12 +60,12 @@ impl ProjectIndex {
                 .map(|kf| super::places::cells(&kf.features.points_in_world))
                 .collect()
         };
-        let words: Vec<Vec<u32>> = match &vocabulary {
+        let words: Vec<(Vec<u32>, Vec<u64>)> = match &vocabulary {
             Some(v) => {
                 use rayon::prelude::*;
                 keyframes
                     .par_iter()
-                    .map(|kf| v.quantize(&MatchSet::new(&kf.features.descriptors)))
+                    .map(|kf| v.embed(&MatchSet::new(&kf.features.descriptors)))
                     .collect()
             }
             None => Vec::new(),

@@ -416,10 +416,11 @@ pub fn candidates<'a>(
 }
 
 /// Place recognition's ranking for the photo's features: the vocabulary's best
-/// `places.candidates` keyframes (TF-IDF), re-ranked by their ratio-test matches with the photo
-/// (the TF-IDF score breaks ties), with the match counts. Measured on three buildings
-/// (docs/benchmarks.md): TF-IDF alone put a keyframe within 2 m / 45 deg first for 25-42 % of
-/// the photos, re-ranked 56-75 %. The re-ranking matches the photo's `places.rank_features`
+/// `places.candidates` keyframes (Hamming-embedded inverted file, [`vocabulary`]), re-ranked by
+/// their ratio-test matches with the photo (the vocabulary's score breaks ties), with the match
+/// counts. Measured on three buildings (docs/benchmarks.md): the vocabulary alone put a keyframe
+/// within 2 m / 45 deg first for 30-31 % of the Institute's and the Duplex's photos (plain TF-IDF:
+/// 5 and 25 %), re-ranked 56-83 % on three buildings. The re-ranking matches the photo's `places.rank_features`
 /// strongest features only (when it has more, their matches are not the place's: those use
 /// every feature).
 pub fn rank_places(

@@ -5,15 +5,17 @@
 //!   k-means, Nistér & Stewénius 2006): `branching` clusters of a seeded sample, each split again,
 //!   `depth` levels down; the leaves are the words (up to `branching ^ depth`; 10 x 5 levels gave
 //!   the Institute's 1416 keyframes 34,660 words, which ranked a place within 2 m / 45 deg among
-//!   the first 50 for 45 % of its photos against 40 % with 4 levels, 9,991 words).
+//!   the first 50 for 45 % of its photos against 40 % with 4 levels, 9,991 words, by plain
+//!   TF-IDF; with Hamming embedding 70-75 %).
 //!   RootSIFT clusters by Euclidean distance and means; ORB by Hamming distance and per-bit
 //!   majority (k-majority, as DBoW2 does). A descriptor's word is found by descending the tree
 //!   to the nearest child at each level: `branching x depth` distances, not one per word.
-//! - **Inverted file.** Per word, the keyframes that have it and their weight. A keyframe's
-//!   vector has, per word, `sqrt(count) x idf` (idf = ln(keyframes / keyframes with the word);
-//!   the square root damps repeated texture, the "burstiness" of Jégou et al. 2009), of unit
-//!   length; a photo's vector the same with the set's idf. The score of a keyframe is the cosine
-//!   of the two vectors, summed over the words they share, so a query costs one pass over the
+//! - **Inverted file with Hamming embedding.** Per word, every keyframe descriptor that has it
+//!   and a 64-bit signature of where in the word it lies ([`InvertedFile`]). A photo's
+//!   descriptor votes for a keyframe only through a descriptor of its word whose signature is
+//!   close, weighted by `idf^2` and by how close; once per keyframe, so a repeated pattern
+//!   (the "burstiness" of Jégou et al. 2009) counts once. Scores are divided by the lengths of
+//!   both TF-IDF vectors (`sqrt(count) x idf` per word). A query costs one pass over the
 //!   postings of the photo's words.
 //!
 //! Built when the index loads (seeded: the same set always gets the same vocabulary), not
@@ -284,6 +286,11 @@ enum Centroids {
 #[derive(Debug, Clone)]
 pub struct Vocabulary {
     centroids: Centroids,
+    /// RootSIFT only: [`SIGNATURE_BITS`] orthonormal rows of `SIFT_DIM` (seeded), and per word
+    /// its centroid projected on them; a descriptor's signature bit `i` is set when its
+    /// projection on row `i` exceeds its word's.
+    projection: Vec<f32>,
+    projected_words: Vec<f32>,
     /// Per node: its first child and how many it has (0: a leaf).
     children: Vec<(u32, u32)>,
     /// Per node: its word (leaves), `u32::MAX` for inner nodes.
@@ -359,8 +366,21 @@ impl Vocabulary {
             let root = build_node(&space, [0.0; SIFT_DIM], members, 0, config, config.seed);
             let (points, children, word_of, words) = flatten(root);
             let norms = points.iter().map(|p| dot(p, p)).collect();
+            let projection = projection(config.seed);
+            let mut projected_words = vec![0f32; words * SIGNATURE_BITS];
+            for (node, &word) in word_of.iter().enumerate() {
+                if word != u32::MAX {
+                    let row =
+                        &mut projected_words[word as usize * SIGNATURE_BITS..][..SIGNATURE_BITS];
+                    for (i, v) in row.iter_mut().enumerate() {
+                        *v = dot(&projection[i * SIFT_DIM..][..SIFT_DIM], &points[node]);
+                    }
+                }
+            }
             Some(Self {
                 centroids: Centroids::Sift(points.concat(), norms),
+                projection,
+                projected_words,
                 children,
                 word_of,
                 words,
@@ -372,6 +392,8 @@ impl Vocabulary {
             let (points, children, word_of, words) = flatten(root);
             Some(Self {
                 centroids: Centroids::Orb(points),
+                projection: Vec::new(),
+                projected_words: Vec::new(),
                 children,
                 word_of,
                 words,
@@ -397,6 +419,86 @@ impl Vocabulary {
             }
             _ => Vec::new(),
         }
+    }
+
+    /// The word and the Hamming-embedding signature of each descriptor of `set` (empty when
+    /// its kind is not the vocabulary's). RootSIFT: the signs of the descriptor's residual from
+    /// its word's centroid along [`SIGNATURE_BITS`] seeded orthonormal directions (Jégou et
+    /// al. 2008 threshold on per-word medians; the centroid is the mean of the word's training
+    /// descriptors, and a projection of the mean is the mean of the projections). ORB: the
+    /// descriptor's first 64 bits (rBRIEF orders its tests by variance and decorrelation).
+    pub fn embed(&self, set: &MatchSet) -> (Vec<u32>, Vec<u64>) {
+        match (set, &self.centroids) {
+            (MatchSet::Sift(v), Centroids::Sift(points, norms)) => (0..v.len())
+                .map(|i| {
+                    let x = v.row(i);
+                    let word = self.word_sift(x, points, norms);
+                    (word, self.signature_sift(x, word))
+                })
+                .unzip(),
+            (MatchSet::Orb(d), Centroids::Orb(points)) => {
+                d.iter().map(|x| (self.word_orb(x, points), x[0])).unzip()
+            }
+            _ => (Vec::new(), Vec::new()),
+        }
+    }
+
+    /// [`Self::embed`] of a photo's descriptors, each RootSIFT descriptor also given the other
+    /// words among its last level's siblings whose centroid is within `ratio` times the nearest
+    /// one's distance, `assign` words at most (multiple assignment, Jégou et al. 2010: a match
+    /// that the tree puts one leaf over still counts).
+    pub fn embed_query(&self, set: &MatchSet, assign: usize, ratio: f32) -> (Vec<u32>, Vec<u64>) {
+        let (MatchSet::Sift(v), Centroids::Sift(points, norms)) = (set, &self.centroids) else {
+            return self.embed(set);
+        };
+        if assign <= 1 {
+            return self.embed(set);
+        }
+        let (mut words, mut signatures) = (Vec::new(), Vec::new());
+        for i in 0..v.len() {
+            let x = v.row(i);
+            let self_length = dot(x, x);
+            let mut node = 0usize;
+            loop {
+                let (first, count) = self.children[node];
+                let mut near: Vec<(f32, usize)> = (first as usize..(first + count) as usize)
+                    .map(|c| {
+                        let d = norms[c] - 2.0 * dot(x, &points[c * SIFT_DIM..(c + 1) * SIFT_DIM]);
+                        (d + self_length, c)
+                    })
+                    .collect();
+                near.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let best = near[0];
+                if self.children[best.1].1 != 0 {
+                    node = best.1;
+                    continue;
+                }
+                let limit = best.0.max(0.0) * ratio * ratio;
+                let leaves = near.iter().filter(|&&(_, c)| self.children[c].1 == 0);
+                for &(d, c) in leaves.take(assign) {
+                    if d > limit && c != best.1 {
+                        break;
+                    }
+                    let word = self.word_of[c];
+                    words.push(word);
+                    signatures.push(self.signature_sift(x, word));
+                }
+                break;
+            }
+        }
+        (words, signatures)
+    }
+
+    /// The signature of RootSIFT descriptor `x` in `word` (see [`Self::embed`]).
+    fn signature_sift(&self, x: &[f32], word: u32) -> u64 {
+        let centre = &self.projected_words[word as usize * SIGNATURE_BITS..][..SIGNATURE_BITS];
+        let mut signature = 0u64;
+        for (bit, c) in centre.iter().enumerate() {
+            if dot(&self.projection[bit * SIFT_DIM..][..SIFT_DIM], x) > *c {
+                signature |= 1 << bit;
+            }
+        }
+        signature
     }
 
     fn word_sift(&self, x: &[f32], points: &[f32], norms: &[f32]) -> u32 {
@@ -443,19 +545,70 @@ impl Vocabulary {
             Centroids::Sift(p, n) => (p.len() + n.len()) * 4,
             Centroids::Orb(p) => p.len() * 32,
         };
-        centroids + self.children.len() * 8 + self.word_of.len() * 4
+        centroids
+            + (self.projection.len() + self.projected_words.len()) * 4
+            + self.children.len() * 8
+            + self.word_of.len() * 4
     }
 }
 
-/// Per word, the keyframes that have it with their TF-IDF weight (see the module docs).
+/// Bits of a Hamming-embedding signature.
+pub const SIGNATURE_BITS: usize = 64;
+/// Two descriptors of one word agree when their signatures differ in at most this many bits
+/// (of [`SIGNATURE_BITS`]; two unrelated ones differ in 32 on average).
+pub const AGREE_BITS: u32 = 24;
+/// A photo's RootSIFT descriptor is filed under this many words at most, the nearest and the
+/// siblings within [`QUERY_ASSIGNMENT_RATIO`] times its distance ([`Vocabulary::embed_query`]).
+/// On the Institute's 20 photos without a prior, place recall @10 was 60 % with one and 70 % with
+/// three (`docs/benchmarks.md`).
+pub const QUERY_ASSIGNMENTS: usize = 3;
+pub const QUERY_ASSIGNMENT_RATIO: f32 = 1.2;
+/// Width of an agreement's weight `exp(-(bits / sigma)^2)`, bits.
+const AGREE_SIGMA: f32 = 16.0;
+
+/// [`SIGNATURE_BITS`] orthonormal directions in RootSIFT space, row after row: seeded Gaussian
+/// rows, Gram-Schmidt orthonormalised.
+fn projection(seed: u64) -> Vec<f32> {
+    let mut rng = Rng::new(seed ^ 0x4845_6d62_6564);
+    let mut rows: Vec<[f64; SIFT_DIM]> = Vec::with_capacity(SIGNATURE_BITS);
+    while rows.len() < SIGNATURE_BITS {
+        let mut v: [f64; SIFT_DIM] = std::array::from_fn(|_| rng.normal());
+        for r in &rows {
+            let along: f64 = v.iter().zip(r).map(|(a, b)| a * b).sum();
+            for (x, y) in v.iter_mut().zip(r) {
+                *x -= along * y;
+            }
+        }
+        let length = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if length > 1e-6 {
+            v.iter_mut().for_each(|x| *x /= length);
+            rows.push(v);
+        }
+    }
+    rows.iter().flatten().map(|&x| x as f32).collect()
+}
+
+/// Per word, every keyframe descriptor that has it, with its signature (Hamming embedding,
+/// Jégou, Douze & Schmid 2008): a photo's descriptor counts for a keyframe only when one of the
+/// keyframe's descriptors of the same word has a signature within [`AGREE_BITS`] of its own.
+/// A coarse word alone cannot tell apart the near-identical local patches that one procedural
+/// texture gives every room of a rendered building; the signature places a descriptor within
+/// its word, which is what a ratio-test match sees.
+///
+/// A keyframe's score is the sum, over the photo's descriptors, of `idf(word)^2` times the best
+/// agreement weight (`exp(-(bits/16)^2)`) among the keyframe's descriptors of that word (one per
+/// photo descriptor and keyframe: a repeated pattern counts once, not once per repetition),
+/// divided by the lengths of the two TF-IDF vectors (`sqrt(count) x idf` per word).
 #[derive(Debug, Clone, Default)]
 pub struct InvertedFile {
     idf: Vec<f32>,
-    /// Per word, where its postings start in `postings` (one more entry than words).
+    /// Per word, where its postings start (one more entry than words).
     starts: Vec<u32>,
-    /// (keyframe, weight), grouped by word.
-    postings: Vec<(u32, f32)>,
-    keyframes: usize,
+    /// Per posting (a keyframe descriptor), grouped by word, by keyframe within a word.
+    keyframe_of: Vec<u32>,
+    signature: Vec<u64>,
+    /// Per keyframe, 1 / the length of its TF-IDF vector (0 for a keyframe without words).
+    inverse_length: Vec<f32>,
 }
 
 /// A bag of words: (word, count), by word.
@@ -472,15 +625,27 @@ fn bag(words: &[u32]) -> Vec<(u32, u32)> {
     out
 }
 
+/// The length of a TF-IDF vector of `sqrt(count) x idf` per word.
+fn length(bag: &[(u32, u32)], idf: &[f32]) -> f32 {
+    bag.iter()
+        .map(|&(w, c)| c as f32 * idf.get(w as usize).map_or(0.0, |x| x * x))
+        .sum::<f32>()
+        .sqrt()
+}
+
 impl InvertedFile {
-    /// The inverted file of `keyframes` (the words of each keyframe's descriptors) over a
-    /// vocabulary of `words` words.
-    pub fn build(keyframes: &[Vec<u32>], words: usize) -> Self {
-        let bags: Vec<Vec<(u32, u32)>> = keyframes.iter().map(|w| bag(w)).collect();
+    /// The inverted file of `keyframes` (per keyframe, the words and signatures of its
+    /// descriptors, [`Vocabulary::embed`]) over a vocabulary of `words` words.
+    pub fn build(keyframes: &[(Vec<u32>, Vec<u64>)], words: usize) -> Self {
+        let bags: Vec<Vec<(u32, u32)>> = keyframes.iter().map(|(w, _)| bag(w)).collect();
         let mut df = vec![0u32; words];
-        for b in &bags {
-            for &(w, _) in b {
-                df[w as usize] += 1;
+        let mut postings = vec![0u32; words];
+        for (b, (w, _)) in bags.iter().zip(keyframes) {
+            for &(word, _) in b {
+                df[word as usize] += 1;
+            }
+            for &word in w {
+                postings[word as usize] += 1;
             }
         }
         let n = keyframes.len().max(1) as f32;
@@ -489,60 +654,92 @@ impl InvertedFile {
             .map(|&d| if d > 0 { (n / d as f32).ln() } else { 0.0 })
             .collect();
         let mut starts = vec![0u32; words + 1];
-        for (w, &d) in df.iter().enumerate() {
-            starts[w + 1] = starts[w] + d;
+        for (w, &count) in postings.iter().enumerate() {
+            starts[w + 1] = starts[w] + count;
         }
+        let total = starts[words] as usize;
         let mut fill = starts.clone();
-        let mut postings = vec![(0u32, 0f32); starts[words] as usize];
-        for (k, b) in bags.iter().enumerate() {
-            let weights: Vec<f32> = b
-                .iter()
-                .map(|&(w, c)| (c as f32).sqrt() * idf[w as usize])
-                .collect();
-            let norm = weights.iter().map(|x| x * x).sum::<f32>().sqrt();
-            for (&(w, _), &x) in b.iter().zip(&weights) {
-                let slot = &mut fill[w as usize];
-                postings[*slot as usize] = (k as u32, if norm > 0.0 { x / norm } else { 0.0 });
+        let (mut keyframe_of, mut signature) = (vec![0u32; total], vec![0u64; total]);
+        // Keyframes in order, so that each word's postings are by keyframe.
+        for (k, (w, s)) in keyframes.iter().enumerate() {
+            for (&word, &sig) in w.iter().zip(s) {
+                let slot = &mut fill[word as usize];
+                keyframe_of[*slot as usize] = k as u32;
+                signature[*slot as usize] = sig;
                 *slot += 1;
             }
         }
+        let inverse_length = bags
+            .iter()
+            .map(|b| {
+                let l = length(b, &idf);
+                if l > 0.0 { 1.0 / l } else { 0.0 }
+            })
+            .collect();
         Self {
             idf,
             starts,
-            postings,
-            keyframes: keyframes.len(),
+            keyframe_of,
+            signature,
+            inverse_length,
         }
     }
 
-    /// Every keyframe's score for a photo whose descriptors have `words` (cosine of the TF-IDF
-    /// vectors, 0 to 1), by keyframe.
-    pub fn scores(&self, words: &[u32]) -> Vec<f32> {
-        let mut scores = vec![0f32; self.keyframes];
-        let photo = bag(words);
-        let weights: Vec<f32> = photo
-            .iter()
-            .map(|&(w, c)| (c as f32).sqrt() * self.idf.get(w as usize).copied().unwrap_or(0.0))
-            .collect();
-        let norm = weights.iter().map(|x| x * x).sum::<f32>().sqrt();
-        if norm <= 0.0 {
+    /// Every keyframe's score for a photo whose descriptors have `words` and `signatures`
+    /// (see the type's docs; 0 to about 1), by keyframe.
+    pub fn scores(&self, words: &[u32], signatures: &[u64]) -> Vec<f32> {
+        let mut scores = vec![0f32; self.inverse_length.len()];
+        let photo_length = length(&bag(words), &self.idf);
+        if photo_length <= 0.0 {
             return scores;
         }
-        for (&(w, _), &x) in photo.iter().zip(&weights) {
+        let weights: Vec<f32> = (0..=SIGNATURE_BITS as u32)
+            .map(|h| {
+                if h <= AGREE_BITS {
+                    (-(h as f32 / AGREE_SIGMA).powi(2)).exp()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        for (&w, &sig) in words.iter().zip(signatures) {
             let w = w as usize;
             if w + 1 >= self.starts.len() {
                 continue;
             }
-            let q = x / norm;
-            for &(k, v) in &self.postings[self.starts[w] as usize..self.starts[w + 1] as usize] {
-                scores[k as usize] += q * v;
+            let idf2 = self.idf[w] * self.idf[w];
+            if idf2 <= 0.0 {
+                continue;
             }
+            let range = self.starts[w] as usize..self.starts[w + 1] as usize;
+            // Postings are by keyframe: the best agreement of each keyframe's run.
+            let (mut current, mut best) = (u32::MAX, 0f32);
+            for (&k, &s) in self.keyframe_of[range.clone()]
+                .iter()
+                .zip(&self.signature[range])
+            {
+                if k != current {
+                    if best > 0.0 {
+                        scores[current as usize] += idf2 * best;
+                    }
+                    (current, best) = (k, 0.0);
+                }
+                best = best.max(weights[(sig ^ s).count_ones() as usize]);
+            }
+            if best > 0.0 {
+                scores[current as usize] += idf2 * best;
+            }
+        }
+        for (s, inv) in scores.iter_mut().zip(&self.inverse_length) {
+            *s *= inv / photo_length;
         }
         scores
     }
 
     /// About how many bytes it holds.
     pub fn approx_bytes(&self) -> usize {
-        self.idf.len() * 4 + self.starts.len() * 4 + self.postings.len() * 8
+        (self.idf.len() + self.starts.len() + self.inverse_length.len()) * 4
+            + self.keyframe_of.len() * 12
     }
 }
 
@@ -554,8 +751,9 @@ pub struct PlaceIndex {
 }
 
 impl PlaceIndex {
-    /// The inverted file of the keyframes whose descriptors have `words` (in index order).
-    pub fn new(vocabulary: Vocabulary, words: &[Vec<u32>]) -> Self {
+    /// The inverted file of the keyframes whose descriptors have `words` and signatures
+    /// ([`Vocabulary::embed`], in index order).
+    pub fn new(vocabulary: Vocabulary, words: &[(Vec<u32>, Vec<u64>)]) -> Self {
         let inverted = InvertedFile::build(words, vocabulary.words());
         Self {
             vocabulary,
@@ -565,7 +763,10 @@ impl PlaceIndex {
 
     /// Every keyframe's score for the photo's descriptors (see [`InvertedFile::scores`]).
     pub fn scores(&self, photo: &MatchSet) -> Vec<f32> {
-        self.inverted.scores(&self.vocabulary.quantize(photo))
+        let (words, signatures) =
+            self.vocabulary
+                .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO);
+        self.inverted.scores(&words, &signatures)
     }
 
     /// The `k` best keyframe positions for the photo's descriptors with their scores.
@@ -635,7 +836,7 @@ mod tests {
             let total = sets.iter().map(|s| s.len()).sum();
             let vocabulary = Vocabulary::train(sets.iter(), total, &config).expect("trained");
             assert!(vocabulary.words() > 1000, "{} words", vocabulary.words());
-            let words: Vec<Vec<u32>> = sets.iter().map(|s| vocabulary.quantize(s)).collect();
+            let words: Vec<_> = sets.iter().map(|s| vocabulary.embed(s)).collect();
             let index = PlaceIndex::new(vocabulary, &words);
             let seen = 17;
             let photo = match &sets[seen] {
@@ -666,6 +867,78 @@ mod tests {
             assert_eq!(ranked[0].0, seen, "{ranked:?}");
             assert!(ranked[0].1 > 2.0 * ranked[1].1, "{ranked:?}");
         }
+    }
+
+    /// Two keyframes of one repeated pattern (the same patches, each with its own variation,
+    /// so their descriptors mostly share words): the photo of one ranks it first by a clear
+    /// margin, because signatures tell apart what words cannot.
+    #[test]
+    fn signatures_tell_apart_keyframes_that_share_words() {
+        let mut rng = Rng::new(5);
+        let pattern = sift_keyframes(&mut rng, 1, 400).remove(0);
+        let vary = |rng: &mut Rng, d: &SiftDescriptor, by: u64| -> SiftDescriptor {
+            std::array::from_fn(|i| {
+                let step = (rng.next_u64() % (2 * by + 1)) as i32 - by as i32;
+                (d[i] as i32 + step).clamp(0, 255) as u8
+            })
+        };
+        let mut raw = sift_keyframes(&mut rng, 30, 400);
+        let (a, b) = (7, 21);
+        raw[a] = pattern.iter().map(|d| vary(&mut rng, d, 6)).collect();
+        raw[b] = pattern.iter().map(|d| vary(&mut rng, d, 6)).collect();
+        let sets: Vec<MatchSet> = raw
+            .iter()
+            .map(|d| MatchSet::Sift(RootSift::new(d)))
+            .collect();
+        let total = sets.iter().map(|s| s.len()).sum();
+        let vocabulary =
+            Vocabulary::train(sets.iter(), total, &VocabularyConfig::default()).expect("trained");
+        let embedded: Vec<_> = sets.iter().map(|s| vocabulary.embed(s)).collect();
+        let shared = embedded[a]
+            .0
+            .iter()
+            .zip(&embedded[b].0)
+            .filter(|(x, y)| x == y)
+            .count();
+        assert!(shared > 100, "{shared} of 400 words shared");
+        let index = PlaceIndex::new(vocabulary, &embedded);
+        let photo: Vec<SiftDescriptor> = raw[a].iter().map(|d| vary(&mut rng, d, 1)).collect();
+        let ranked = index.rank(&MatchSet::Sift(RootSift::new(&photo)), 3);
+        assert_eq!(ranked[0].0, a, "{ranked:?}");
+        assert_eq!(ranked[1].0, b, "{ranked:?}");
+        assert!(ranked[0].1 > 1.5 * ranked[1].1, "{ranked:?}");
+    }
+
+    /// Multiple assignment files each photo descriptor under its own word first, and under at
+    /// most `assign` words; one assignment is the keyframes' own.
+    #[test]
+    fn multiple_assignment_keeps_the_nearest_word() {
+        let mut rng = Rng::new(6);
+        let raw = sift_keyframes(&mut rng, 20, 300);
+        let sets: Vec<MatchSet> = raw
+            .iter()
+            .map(|d| MatchSet::Sift(RootSift::new(d)))
+            .collect();
+        let total = sets.iter().map(|s| s.len()).sum();
+        let vocabulary =
+            Vocabulary::train(sets.iter(), total, &VocabularyConfig::default()).expect("trained");
+        let (single, single_signatures) = vocabulary.embed(&sets[2]);
+        assert_eq!(
+            vocabulary.embed_query(&sets[2], 1, 1.2),
+            (single.clone(), single_signatures)
+        );
+        let (multi, _) = vocabulary.embed_query(&sets[2], 3, 1.2);
+        assert!(multi.len() > single.len() && multi.len() <= 3 * single.len());
+        // Each descriptor's words start with its own.
+        let mut own = single.iter().peekable();
+        let mut firsts = 0;
+        for w in &multi {
+            if own.peek() == Some(&w) {
+                own.next();
+                firsts += 1;
+            }
+        }
+        assert_eq!(firsts, single.len());
     }
 
     /// The same descriptors give the same vocabulary (seeded), and an empty set none.
