@@ -1109,7 +1109,7 @@ components:
           oneOf:
             - $ref: '#/components/schemas/Retrieval'
             - type: 'null'
-          description: What place recognition did (without a prior); null with a prior.
+          description: What place recognition did (without a prior, or with a prior whose nearest keyframes gave no pose when place recognition within 5 m of it refined); null otherwise.
         position_std_m:
           type: [number, 'null']
           description: The refined pose's uncertainty from the final fit, the camera centre's standard deviation along its least determined direction, metres (null when no pose was fitted).

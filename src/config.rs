@@ -232,6 +232,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_RETRIEVAL_K", default_value_t = 0)]
     pub retrieval_k: usize,
 
+    /// With a prior whose nearest keyframes give no pose: place recognition among the keyframes
+    /// within this many metres of it (0: off).
+    #[arg(long, env = "BIMLOC_PRIOR_FALLBACK_M", default_value_t = 5.0)]
+    pub prior_fallback_m: f64,
+
     /// Shortlist score: this many degrees of viewing-angle difference weigh as much as 1 m.
     #[arg(long, env = "BIMLOC_DEGREES_PER_METRE", default_value_t = 30.0)]
     pub degrees_per_metre: f64,
@@ -381,6 +386,7 @@ impl Default for LocalizeArgs {
         Self {
             top_k: c.top_k,
             retrieval_k: c.retrieval_k,
+            prior_fallback_m: c.prior_fallback_m,
             degrees_per_metre: c.degrees_per_metre,
             max_view_angle_deg: c.max_view_angle_deg,
             min_matches: c.min_matches,
@@ -431,6 +437,7 @@ impl LocalizeArgs {
             resample_photo: self.resample_photo,
             max_position_std_m: self.max_position_std_m.max(0.0),
             places_stop_inliers: self.places_stop_inliers,
+            prior_fallback_m: self.prior_fallback_m.clamp(0.0, 1000.0),
             ..LocalizeConfig::default()
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);

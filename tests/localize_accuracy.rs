@@ -4,7 +4,7 @@
 //! 20 degrees. At least 95 % of the queries must refine to within 5 cm and 1 degree, with each
 //! feature kind (ORB and RootSIFT), guided re-matching included.
 
-use bimloc::geometry::{Intrinsics, Point3};
+use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
 use bimloc::store;
@@ -21,7 +21,15 @@ async fn sift_refined_poses_are_within_5_cm_and_1_degree() {
     refined_poses_are_within_5_cm_and_1_degree(FeatureKind::Sift).await;
 }
 
-async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
+/// The box room's keyframes imported as project "box" with `kind` features, and their index
+/// (the temporary directory holds the database).
+async fn box_room_index(
+    kind: FeatureKind,
+) -> (
+    tempfile::TempDir,
+    BoxRoom,
+    std::sync::Arc<bimloc::localize::ProjectIndex>,
+) {
     let dir = tempfile::tempdir().unwrap();
     let room = BoxRoom::standard(11);
     let keyframe_k = Intrinsics {
@@ -72,6 +80,22 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
         .unwrap();
     assert_eq!(index.kind(), kind);
 
+    (dir, room, index)
+}
+
+/// A photo of the room at `truth` with `k` (400x300), as PNG bytes.
+fn photo_png(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8> {
+    let rendered = room.render(truth, k, 400, 300, 2);
+    let mut png = Vec::new();
+    image::RgbImage::from_raw(400, 300, rendered.rgb)
+        .unwrap()
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    png
+}
+
+async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
+    let (_dir, room, index) = box_room_index(kind).await;
     // Photos: 400x300 with a longer lens than the keyframes, at poses off the keyframe ring.
     let photo_k = Intrinsics {
         fx: 330.0,
@@ -96,12 +120,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
             rng.range(-0.25, 0.25),
             rng.range(-0.1, 0.1),
         );
-        let rendered = room.render(&truth, &photo_k, 400, 300, 2);
-        let mut png = Vec::new();
-        image::RgbImage::from_raw(400, 300, rendered.rgb)
-            .unwrap()
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-            .unwrap();
+        let png = photo_png(&room, &truth, &photo_k);
         let prior = perturb(&truth, &mut rng, 1.0, 20.0);
         let request = Request {
             image: &png,
@@ -146,5 +165,86 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
     assert!(
         good * 100 >= queries * 95,
         "{kind}: only {good} of {queries} queries within 5 cm and 1 degree"
+    );
+}
+
+/// A prior at the right place that faces the other way: the keyframes near it see the wall
+/// behind the camera, so they give no pose, and place recognition among the keyframes within
+/// `prior_fallback_m` of the prior refines the photo. Turned off (0), the same photos do not
+/// refine; and place recognition kept to 5 m of a pose 30 m from every keyframe ranks none.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_prior_facing_away_refines_through_place_recognition_near_it() {
+    let (_dir, room, index) = box_room_index(FeatureKind::Sift).await;
+    let photo_k = Intrinsics {
+        fx: 330.0,
+        fy: 330.0,
+        cx: 199.5,
+        cy: 149.5,
+    };
+    let mut rng = Rng::new(2027);
+    let queries = 10;
+    let (mut fallback, mut off, mut far) = (0, 0, 0);
+    for _ in 0..queries {
+        let position = Point3::new(rng.range(1.5, 4.5), rng.range(1.2, 2.8), 1.6);
+        let yaw = rng.range(0.0, std::f64::consts::TAU);
+        let truth = BoxRoom::look(position, yaw, 0.0, 0.0);
+        let png = photo_png(&room, &truth, &photo_k);
+        let facing_away = BoxRoom::look(position, yaw + std::f64::consts::PI, 0.0, 0.0);
+        let far_away = BoxRoom::look(
+            position + nalgebra::Vector3::new(30.0, 0.0, 0.0),
+            yaw,
+            0.0,
+            0.0,
+        );
+        let ask = |prior: WorldFromCamera, fallback_m: f64| {
+            let request = Request {
+                image: &png,
+                intrinsics: Some(photo_k),
+                prior: Some(prior),
+                options: Options::default(),
+                max_pixels: 50_000_000,
+                model_sha256: None,
+            };
+            let config = LocalizeConfig {
+                prior_fallback_m: fallback_m,
+                ..LocalizeConfig::default()
+            };
+            localize::localize(Some(&index), &request, None, &config)
+                .unwrap()
+                .0
+        };
+        let answer = ask(facing_away, 5.0);
+        let estimate = answer.pose.to_pose();
+        if answer.refined
+            && answer.retrieval.is_some()
+            && estimate.distance_to(&truth) <= 0.05
+            && estimate.angle_to_deg(&truth) <= 1.0
+        {
+            fallback += 1;
+        }
+        off += ask(facing_away, 0.0).refined as usize;
+        // The fallback's own search from 30 m away: nothing is ranked, nothing refines.
+        let decoded = localize::photo::decode(&png, Some(photo_k), 50_000_000).unwrap();
+        let (r, _, report) = localize::refine_anywhere(
+            &index,
+            &decoded,
+            None,
+            Some((&far_away, 5.0)),
+            &LocalizeConfig::default(),
+        );
+        far += (r.pose.is_some() || !report.ranked.is_empty()) as usize;
+    }
+    eprintln!("of {queries}: through the fallback {fallback}, without it {off}, far prior {far}");
+    assert!(
+        fallback >= 8,
+        "only {fallback} of {queries} refined through the fallback"
+    );
+    assert!(
+        off <= 2,
+        "{off} of {queries} refined facing away without the fallback"
+    );
+    assert_eq!(
+        far, 0,
+        "a prior facing away 30 m from every keyframe refined"
     );
 }

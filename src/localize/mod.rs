@@ -141,6 +141,11 @@ pub struct LocalizeConfig {
     /// A place refined with at least this many inliers ends the search: the places after it
     /// are not tried.
     pub places_stop_inliers: usize,
+    /// With a prior whose keyframes give no pose: place recognition among the keyframes within
+    /// this many metres of it, as without a prior (0 turns it off). A tracked pose or an
+    /// earlier fix is near the truth but its nearest keyframes need not be the ones that see
+    /// what the photo sees.
+    pub prior_fallback_m: f64,
 }
 
 impl Default for LocalizeConfig {
@@ -160,6 +165,7 @@ impl Default for LocalizeConfig {
             places: PlacesConfig::default(),
             max_position_std_m: 0.1,
             places_stop_inliers: 60,
+            prior_fallback_m: 5.0,
         }
     }
 }
@@ -327,8 +333,9 @@ pub struct Answer {
     pub space: Option<SpaceRef>,
     pub timings_ms: Timings,
     pub model_sha256: Option<String>,
-    /// Place recognition's account (photos without a prior): what it ranked and which places
-    /// it tried; null with a prior.
+    /// Place recognition's account (photos without a prior, or with one whose keyframes gave no
+    /// pose and the fallback near it refined): what it ranked and which places it tried; null
+    /// otherwise.
     pub retrieval: Option<RetrievalReport>,
     /// The refined pose's uncertainty: the standard deviation of the camera centre along its
     /// least determined direction, metres (from the final fit; null when not refined).
@@ -399,7 +406,7 @@ pub fn candidates<'a>(
     if config.retrieval_k > 0 {
         // The ranked keyframes' own candidates: their matches (when re-ranking used every
         // photo feature) are not computed again.
-        let (ranked, ranked_candidates) = rank_with_candidates(index, photo, config);
+        let (ranked, ranked_candidates) = rank_with_candidates(index, photo, None, config);
         for (k, _) in ranked.into_iter().take(config.retrieval_k) {
             if candidates
                 .iter()
@@ -428,7 +435,7 @@ pub fn rank_places(
     photo: &PhotoFeatures,
     config: &LocalizeConfig,
 ) -> Vec<(usize, f32)> {
-    rank_with_candidates(index, photo, config).0
+    rank_with_candidates(index, photo, None, config).0
 }
 
 /// The vocabulary's candidates by keyframe position (their matches kept).
@@ -438,13 +445,21 @@ type Ranked<'a> = Vec<(usize, Candidate<'a>)>;
 fn rank_with_candidates<'a>(
     index: &'a ProjectIndex,
     photo: &PhotoFeatures,
+    within: Option<(&WorldFromCamera, f64)>,
     config: &LocalizeConfig,
 ) -> (Vec<(usize, f32)>, Ranked<'a>) {
-    let scores = index
+    let mut scores = index
         .places
         .as_ref()
         .map(|p| p.scores(&photo.set))
         .unwrap_or_default();
+    if let Some((centre, radius_m)) = within {
+        for (score, kf) in scores.iter_mut().zip(&index.keyframes) {
+            if kf.world_from_camera.distance_to(centre) > radius_m {
+                *score = 0.0;
+            }
+        }
+    }
     let shortlisted: Ranked<'a> = vocabulary::ranked(&scores, config.places.candidates)
         .iter()
         .map(|&(k, _)| {
@@ -494,10 +509,14 @@ fn rank_with_candidates<'a>(
 /// comparable support are refused (`ambiguous_place`): a building repeats its rooms.
 /// Also returns the coarse pose the answer falls back to (PoseNet's, else the pose of the first
 /// ranked keyframe) and what retrieval did.
+///
+/// `within` (a pose and a radius) keeps place recognition to the keyframes that near it: a
+/// prior's fallback.
 pub fn refine_anywhere(
     index: &ProjectIndex,
     photo: &Photo,
     posenet: Option<&WorldFromCamera>,
+    within: Option<(&WorldFromCamera, f64)>,
     config: &LocalizeConfig,
 ) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
     let mut report = RetrievalReport::default();
@@ -518,7 +537,7 @@ pub fn refine_anywhere(
     };
     let features_ms = ms(started);
     let started = Instant::now();
-    let (ranked, shortlisted) = rank_with_candidates(index, &resampled, config);
+    let (ranked, shortlisted) = rank_with_candidates(index, &resampled, within, config);
     let mut found: Vec<(places::Place, &'static str)> =
         places::group(index, &ranked, &config.places)
             .into_iter()
@@ -739,12 +758,29 @@ pub fn localize(
         (true, None) => (Refinement::failed("no_keyframes"), posenet_pose, None),
         (true, Some(index)) if anywhere => {
             let (r, coarse, report) =
-                refine_anywhere(index, &photo, posenet_pose.as_ref(), &config);
+                refine_anywhere(index, &photo, posenet_pose.as_ref(), None, &config);
             (r, coarse, Some(report))
         }
         (true, Some(index)) => {
             let coarse = posenet_pose.expect("a prior or PoseNet's pose");
-            (refine(index, &photo, &coarse, &config), Some(coarse), None)
+            let near = refine(index, &photo, &coarse, &config);
+            // The prior's own keyframes gave no pose: place recognition near it.
+            if near.pose.is_none()
+                && coarse_source == CoarseSource::Prior
+                && has_places
+                && config.prior_fallback_m > 0.0
+                && retrieval_k != Some(0)
+            {
+                let within = Some((&coarse, config.prior_fallback_m));
+                let (r, _, report) = refine_anywhere(index, &photo, None, within, &config);
+                if r.pose.is_some() {
+                    (r, Some(coarse), Some(report))
+                } else {
+                    (near, Some(coarse), None)
+                }
+            } else {
+                (near, Some(coarse), None)
+            }
         }
     };
     // Without a prior and a model, a photo that shares no visual word with any keyframe.
