@@ -10,7 +10,9 @@ prior pose (an app's last fix):
    and kept in memory, each with its 3D point lifted from the depth image
    (X = R * (depth * K^-1 [u v 1]) + C);
 3. the 6 keyframes nearest the prior by (distance in m + angle in deg / 30), among those whose
-   forward axis is within 100 deg of the prior's;
+   forward axis is within 100 deg of the prior's; without a prior, the 6 keyframes with the
+   most ratio-test matches (step 4) of every keyframe in the set (exhaustive: what a script
+   without a learned global descriptor can do; seconds a photo on a large set);
 4. brute-force 2-NN matching (cv2.BFMatcher, NORM_HAMMING for ORB, NORM_L2 for RootSIFT) of the
    photo against each of them, ratio test 0.8, the surviving 2D-3D correspondences pooled;
 5. poselib.estimate_absolute_pose (a 'PINHOLE' camera, max_reproj_error 3 px of the original
@@ -21,7 +23,8 @@ Poses are world_from_camera in OpenCV camera axes (+x right, +y down, +z forward
 (qw, qx, qy, qz), as in the service's API; the answer has the fields of the service's localize
 answer that the benchmarks read (`pose`, `refined`, `reason`, `coarse_pose`, `inliers`,
 `correspondences`, `keyframes`, `intrinsics`, `timings_ms`). Not refined, the answer's pose is the
-prior, as the service answers its coarse pose.
+prior (without one: the pose of the keyframe with the most matches), as the service answers its
+coarse pose.
 
     from localize import localize
     answer = localize("demo/keyframes", open("photo.jpg", "rb").read(),
@@ -74,6 +77,24 @@ def pose_json(position, q):
         "position": dict(zip("xyz", (float(v) for v in position), strict=True)),
         "orientation": dict(zip(("qw", "qx", "qy", "qz"), (float(v) for v in q), strict=True)),
     }
+
+
+def matrix_to_quat(r):
+    """The quaternion (qw, qx, qy, qz) of rotation matrix ``r`` (Shepperd's method)."""
+    r = np.asarray(r, dtype=np.float64)
+    trace = np.trace(r)
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        return [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    i = int(np.argmax(np.diag(r)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+    q = [0.0, 0.0, 0.0, 0.0]
+    q[0] = (r[k, j] - r[j, k]) / s
+    q[1 + i] = 0.25 * s
+    q[1 + j] = (r[j, i] + r[i, j]) / s
+    q[1 + k] = (r[k, i] + r[i, k]) / s
+    return q
 
 
 def pose_of(pose):
@@ -233,7 +254,8 @@ def localize(keyframes, image, intrinsics, prior, kind="orb"):
     """Localizes one photo. ``keyframes``: a dataset directory (its features are extracted on
     first use, then cached) or a KeyframeSet; ``image``: encoded bytes, a path or an array;
     ``intrinsics``: {fx, fy, cx, cy} of the photo as given (None: 1.2 x the longer side);
-    ``prior``: an API pose dict (world_from_camera). Returns the answer dict (see the module's docstring)."""
+    ``prior``: an API pose dict (world_from_camera), or None (every keyframe is matched). Returns
+    the answer dict (see the module's docstring)."""
     kf = keyframes if isinstance(keyframes, KeyframeSet) else keyframe_set(keyframes, kind)
     kind = kf.kind
     timings = {"decode": 0.0, "coarse": 0.0, "features": 0.0, "matching": 0.0, "pnp": 0.0}
@@ -251,34 +273,48 @@ def localize(keyframes, image, intrinsics, prior, kind="orb"):
     uv, descriptors = features(extractor(kind), kind, gray)
     timings["features"] = _ms(t)
 
-    t = time.perf_counter()
-    prior_position, prior_rotation = pose_of(prior)
-    shortlist = kf.nearest(prior_position, prior_rotation)
     bf = matcher(kind)
+
+    def ratio_matches(frame):
+        if len(descriptors) < 2 or len(frame.descriptors) < 2:
+            return []
+        return [
+            m[0]
+            for m in bf.knnMatch(descriptors, frame.descriptors, k=2)
+            if len(m) == 2 and m[0].distance < RATIO * m[1].distance
+        ]
+
+    t = time.perf_counter()
+    matched = {}
+    if prior is not None:
+        prior_position, prior_rotation = pose_of(prior)
+        shortlist = kf.nearest(prior_position, prior_rotation)
+        coarse, source = prior, "prior"
+    else:
+        for i, frame in enumerate(kf.keyframes):
+            matched[i] = ratio_matches(frame)
+        shortlist = sorted(matched, key=lambda i: (-len(matched[i]), i))[:TOP_K]
+        best = kf.keyframes[shortlist[0]] if shortlist else None
+        coarse = pose_json(best.position, matrix_to_quat(best.rotation)) if best else None
+        source = "exhaustive"
+        timings["coarse"] = _ms(t)
+    t = time.perf_counter()
     photo_uv, world, used = [], [], []
-    if len(descriptors) >= 2:
-        for i in shortlist:
-            frame = kf.keyframes[i]
-            if len(frame.descriptors) < 2:
-                used.append({"name": frame.name, "matches": 0})
-                continue
-            pairs = [
-                m[0]
-                for m in bf.knnMatch(descriptors, frame.descriptors, k=2)
-                if len(m) == 2 and m[0].distance < RATIO * m[1].distance
-            ]
-            photo_uv += [uv[m.queryIdx] for m in pairs]
-            world += [frame.points[m.trainIdx] for m in pairs]
-            used.append({"name": frame.name, "matches": len(pairs)})
+    for i in shortlist:
+        frame = kf.keyframes[i]
+        pairs = matched[i] if i in matched else ratio_matches(frame)
+        photo_uv += [uv[m.queryIdx] for m in pairs]
+        world += [frame.points[m.trainIdx] for m in pairs]
+        used.append({"name": frame.name, "matches": len(pairs)})
     timings["matching"] = _ms(t)
 
     answer = {
-        "pose": prior,
+        "pose": coarse,
         "frame": "world_from_camera",
         "refined": False,
         "reason": None,
-        "coarse_pose": prior,
-        "coarse_source": "prior",
+        "coarse_pose": coarse,
+        "coarse_source": source,
         "inliers": 0,
         "inlier_ratio": 0.0,
         "correspondences": len(world),

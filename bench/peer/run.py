@@ -68,7 +68,11 @@ def run(args):
     rows, times = [], []
     for rep in range(args.repeats):
         for q in queries + controls:
-            prior = seeded_prior(q["truth"], q["name"], args.prior_m, args.prior_deg, args.prior_seed)
+            prior = (
+                None
+                if args.prior_m is None
+                else seeded_prior(q["truth"], q["name"], args.prior_m, args.prior_deg, args.prior_seed)
+            )
             data = q["image"].read_bytes()
             started = time.perf_counter()
             answer = localize(keyframes, data, q["intrinsics"], prior)
@@ -119,7 +123,9 @@ def run(args):
             "poselib": getattr(poselib, "__version__", None),
             "numpy": np.__version__,
         },
-        "prior": {"metres": args.prior_m, "degrees": args.prior_deg, "seed": args.prior_seed},
+        "prior": None
+        if args.prior_m is None
+        else {"metres": args.prior_m, "degrees": args.prior_deg, "seed": args.prior_seed},
         "features": args.features,
         "keyframes": {
             "dataset": str(args.keyframes),
@@ -142,17 +148,19 @@ def run(args):
 
 def table(result):
     prior = result["prior"]
+    said = "none (every keyframe matched)" if prior is None else f"{prior['metres']:g} m / {prior['degrees']:g} deg (seed {prior['seed']})"
+    coarse = "coarse (the keyframe with the most matches)" if prior is None else f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)"
     load = result["machine"]["load_avg"]
     kf = result["keyframes"]
     ms = result["timings_ms_median"]
     return "\n".join(
         [
             f"peer {result['name']}: {result['queries']['count']} queries, {kf['count']} keyframes,"
-            f" features {result['features']}, prior {prior['metres']:g} m / {prior['degrees']:g} deg"
-            f" (seed {prior['seed']}); load {load[0]:.2f} on {result['machine']['nproc']} cores",
+            f" features {result['features']}, prior {said};"
+            f" load {load[0]:.2f} on {result['machine']['nproc']} cores",
             f"keyframe features: {kf['features_with_depth']} with depth,"
             f" loaded in {kf['load_seconds']:.1f} s",
-            *summary_lines(result, f"coarse (prior {prior['metres']:g} m / {prior['degrees']:g} deg off)"),
+            *summary_lines(result, coarse),
             "median ms: " + ", ".join(f"{st} {ms[st]:.1f}" for st in STAGES if ms[st] is not None),
             *(
                 f"control {c['name']} (a keyframe as the photo): refined {c['refined']},"
@@ -167,8 +175,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--keyframes", type=Path, required=True, help="keyframe dataset directory (format v1)")
     p.add_argument("--queries", type=Path, required=True, help="query dataset directory (role queries)")
-    p.add_argument("--prior-m", type=float, required=True, help="prior this many metres off the true pose")
-    p.add_argument("--prior-deg", type=float, required=True, help="... and this many degrees off")
+    p.add_argument("--prior-m", type=float, help="prior this many metres off the true pose (none: no prior)")
+    p.add_argument("--prior-deg", type=float, default=10.0, help="... and this many degrees off")
     p.add_argument("--prior-seed", type=int, default=0, help="seed of the priors' directions and axes")
     p.add_argument("--features", choices=KINDS, default="orb")
     p.add_argument("--name", help="results name (default: the queries' parent folder name and the kind)")

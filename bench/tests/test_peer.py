@@ -116,3 +116,17 @@ def test_run_reports_the_accuracy_summary(tmp_path):
     assert set(result["timings_ms_median"]) == {"decode_features", "matching", "pnp", "total"}
     assert len(result["machine"]["load_avg"]) == 3 and result["machine"]["nproc"] >= 1
     assert "false accepts" in done.stdout
+
+
+def test_without_a_prior_every_keyframe_is_matched(tmp_path):
+    """No prior: the keyframes with the most ratio-test matches of the whole set are the ones
+    used, so a keyframe sent as the photo refines to its own pose and was ranked first itself."""
+    keyframes = _subset(tmp_path, 8)
+    photo = read_controls(keyframes, 1)[0]
+    answer = peer.localize(keyframes, photo["image"].read_bytes(), photo["intrinsics"], None, kind="sift")
+    assert answer["coarse_source"] == "exhaustive"
+    assert answer["keyframes"][0]["name"] == photo["name"], answer["keyframes"]
+    assert answer["refined"], (answer["reason"], answer["inliers"])
+    dp, dr = pose_error(answer, photo["truth"])
+    assert dp < TRUTH_M and dr < TRUTH_DEG
+    assert pose_error({"pose": answer["coarse_pose"]}, photo["truth"]) == pytest.approx((0.0, 0.0), abs=1e-6)
