@@ -427,8 +427,20 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let names: &[&str] = if std::env::var_os("BENCH_RATIO_ALL").is_some() {
         &["tfidf", "service", "ratio_all"]
     } else {
-        &["tfidf", "service"]
+        &["tfidf", "service", "signatures"]
     };
+    // The vocabulary's 100 best re-ranked by distinct signature agreements (no descriptor
+    // matching): within BENCH_SIG_BITS bits, BENCH_SIG_MARGIN bits nearer than the second.
+    let env_u32 = |name: &str, default: u32| {
+        std::env::var(name)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let (sig_bits, sig_margin) = (
+        env_u32("BENCH_SIG_BITS", 16),
+        env_u32("BENCH_SIG_MARGIN", 4),
+    );
     let mut methods: Vec<(&str, Vec<usize>, Vec<f64>)> = names
         .iter()
         .map(|n| (*n, vec![0; cutoffs.len()], Vec::new()))
@@ -479,6 +491,21 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
                     .into_iter()
                     .map(|(k, _)| k)
                     .collect(),
+                "signatures" => {
+                    let p = index.places.as_ref().expect("a vocabulary");
+                    let first: Vec<(usize, f32)> = p.rank(&photo.set, config.places.candidates);
+                    let keys: Vec<usize> = first.iter().map(|&(k, _)| k).collect();
+                    let counts = p.distinct_agreements(&photo.set, &keys, sig_bits, sig_margin);
+                    let mut order: Vec<(usize, u32, f32)> = first
+                        .iter()
+                        .zip(&counts)
+                        .map(|(&(k, s), &c)| (k, c, s))
+                        .collect();
+                    order.sort_by(|a, b| {
+                        b.1.cmp(&a.1).then(b.2.total_cmp(&a.2)).then(a.0.cmp(&b.0))
+                    });
+                    order.into_iter().map(|(k, _, _)| k).collect()
+                }
                 _ => by_ratio((0..index.keyframes.len()).collect())
                     .into_iter()
                     .take(50)

@@ -259,6 +259,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 100)]
     pub places_candidates: usize,
 
+    /// Place recognition: of the candidates, only this many (the best by distinct signature
+    /// agreements) are re-ranked by matching (0: all).
+    #[arg(long, env = "BIMLOC_PLACES_RERANKED", default_value_t = 50)]
+    pub places_reranked: usize,
+
     /// Place recognition: the photo's strongest features that re-rank the candidates.
     #[arg(long, env = "BIMLOC_PLACES_RANK_FEATURES", default_value_t = 500)]
     pub places_rank_features: usize,
@@ -392,6 +397,7 @@ impl Default for LocalizeArgs {
             min_matches: c.min_matches,
             max_position_std_m: c.max_position_std_m,
             places_candidates: c.places.candidates,
+            places_reranked: c.places.reranked,
             places_rank_features: c.places.rank_features,
             places_tried: c.places.tried,
             places_stop_inliers: c.places_stop_inliers,
@@ -441,6 +447,7 @@ impl LocalizeArgs {
             ..LocalizeConfig::default()
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);
+        c.places.reranked = self.places_reranked.min(c.places.candidates);
         c.places.tried = self.places_tried.clamp(1, 20);
         c.places.rank_features = self.places_rank_features.max(50);
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);

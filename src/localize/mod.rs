@@ -425,11 +425,11 @@ pub fn candidates<'a>(
 /// Place recognition's ranking for the photo's features: the vocabulary's best
 /// `places.candidates` keyframes (Hamming-embedded inverted file, [`vocabulary`]), re-ranked by
 /// their ratio-test matches with the photo (the vocabulary's score breaks ties), with the match
-/// counts. Measured on three buildings (docs/benchmarks.md): the vocabulary alone put a keyframe
-/// within 2 m / 45 deg first for 30-31 % of the Institute's and the Duplex's photos (plain TF-IDF:
-/// 5 and 25 %), re-ranked 56-83 % on three buildings. The re-ranking matches the photo's `places.rank_features`
-/// strongest features only (when it has more, their matches are not the place's: those use
-/// every feature).
+/// counts. Measured (docs/benchmarks.md): the vocabulary alone put a keyframe within 2 m /
+/// 45 deg first for 30-31 % of the Institute's and the Duplex's photos (plain TF-IDF: 5 and
+/// 25 %), re-ranked 56-83 % on three buildings. The re-ranking matches the photo's
+/// `places.rank_features` strongest features only (when it has more, their matches are not the
+/// place's: those use every feature).
 pub fn rank_places(
     index: &ProjectIndex,
     photo: &PhotoFeatures,
@@ -460,7 +460,33 @@ fn rank_with_candidates<'a>(
             }
         }
     }
-    let shortlisted: Ranked<'a> = vocabulary::ranked(&scores, config.places.candidates)
+    let mut first = vocabulary::ranked(&scores, config.places.candidates);
+    // Only the best by distinct signature agreements are matched (0: all of them).
+    let reranked = config.places.reranked;
+    if reranked > 0
+        && first.len() > reranked
+        && let Some(p) = index.places.as_ref()
+    {
+        let keys: Vec<usize> = first.iter().map(|&(k, _)| k).collect();
+        let counts = p.distinct_agreements(
+            &photo.set,
+            &keys,
+            vocabulary::DISTINCT_BITS,
+            vocabulary::DISTINCT_MARGIN,
+        );
+        let mut order: Vec<(usize, f32, u32)> = first
+            .iter()
+            .zip(&counts)
+            .map(|(&(k, s), &c)| (k, s, c))
+            .collect();
+        order.sort_by(|a, b| b.2.cmp(&a.2).then(b.1.total_cmp(&a.1)).then(a.0.cmp(&b.0)));
+        first = order
+            .into_iter()
+            .take(reranked)
+            .map(|(k, s, _)| (k, s))
+            .collect();
+    }
+    let shortlisted: Ranked<'a> = first
         .iter()
         .map(|&(k, _)| {
             (
@@ -510,8 +536,8 @@ fn rank_with_candidates<'a>(
 /// Also returns the coarse pose the answer falls back to (PoseNet's, else the pose of the first
 /// ranked keyframe) and what retrieval did.
 ///
-/// `within` (a pose and a radius) keeps place recognition to the keyframes that near it: a
-/// prior's fallback.
+/// `within` (a pose and a radius) keeps place recognition to the keyframes within the radius of
+/// the pose: a prior's fallback.
 pub fn refine_anywhere(
     index: &ProjectIndex,
     photo: &Photo,

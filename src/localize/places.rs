@@ -19,6 +19,10 @@ use super::index::ProjectIndex;
 pub struct PlacesConfig {
     /// Keyframes ranked by the vocabulary that are grouped into places.
     pub candidates: usize,
+    /// Of the candidates, the best by distinct signature agreements
+    /// ([`super::vocabulary::InvertedFile::distinct_agreements`]) that are re-ranked by
+    /// matching, and grouped (0: every candidate).
+    pub reranked: usize,
     /// The photo's strongest features (by detector response) that re-rank the vocabulary's
     /// candidates, at most (the place's own matching uses them all).
     pub rank_features: usize,
@@ -38,6 +42,7 @@ impl Default for PlacesConfig {
     fn default() -> Self {
         Self {
             candidates: 100,
+            reranked: 50,
             rank_features: 500,
             max_members: 6,
             neighbours: 6,

@@ -563,6 +563,10 @@ pub const AGREE_BITS: u32 = 24;
 /// three (`docs/benchmarks.md`).
 pub const QUERY_ASSIGNMENTS: usize = 3;
 pub const QUERY_ASSIGNMENT_RATIO: f32 = 1.2;
+/// A distinct agreement ([`InvertedFile::distinct_agreements`]): the nearest signature of the
+/// word within this many bits, the second nearest [`DISTINCT_MARGIN`] bits farther at least.
+pub const DISTINCT_BITS: u32 = 16;
+pub const DISTINCT_MARGIN: u32 = 4;
 /// Width of an agreement's weight `exp(-(bits / sigma)^2)`, bits.
 const AGREE_SIGMA: f32 = 16.0;
 
@@ -736,6 +740,60 @@ impl InvertedFile {
         scores
     }
 
+    /// Per keyframe of `keyframes` (positions, any order): how many of the photo's descriptors
+    /// (`words`, `signatures`; one photo descriptor under several words counts once per word)
+    /// have, among the keyframe's descriptors of the same word, a nearest signature within
+    /// `bits` whose second nearest is at least `margin` bits farther (none counts as 65): a
+    /// ratio test in signature space, within the word.
+    pub fn distinct_agreements(
+        &self,
+        words: &[u32],
+        signatures: &[u64],
+        keyframes: &[usize],
+        bits: u32,
+        margin: u32,
+    ) -> Vec<u32> {
+        let mut slot = vec![u32::MAX; self.inverse_length.len()];
+        for (i, &k) in keyframes.iter().enumerate() {
+            slot[k] = i as u32;
+        }
+        let mut counts = vec![0u32; keyframes.len()];
+        let mut finish = |k: u32, best: u32, second: u32| {
+            if k != u32::MAX
+                && slot[k as usize] != u32::MAX
+                && best <= bits
+                && second >= best + margin
+            {
+                counts[slot[k as usize] as usize] += 1;
+            }
+        };
+        for (&w, &sig) in words.iter().zip(signatures) {
+            let w = w as usize;
+            if w + 1 >= self.starts.len() {
+                continue;
+            }
+            let range = self.starts[w] as usize..self.starts[w + 1] as usize;
+            let (mut current, mut best, mut second) = (u32::MAX, 65u32, 65u32);
+            for (&k, &s) in self.keyframe_of[range.clone()]
+                .iter()
+                .zip(&self.signature[range])
+            {
+                if k != current {
+                    finish(current, best, second);
+                    (current, best, second) = (k, 65, 65);
+                }
+                let h = (sig ^ s).count_ones();
+                if h < best {
+                    (best, second) = (h, best);
+                } else if h < second {
+                    second = h;
+                }
+            }
+            finish(current, best, second);
+        }
+        counts
+    }
+
     /// About how many bytes it holds.
     pub fn approx_bytes(&self) -> usize {
         (self.idf.len() + self.starts.len() + self.inverse_length.len()) * 4
@@ -772,6 +830,21 @@ impl PlaceIndex {
     /// The `k` best keyframe positions for the photo's descriptors with their scores.
     pub fn rank(&self, photo: &MatchSet, k: usize) -> Vec<(usize, f32)> {
         ranked(&self.scores(photo), k)
+    }
+
+    /// [`InvertedFile::distinct_agreements`] of the photo's descriptors with `keyframes`.
+    pub fn distinct_agreements(
+        &self,
+        photo: &MatchSet,
+        keyframes: &[usize],
+        bits: u32,
+        margin: u32,
+    ) -> Vec<u32> {
+        let (words, signatures) =
+            self.vocabulary
+                .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO);
+        self.inverted
+            .distinct_agreements(&words, &signatures, keyframes, bits, margin)
     }
 
     pub fn approx_bytes(&self) -> usize {
@@ -903,10 +976,17 @@ mod tests {
         assert!(shared > 100, "{shared} of 400 words shared");
         let index = PlaceIndex::new(vocabulary, &embedded);
         let photo: Vec<SiftDescriptor> = raw[a].iter().map(|d| vary(&mut rng, d, 1)).collect();
-        let ranked = index.rank(&MatchSet::Sift(RootSift::new(&photo)), 3);
+        let photo = MatchSet::Sift(RootSift::new(&photo));
+        let ranked = index.rank(&photo, 3);
         assert_eq!(ranked[0].0, a, "{ranked:?}");
         assert_eq!(ranked[1].0, b, "{ranked:?}");
         assert!(ranked[0].1 > 1.5 * ranked[1].1, "{ranked:?}");
+        // Distinct agreements, in the order asked: the seen keyframe has the most, its twin
+        // fewer (16 bits are coarser than the weighted score: it is a filter, not the ranking),
+        // an unrelated keyframe hardly any.
+        let counts = index.distinct_agreements(&photo, &[b, 3, a], DISTINCT_BITS, DISTINCT_MARGIN);
+        assert!(counts[2] > 200 && counts[2] > counts[0], "{counts:?}");
+        assert!(counts[1] * 10 < counts[2], "{counts:?}");
     }
 
     /// Multiple assignment files each photo descriptor under its own word first, and under at
