@@ -261,7 +261,7 @@ pub struct LocalizeArgs {
 
     /// Place recognition: of the candidates, only this many (the best by distinct signature
     /// agreements) are re-ranked by matching (0: all).
-    #[arg(long, env = "BIMLOC_PLACES_RERANKED", default_value_t = 50)]
+    #[arg(long, env = "BIMLOC_PLACES_RERANKED", default_value_t = 0)]
     pub places_reranked: usize,
 
     /// Place recognition: the photo's strongest features that re-rank the candidates.

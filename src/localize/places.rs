@@ -21,7 +21,9 @@ pub struct PlacesConfig {
     pub candidates: usize,
     /// Of the candidates, the best by distinct signature agreements
     /// ([`super::vocabulary::InvertedFile::distinct_agreements`]) that are re-ranked by
-    /// matching, and grouped (0: every candidate).
+    /// matching, and grouped (0, the default: every candidate). 50 kept the place recall of
+    /// three buildings' photos at about half the re-ranking's cost, but one Institute photo of
+    /// 20 that refined through its second place no longer did (docs/benchmarks.md).
     pub reranked: usize,
     /// The photo's strongest features (by detector response) that re-rank the vocabulary's
     /// candidates, at most (the place's own matching uses them all).
@@ -42,7 +44,7 @@ impl Default for PlacesConfig {
     fn default() -> Self {
         Self {
             candidates: 100,
-            reranked: 50,
+            reranked: 0,
             rank_features: 500,
             max_members: 6,
             neighbours: 6,
