@@ -360,18 +360,43 @@ pub fn refine(
     if index.keyframes.is_empty() {
         return Refinement::failed("no_keyframes");
     }
+    match photo_features(index, photo, config) {
+        Ok((resampled, features_ms)) => {
+            refine_features(index, photo, &resampled, features_ms, coarse, config)
+        }
+        Err(failed) => failed,
+    }
+}
+
+/// The photo's features for matching ([`PhotoFeatures::extract`]) and the milliseconds they
+/// took, or the refinement that failed without them.
+fn photo_features(
+    index: &ProjectIndex,
+    photo: &Photo,
+    config: &LocalizeConfig,
+) -> Result<(PhotoFeatures, f64), Refinement> {
     let started = Instant::now();
-    let resampled = match PhotoFeatures::extract(index, photo, config) {
-        Ok(f) => f,
+    match PhotoFeatures::extract(index, photo, config) {
+        Ok(f) => Ok((f, ms(started))),
         Err(e) => {
             tracing::warn!(error = %e, "feature extraction failed on the photo");
-            return Refinement::failed("features_failed");
+            Err(Refinement::failed("features_failed"))
         }
-    };
-    let features_ms = ms(started);
+    }
+}
+
+/// [`refine`] with the photo's features extracted.
+fn refine_features(
+    index: &ProjectIndex,
+    photo: &Photo,
+    resampled: &PhotoFeatures,
+    features_ms: f64,
+    coarse: &WorldFromCamera,
+    config: &LocalizeConfig,
+) -> Refinement {
     let started = Instant::now();
-    let candidates = candidates(index, &resampled, coarse, config);
-    let first = correspondences::match_keyframes(&resampled, &candidates, config);
+    let candidates = candidates(index, resampled, coarse, config);
+    let first = correspondences::match_keyframes(resampled, &candidates, config);
     let matching_ms = ms(started);
     // The full-resolution features (for guided re-matching of SIFT sets) only once a first pose
     // is found: a photo that will not localize does not pay for them. OpenCV's SIFT uses both
@@ -383,7 +408,7 @@ pub fn refine(
             })
             .ok()
     };
-    let mut result = solve::solve(index, &resampled, full, candidates, first, config);
+    let mut result = solve::solve(index, resampled, full, candidates, first, config);
     result.features_ms += features_ms;
     result.matching_ms = matching_ms;
     result
@@ -545,23 +570,35 @@ pub fn refine_anywhere(
     within: Option<(&WorldFromCamera, f64)>,
     config: &LocalizeConfig,
 ) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
-    let mut report = RetrievalReport::default();
     if index.keyframes.is_empty() {
+        let report = RetrievalReport::default();
         return (Refinement::failed("no_keyframes"), posenet.copied(), report);
     }
-    let started = Instant::now();
-    let resampled = match PhotoFeatures::extract(index, photo, config) {
-        Ok(f) => f,
-        Err(e) => {
-            tracing::warn!(error = %e, "feature extraction failed on the photo");
-            return (
-                Refinement::failed("features_failed"),
-                posenet.copied(),
-                report,
-            );
-        }
-    };
-    let features_ms = ms(started);
+    match photo_features(index, photo, config) {
+        Ok((resampled, features_ms)) => refine_anywhere_features(
+            index,
+            photo,
+            &resampled,
+            features_ms,
+            posenet,
+            within,
+            config,
+        ),
+        Err(failed) => (failed, posenet.copied(), RetrievalReport::default()),
+    }
+}
+
+/// [`refine_anywhere`] with the photo's features extracted.
+fn refine_anywhere_features(
+    index: &ProjectIndex,
+    photo: &Photo,
+    resampled: &PhotoFeatures,
+    features_ms: f64,
+    posenet: Option<&WorldFromCamera>,
+    within: Option<(&WorldFromCamera, f64)>,
+    config: &LocalizeConfig,
+) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
+    let mut report = RetrievalReport::default();
     let started = Instant::now();
     let (ranked, shortlisted) = rank_with_candidates(index, &resampled, within, config);
     let mut found: Vec<(places::Place, &'static str)> =
@@ -789,23 +826,46 @@ pub fn localize(
         }
         (true, Some(index)) => {
             let coarse = posenet_pose.expect("a prior or PoseNet's pose");
-            let near = refine(index, &photo, &coarse, &config);
-            // The prior's own keyframes gave no pose: place recognition near it.
-            if near.pose.is_none()
-                && coarse_source == CoarseSource::Prior
+            let fallback = coarse_source == CoarseSource::Prior
                 && has_places
                 && config.prior_fallback_m > 0.0
-                && retrieval_k != Some(0)
-            {
-                let within = Some((&coarse, config.prior_fallback_m));
-                let (r, _, report) = refine_anywhere(index, &photo, None, within, &config);
-                if r.pose.is_some() {
-                    (r, Some(coarse), Some(report))
-                } else {
-                    (near, Some(coarse), None)
-                }
+                && retrieval_k != Some(0);
+            if !fallback || index.keyframes.is_empty() {
+                (refine(index, &photo, &coarse, &config), Some(coarse), None)
             } else {
-                (near, Some(coarse), None)
+                match photo_features(index, &photo, &config) {
+                    Err(failed) => (failed, Some(coarse), None),
+                    Ok((resampled, features_ms)) => {
+                        let near = refine_features(
+                            index,
+                            &photo,
+                            &resampled,
+                            features_ms,
+                            &coarse,
+                            &config,
+                        );
+                        // The prior's own keyframes gave no pose: place recognition near it,
+                        // with the same photo features.
+                        let within = Some((&coarse, config.prior_fallback_m));
+                        let anywhere = near.pose.is_none().then(|| {
+                            refine_anywhere_features(
+                                index,
+                                &photo,
+                                &resampled,
+                                features_ms,
+                                None,
+                                within,
+                                &config,
+                            )
+                        });
+                        match anywhere {
+                            Some((r, _, report)) if r.pose.is_some() => {
+                                (r, Some(coarse), Some(report))
+                            }
+                            _ => (near, Some(coarse), None),
+                        }
+                    }
+                }
             }
         }
     };
