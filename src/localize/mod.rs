@@ -364,23 +364,23 @@ pub fn refine(
         Ok((resampled, features_ms)) => {
             refine_features(index, photo, &resampled, features_ms, coarse, config)
         }
-        Err(failed) => failed,
+        Err(reason) => Refinement::failed(reason),
     }
 }
 
 /// The photo's features for matching ([`PhotoFeatures::extract`]) and the milliseconds they
-/// took, or the refinement that failed without them.
+/// took, or the reason a refinement without them fails.
 fn photo_features(
     index: &ProjectIndex,
     photo: &Photo,
     config: &LocalizeConfig,
-) -> Result<(PhotoFeatures, f64), Refinement> {
+) -> Result<(PhotoFeatures, f64), &'static str> {
     let started = Instant::now();
     match PhotoFeatures::extract(index, photo, config) {
         Ok(f) => Ok((f, ms(started))),
         Err(e) => {
             tracing::warn!(error = %e, "feature extraction failed on the photo");
-            Err(Refinement::failed("features_failed"))
+            Err("features_failed")
         }
     }
 }
@@ -584,7 +584,11 @@ pub fn refine_anywhere(
             within,
             config,
         ),
-        Err(failed) => (failed, posenet.copied(), RetrievalReport::default()),
+        Err(reason) => (
+            Refinement::failed(reason),
+            posenet.copied(),
+            RetrievalReport::default(),
+        ),
     }
 }
 
@@ -600,7 +604,7 @@ fn refine_anywhere_features(
 ) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
     let mut report = RetrievalReport::default();
     let started = Instant::now();
-    let (ranked, shortlisted) = rank_with_candidates(index, &resampled, within, config);
+    let (ranked, shortlisted) = rank_with_candidates(index, resampled, within, config);
     let mut found: Vec<(places::Place, &'static str)> =
         places::group(index, &ranked, &config.places)
             .into_iter()
@@ -685,9 +689,9 @@ fn refine_anywhere_features(
                 kind,
             );
         }
-        let first = correspondences::match_keyframes(&resampled, &candidates, config);
+        let first = correspondences::match_keyframes(resampled, &candidates, config);
         totals.matching_ms += ms(started);
-        let result = solve::solve(index, &resampled, full_features, candidates, first, config);
+        let result = solve::solve(index, resampled, full_features, candidates, first, config);
         totals.features_ms += result.features_ms;
         totals.pnp_ms += result.pnp_ms;
         totals.guided_ms += result.guided_ms;
@@ -834,7 +838,7 @@ pub fn localize(
                 (refine(index, &photo, &coarse, &config), Some(coarse), None)
             } else {
                 match photo_features(index, &photo, &config) {
-                    Err(failed) => (failed, Some(coarse), None),
+                    Err(reason) => (Refinement::failed(reason), Some(coarse), None),
                     Ok((resampled, features_ms)) => {
                         let near = refine_features(
                             index,
