@@ -493,9 +493,11 @@ async fn places(args: &[String]) -> anyhow::Result<serde_json::Value> {
                     .collect(),
                 "signatures" => {
                     let p = index.places.as_ref().expect("a vocabulary");
-                    let first: Vec<(usize, f32)> = p.rank(&photo.set, config.places.candidates);
+                    let words = p.embed(&photo.set);
+                    let first =
+                        localize::vocabulary::ranked(&p.scores(&words), config.places.candidates);
                     let keys: Vec<usize> = first.iter().map(|&(k, _)| k).collect();
-                    let counts = p.distinct_agreements(&photo.set, &keys, sig_bits, sig_margin);
+                    let counts = p.distinct_agreements(&words, &keys, sig_bits, sig_margin);
                     let mut order: Vec<(usize, u32, f32)> = first
                         .iter()
                         .zip(&counts)

@@ -83,6 +83,14 @@ async fn box_room_index(
     (dir, room, index)
 }
 
+/// The photos' camera: 400x300 with a longer lens than the keyframes'.
+const PHOTO_K: Intrinsics = Intrinsics {
+    fx: 330.0,
+    fy: 330.0,
+    cx: 199.5,
+    cy: 149.5,
+};
+
 /// A photo of the room at `truth` with `k` (400x300), as PNG bytes.
 fn photo_png(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8> {
     let rendered = room.render(truth, k, 400, 300, 2);
@@ -96,13 +104,8 @@ fn photo_png(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8>
 
 async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
     let (_dir, room, index) = box_room_index(kind).await;
-    // Photos: 400x300 with a longer lens than the keyframes, at poses off the keyframe ring.
-    let photo_k = Intrinsics {
-        fx: 330.0,
-        fy: 330.0,
-        cx: 199.5,
-        cy: 149.5,
-    };
+    // Photos at poses off the keyframe ring.
+    let photo_k = PHOTO_K;
     let mut rng = Rng::new(2026);
     let queries = 40;
     let mut good = 0;
@@ -175,12 +178,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_prior_facing_away_refines_through_place_recognition_near_it() {
     let (_dir, room, index) = box_room_index(FeatureKind::Sift).await;
-    let photo_k = Intrinsics {
-        fx: 330.0,
-        fy: 330.0,
-        cx: 199.5,
-        cy: 149.5,
-    };
+    let photo_k = PHOTO_K;
     let mut rng = Rng::new(2027);
     let queries = 10;
     let (mut fallback, mut off, mut far) = (0, 0, 0);

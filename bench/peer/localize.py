@@ -79,24 +79,6 @@ def pose_json(position, q):
     }
 
 
-def matrix_to_quat(r):
-    """The quaternion (qw, qx, qy, qz) of rotation matrix ``r`` (Shepperd's method)."""
-    r = np.asarray(r, dtype=np.float64)
-    trace = np.trace(r)
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        return [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    i = int(np.argmax(np.diag(r)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
-    q = [0.0, 0.0, 0.0, 0.0]
-    q[0] = (r[k, j] - r[j, k]) / s
-    q[1 + i] = 0.25 * s
-    q[1 + j] = (r[j, i] + r[i, j]) / s
-    q[1 + k] = (r[k, i] + r[i, k]) / s
-    return q
-
-
 def pose_of(pose):
     """(position, rotation matrix) of an API pose dict."""
     p, o = pose["position"], pose["orientation"]
@@ -139,6 +121,7 @@ class Keyframe:
     name: str
     position: np.ndarray  # camera centre in the world
     rotation: np.ndarray  # world_from_camera
+    quaternion: list  # the same, (qw, qx, qy, qz) as poses.csv gives it
     points: np.ndarray  # (N, 3) world points of the features with depth
     descriptors: np.ndarray
 
@@ -180,9 +163,12 @@ class KeyframeSet:
                 [d * (uv[:, 0] - k["cx"]) / k["fx"], d * (uv[:, 1] - k["cy"]) / k["fy"], d], axis=1
             )
             position = np.array([float(row[c]) for c in "xyz"])
-            rotation = quat_to_matrix([float(row[c]) for c in ("qw", "qx", "qy", "qz")])
+            quaternion = [float(row[c]) for c in ("qw", "qx", "qy", "qz")]
+            rotation = quat_to_matrix(quaternion)
             self.keyframes.append(
-                Keyframe(row["name"], position, rotation, in_camera @ rotation.T + position, descriptors)
+                Keyframe(
+                    row["name"], position, rotation, quaternion, in_camera @ rotation.T + position, descriptors
+                )
             )
         self.median_fx = float(np.median(fxs))
         self.seconds = time.perf_counter() - started
@@ -295,7 +281,7 @@ def localize(keyframes, image, intrinsics, prior, kind="orb"):
             matched[i] = ratio_matches(frame)
         shortlist = sorted(matched, key=lambda i: (-len(matched[i]), i))[:TOP_K]
         best = kf.keyframes[shortlist[0]] if shortlist else None
-        coarse = pose_json(best.position, matrix_to_quat(best.rotation)) if best else None
+        coarse = pose_json(best.position, best.quaternion) if best else None
         source = "exhaustive"
         timings["coarse"] = _ms(t)
     t = time.perf_counter()

@@ -357,14 +357,37 @@ pub fn refine(
     coarse: &WorldFromCamera,
     config: &LocalizeConfig,
 ) -> Refinement {
+    refine_near(index, photo, coarse, None, config).0
+}
+
+/// [`refine`], and when that gives no pose and `fallback_m` is some radius: place recognition
+/// among the keyframes within it of `coarse` ([`refine_anywhere`]) with the same photo
+/// features, whose answer (and report) is taken when it refines.
+fn refine_near(
+    index: &ProjectIndex,
+    photo: &Photo,
+    coarse: &WorldFromCamera,
+    fallback_m: Option<f64>,
+    config: &LocalizeConfig,
+) -> (Refinement, Option<RetrievalReport>) {
     if index.keyframes.is_empty() {
-        return Refinement::failed("no_keyframes");
+        return (Refinement::failed("no_keyframes"), None);
     }
-    match photo_features(index, photo, config) {
-        Ok((resampled, features_ms)) => {
-            refine_features(index, photo, &resampled, features_ms, coarse, config)
-        }
-        Err(reason) => Refinement::failed(reason),
+    let (resampled, features_ms) = match photo_features(index, photo, config) {
+        Ok(extracted) => extracted,
+        Err(reason) => return (Refinement::failed(reason), None),
+    };
+    let near = refine_features(index, photo, &resampled, features_ms, coarse, config);
+    let Some(radius_m) = fallback_m.filter(|_| near.pose.is_none()) else {
+        return (near, None);
+    };
+    let within = Some((coarse, radius_m));
+    let (anywhere, _, report) =
+        refine_anywhere_features(index, photo, &resampled, features_ms, None, within, config);
+    if anywhere.pose.is_some() {
+        (anywhere, Some(report))
+    } else {
+        (near, None)
     }
 }
 
@@ -473,10 +496,10 @@ fn rank_with_candidates<'a>(
     within: Option<(&WorldFromCamera, f64)>,
     config: &LocalizeConfig,
 ) -> (Vec<(usize, f32)>, Ranked<'a>) {
-    let mut scores = index
-        .places
+    let embedded = index.places.as_ref().map(|p| (p, p.embed(&photo.set)));
+    let mut scores = embedded
         .as_ref()
-        .map(|p| p.scores(&photo.set))
+        .map(|(p, words)| p.scores(words))
         .unwrap_or_default();
     if let Some((centre, radius_m)) = within {
         for (score, kf) in scores.iter_mut().zip(&index.keyframes) {
@@ -490,11 +513,11 @@ fn rank_with_candidates<'a>(
     let reranked = config.places.reranked;
     if reranked > 0
         && first.len() > reranked
-        && let Some(p) = index.places.as_ref()
+        && let Some((p, words)) = embedded.as_ref()
     {
         let keys: Vec<usize> = first.iter().map(|&(k, _)| k).collect();
         let counts = p.distinct_agreements(
-            &photo.set,
+            words,
             &keys,
             vocabulary::DISTINCT_BITS,
             vocabulary::DISTINCT_MARGIN,
@@ -830,47 +853,13 @@ pub fn localize(
         }
         (true, Some(index)) => {
             let coarse = posenet_pose.expect("a prior or PoseNet's pose");
-            let fallback = coarse_source == CoarseSource::Prior
+            let fallback = (coarse_source == CoarseSource::Prior
                 && has_places
                 && config.prior_fallback_m > 0.0
-                && retrieval_k != Some(0);
-            if !fallback || index.keyframes.is_empty() {
-                (refine(index, &photo, &coarse, &config), Some(coarse), None)
-            } else {
-                match photo_features(index, &photo, &config) {
-                    Err(reason) => (Refinement::failed(reason), Some(coarse), None),
-                    Ok((resampled, features_ms)) => {
-                        let near = refine_features(
-                            index,
-                            &photo,
-                            &resampled,
-                            features_ms,
-                            &coarse,
-                            &config,
-                        );
-                        // The prior's own keyframes gave no pose: place recognition near it,
-                        // with the same photo features.
-                        let within = Some((&coarse, config.prior_fallback_m));
-                        let anywhere = near.pose.is_none().then(|| {
-                            refine_anywhere_features(
-                                index,
-                                &photo,
-                                &resampled,
-                                features_ms,
-                                None,
-                                within,
-                                &config,
-                            )
-                        });
-                        match anywhere {
-                            Some((r, _, report)) if r.pose.is_some() => {
-                                (r, Some(coarse), Some(report))
-                            }
-                            _ => (near, Some(coarse), None),
-                        }
-                    }
-                }
-            }
+                && retrieval_k != Some(0))
+            .then_some(config.prior_fallback_m);
+            let (r, report) = refine_near(index, &photo, &coarse, fallback, &config);
+            (r, Some(coarse), report)
         }
     };
     // Without a prior and a model, a photo that shares no visual word with any keyframe.

@@ -408,19 +408,6 @@ impl Vocabulary {
         self.words
     }
 
-    /// The word of each descriptor of `set` (empty when its kind is not the vocabulary's).
-    pub fn quantize(&self, set: &MatchSet) -> Vec<u32> {
-        match (set, &self.centroids) {
-            (MatchSet::Sift(v), Centroids::Sift(points, norms)) => (0..v.len())
-                .map(|i| self.word_sift(v.row(i), points, norms))
-                .collect(),
-            (MatchSet::Orb(d), Centroids::Orb(points)) => {
-                d.iter().map(|x| self.word_orb(x, points)).collect()
-            }
-            _ => Vec::new(),
-        }
-    }
-
     /// The word and the Hamming-embedding signature of each descriptor of `set` (empty when
     /// its kind is not the vocabulary's). RootSIFT: the signs of the descriptor's residual from
     /// its word's centroid along [`SIGNATURE_BITS`] seeded orthonormal directions (Jégou et
@@ -457,33 +444,27 @@ impl Vocabulary {
         let (mut words, mut signatures) = (Vec::new(), Vec::new());
         for i in 0..v.len() {
             let x = v.row(i);
+            let (parent, nearest) = self.descend_sift(x, points, norms);
+            let Some(parent) = parent else {
+                words.push(self.word_of[nearest]);
+                signatures.push(self.signature_sift(x, self.word_of[nearest]));
+                continue;
+            };
+            // Squared distances to the parent's leaves, nearest (`nearest` itself) first.
             let self_length = dot(x, x);
-            let mut node = 0usize;
-            loop {
-                let (first, count) = self.children[node];
-                let mut near: Vec<(f32, usize)> = (first as usize..(first + count) as usize)
-                    .map(|c| {
-                        let d = norms[c] - 2.0 * dot(x, &points[c * SIFT_DIM..(c + 1) * SIFT_DIM]);
-                        (d + self_length, c)
-                    })
-                    .collect();
-                near.sort_by(|a, b| a.0.total_cmp(&b.0));
-                let best = near[0];
-                if self.children[best.1].1 != 0 {
-                    node = best.1;
-                    continue;
+            let (first, count) = self.children[parent];
+            let mut leaves: Vec<(f32, usize)> = (first as usize..(first + count) as usize)
+                .filter(|&c| self.children[c].1 == 0)
+                .map(|c| (self_length + self.distance_sift(x, c, points, norms), c))
+                .collect();
+            leaves.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let limit = leaves[0].0.max(0.0) * ratio * ratio;
+            for &(d, c) in leaves.iter().take(assign) {
+                if d > limit && c != nearest {
+                    break;
                 }
-                let limit = best.0.max(0.0) * ratio * ratio;
-                let leaves = near.iter().filter(|&&(_, c)| self.children[c].1 == 0);
-                for &(d, c) in leaves.take(assign) {
-                    if d > limit && c != best.1 {
-                        break;
-                    }
-                    let word = self.word_of[c];
-                    words.push(word);
-                    signatures.push(self.signature_sift(x, word));
-                }
-                break;
+                words.push(self.word_of[c]);
+                signatures.push(self.signature_sift(x, self.word_of[c]));
             }
         }
         (words, signatures)
@@ -502,21 +483,32 @@ impl Vocabulary {
     }
 
     fn word_sift(&self, x: &[f32], points: &[f32], norms: &[f32]) -> u32 {
-        let mut node = 0usize;
+        self.word_of[self.descend_sift(x, points, norms).1]
+    }
+
+    /// `|x - c|^2 - |x|^2` for descriptor `x` and node `c`'s centroid: `|x|^2` is the same for
+    /// every node, so this orders nodes as their distances do.
+    fn distance_sift(&self, x: &[f32], c: usize, points: &[f32], norms: &[f32]) -> f32 {
+        norms[c] - 2.0 * dot(x, &points[c * SIFT_DIM..(c + 1) * SIFT_DIM])
+    }
+
+    /// The leaf that descending the tree to the nearest child at each level reaches for `x`,
+    /// and its parent (none when the root is a leaf).
+    fn descend_sift(&self, x: &[f32], points: &[f32], norms: &[f32]) -> (Option<usize>, usize) {
+        let (mut parent, mut node) = (None, 0usize);
         loop {
             let (first, count) = self.children[node];
             if count == 0 {
-                return self.word_of[node];
+                return (parent, node);
             }
-            // |x - c|^2 = |x|^2 - 2 x.c + |c|^2: |x|^2 is the same for every child.
             let (mut best, mut best_d) = (first as usize, f32::INFINITY);
             for c in first as usize..(first + count) as usize {
-                let d = norms[c] - 2.0 * dot(x, &points[c * SIFT_DIM..(c + 1) * SIFT_DIM]);
+                let d = self.distance_sift(x, c, points, norms);
                 if d < best_d {
                     (best, best_d) = (c, d);
                 }
             }
-            node = best;
+            (parent, node) = (Some(node), best);
         }
     }
 
@@ -689,6 +681,42 @@ impl InvertedFile {
         }
     }
 
+    /// For each of the photo's descriptors (`words`, `signatures`) and each keyframe that has
+    /// its word: `visit(word, keyframe, nearest, second)`, the Hamming distances from its
+    /// signature to the nearest and second nearest of the keyframe's descriptors of that word
+    /// (65 when there is none).
+    fn walk(&self, words: &[u32], signatures: &[u64], mut visit: impl FnMut(usize, u32, u32, u32)) {
+        for (&w, &sig) in words.iter().zip(signatures) {
+            let w = w as usize;
+            if w + 1 >= self.starts.len() {
+                continue;
+            }
+            let range = self.starts[w] as usize..self.starts[w + 1] as usize;
+            // Postings are by keyframe: one visit per keyframe's run.
+            let (mut current, mut best, mut second) = (u32::MAX, 65u32, 65u32);
+            for (&k, &s) in self.keyframe_of[range.clone()]
+                .iter()
+                .zip(&self.signature[range])
+            {
+                if k != current {
+                    if current != u32::MAX {
+                        visit(w, current, best, second);
+                    }
+                    (current, best, second) = (k, 65, 65);
+                }
+                let h = (sig ^ s).count_ones();
+                if h < best {
+                    (best, second) = (h, best);
+                } else if h < second {
+                    second = h;
+                }
+            }
+            if current != u32::MAX {
+                visit(w, current, best, second);
+            }
+        }
+    }
+
     /// Every keyframe's score for a photo whose descriptors have `words` and `signatures`
     /// (see the type's docs; 0 to about 1), by keyframe.
     pub fn scores(&self, words: &[u32], signatures: &[u64]) -> Vec<f32> {
@@ -697,7 +725,8 @@ impl InvertedFile {
         if photo_length <= 0.0 {
             return scores;
         }
-        let weights: Vec<f32> = (0..=SIGNATURE_BITS as u32)
+        // The weight falls with the distance: the nearest descriptor's is the best agreement.
+        let weights: Vec<f32> = (0..=SIGNATURE_BITS as u32 + 1)
             .map(|h| {
                 if h <= AGREE_BITS {
                     (-(h as f32 / AGREE_SIGMA).powi(2)).exp()
@@ -706,34 +735,9 @@ impl InvertedFile {
                 }
             })
             .collect();
-        for (&w, &sig) in words.iter().zip(signatures) {
-            let w = w as usize;
-            if w + 1 >= self.starts.len() {
-                continue;
-            }
-            let idf2 = self.idf[w] * self.idf[w];
-            if idf2 <= 0.0 {
-                continue;
-            }
-            let range = self.starts[w] as usize..self.starts[w + 1] as usize;
-            // Postings are by keyframe: the best agreement of each keyframe's run.
-            let (mut current, mut best) = (u32::MAX, 0f32);
-            for (&k, &s) in self.keyframe_of[range.clone()]
-                .iter()
-                .zip(&self.signature[range])
-            {
-                if k != current {
-                    if best > 0.0 {
-                        scores[current as usize] += idf2 * best;
-                    }
-                    (current, best) = (k, 0.0);
-                }
-                best = best.max(weights[(sig ^ s).count_ones() as usize]);
-            }
-            if best > 0.0 {
-                scores[current as usize] += idf2 * best;
-            }
-        }
+        self.walk(words, signatures, |w, k, nearest, _| {
+            scores[k as usize] += self.idf[w] * self.idf[w] * weights[nearest as usize];
+        });
         for (s, inv) in scores.iter_mut().zip(&self.inverse_length) {
             *s *= inv / photo_length;
         }
@@ -758,39 +762,12 @@ impl InvertedFile {
             slot[k] = i as u32;
         }
         let mut counts = vec![0u32; keyframes.len()];
-        let mut finish = |k: u32, best: u32, second: u32| {
-            if k != u32::MAX
-                && slot[k as usize] != u32::MAX
-                && best <= bits
-                && second >= best + margin
-            {
-                counts[slot[k as usize] as usize] += 1;
+        self.walk(words, signatures, |_, k, nearest, second| {
+            let at = slot[k as usize];
+            if at != u32::MAX && nearest <= bits && second >= nearest + margin {
+                counts[at as usize] += 1;
             }
-        };
-        for (&w, &sig) in words.iter().zip(signatures) {
-            let w = w as usize;
-            if w + 1 >= self.starts.len() {
-                continue;
-            }
-            let range = self.starts[w] as usize..self.starts[w + 1] as usize;
-            let (mut current, mut best, mut second) = (u32::MAX, 65u32, 65u32);
-            for (&k, &s) in self.keyframe_of[range.clone()]
-                .iter()
-                .zip(&self.signature[range])
-            {
-                if k != current {
-                    finish(current, best, second);
-                    (current, best, second) = (k, 65, 65);
-                }
-                let h = (sig ^ s).count_ones();
-                if h < best {
-                    (best, second) = (h, best);
-                } else if h < second {
-                    second = h;
-                }
-            }
-            finish(current, best, second);
-        }
+        });
         counts
     }
 
@@ -799,6 +776,13 @@ impl InvertedFile {
         (self.idf.len() + self.starts.len() + self.inverse_length.len()) * 4
             + self.keyframe_of.len() * 12
     }
+}
+
+/// A photo's descriptors in a vocabulary: a word and a signature per entry.
+#[derive(Debug, Clone, Default)]
+pub struct PhotoWords {
+    pub words: Vec<u32>,
+    pub signatures: Vec<u64>,
 }
 
 /// A vocabulary and the inverted file of a keyframe set.
@@ -819,32 +803,35 @@ impl PlaceIndex {
         }
     }
 
-    /// Every keyframe's score for the photo's descriptors (see [`InvertedFile::scores`]).
-    pub fn scores(&self, photo: &MatchSet) -> Vec<f32> {
+    /// The photo's descriptors as the inverted file reads them: their words (up to
+    /// [`QUERY_ASSIGNMENTS`] each) and signatures ([`Vocabulary::embed_query`]).
+    pub fn embed(&self, photo: &MatchSet) -> PhotoWords {
         let (words, signatures) =
             self.vocabulary
                 .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO);
-        self.inverted.scores(&words, &signatures)
+        PhotoWords { words, signatures }
+    }
+
+    /// Every keyframe's score for the photo (see [`InvertedFile::scores`]).
+    pub fn scores(&self, photo: &PhotoWords) -> Vec<f32> {
+        self.inverted.scores(&photo.words, &photo.signatures)
     }
 
     /// The `k` best keyframe positions for the photo's descriptors with their scores.
     pub fn rank(&self, photo: &MatchSet, k: usize) -> Vec<(usize, f32)> {
-        ranked(&self.scores(photo), k)
+        ranked(&self.scores(&self.embed(photo)), k)
     }
 
-    /// [`InvertedFile::distinct_agreements`] of the photo's descriptors with `keyframes`.
+    /// [`InvertedFile::distinct_agreements`] of the photo with `keyframes`.
     pub fn distinct_agreements(
         &self,
-        photo: &MatchSet,
+        photo: &PhotoWords,
         keyframes: &[usize],
         bits: u32,
         margin: u32,
     ) -> Vec<u32> {
-        let (words, signatures) =
-            self.vocabulary
-                .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO);
         self.inverted
-            .distinct_agreements(&words, &signatures, keyframes, bits, margin)
+            .distinct_agreements(&photo.words, &photo.signatures, keyframes, bits, margin)
     }
 
     pub fn approx_bytes(&self) -> usize {
@@ -883,6 +870,18 @@ mod tests {
                     .collect()
             })
             .collect()
+    }
+
+    /// The RootSIFT match sets of `raw` and a vocabulary trained on all of them.
+    fn sift_sets_and_vocabulary(raw: &[Vec<SiftDescriptor>]) -> (Vec<MatchSet>, Vocabulary) {
+        let sets: Vec<MatchSet> = raw
+            .iter()
+            .map(|d| MatchSet::Sift(RootSift::new(d)))
+            .collect();
+        let total = sets.iter().map(|s| s.len()).sum();
+        let vocabulary =
+            Vocabulary::train(sets.iter(), total, &VocabularyConfig::default()).expect("trained");
+        (sets, vocabulary)
     }
 
     /// A photo made of noisy copies of half of one keyframe's descriptors (and as many unrelated
@@ -959,13 +958,7 @@ mod tests {
         let (a, b) = (7, 21);
         raw[a] = pattern.iter().map(|d| vary(&mut rng, d, 6)).collect();
         raw[b] = pattern.iter().map(|d| vary(&mut rng, d, 6)).collect();
-        let sets: Vec<MatchSet> = raw
-            .iter()
-            .map(|d| MatchSet::Sift(RootSift::new(d)))
-            .collect();
-        let total = sets.iter().map(|s| s.len()).sum();
-        let vocabulary =
-            Vocabulary::train(sets.iter(), total, &VocabularyConfig::default()).expect("trained");
+        let (sets, vocabulary) = sift_sets_and_vocabulary(&raw);
         let embedded: Vec<_> = sets.iter().map(|s| vocabulary.embed(s)).collect();
         let shared = embedded[a]
             .0
@@ -984,24 +977,23 @@ mod tests {
         // Distinct agreements, in the order asked: the seen keyframe has the most, its twin
         // fewer (16 bits are coarser than the weighted score: it is a filter, not the ranking),
         // an unrelated keyframe hardly any.
-        let counts = index.distinct_agreements(&photo, &[b, 3, a], DISTINCT_BITS, DISTINCT_MARGIN);
+        let counts = index.distinct_agreements(
+            &index.embed(&photo),
+            &[b, 3, a],
+            DISTINCT_BITS,
+            DISTINCT_MARGIN,
+        );
         assert!(counts[2] > 200 && counts[2] > counts[0], "{counts:?}");
         assert!(counts[1] * 10 < counts[2], "{counts:?}");
     }
 
-    /// Multiple assignment files each photo descriptor under its own word first, and under at
-    /// most `assign` words; one assignment is the keyframes' own.
+    /// One assignment is the keyframes' own ([`Vocabulary::embed`]); three give more words (at
+    /// most three times as many), among which the single assignment's come in order.
     #[test]
     fn multiple_assignment_keeps_the_nearest_word() {
         let mut rng = Rng::new(6);
         let raw = sift_keyframes(&mut rng, 20, 300);
-        let sets: Vec<MatchSet> = raw
-            .iter()
-            .map(|d| MatchSet::Sift(RootSift::new(d)))
-            .collect();
-        let total = sets.iter().map(|s| s.len()).sum();
-        let vocabulary =
-            Vocabulary::train(sets.iter(), total, &VocabularyConfig::default()).expect("trained");
+        let (sets, vocabulary) = sift_sets_and_vocabulary(&raw);
         let (single, single_signatures) = vocabulary.embed(&sets[2]);
         assert_eq!(
             vocabulary.embed_query(&sets[2], 1, 1.2),
@@ -1009,7 +1001,7 @@ mod tests {
         );
         let (multi, _) = vocabulary.embed_query(&sets[2], 3, 1.2);
         assert!(multi.len() > single.len() && multi.len() <= 3 * single.len());
-        // Each descriptor's words start with its own.
+        // The single assignment's words are a subsequence of the multiple one's.
         let mut own = single.iter().peekable();
         let mut firsts = 0;
         for w in &multi {
@@ -1033,7 +1025,7 @@ mod tests {
         let config = VocabularyConfig::default();
         let a = Vocabulary::train(sets.iter(), 2000, &config).unwrap();
         let b = Vocabulary::train(sets.iter(), 2000, &config).unwrap();
-        assert_eq!(a.quantize(&sets[3]), b.quantize(&sets[3]));
+        assert_eq!(a.embed(&sets[3]), b.embed(&sets[3]));
         assert!(Vocabulary::train(std::iter::empty::<MatchSet>(), 0, &config).is_none());
     }
 }
