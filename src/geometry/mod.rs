@@ -12,12 +12,16 @@
 //! that turns one into the other.
 
 mod camera;
+pub mod mesh;
 mod pose;
+pub mod raycast;
 
 pub use camera::{Intrinsics, IntrinsicsError};
+pub use mesh::{Mesh, MeshError};
 pub use pose::{
     CameraFromWorld, Quaternion, QuaternionError, WorldFromCamera, angle_between_deg,
     opencv_from_gl_camera,
 };
+pub use raycast::RayCaster;
 
 pub use nalgebra::{Point2, Point3, UnitQuaternion, Vector3};
