@@ -80,6 +80,7 @@ pub fn perturb(
 }
 
 /// One face's texture: a grey raster over the face's (s, t) coordinates in metres.
+#[derive(Clone)]
 struct FaceTexture {
     texels_s: usize,
     texels_t: usize,
@@ -174,6 +175,32 @@ impl BoxRoom {
             })
             .collect();
         Self { min, max, faces }
+    }
+
+    /// The same room with the textures of `faces` (0 -x, 1 +x, 2 -y, 3 +y, 4 floor, 5 ceiling)
+    /// taken from `other`: a building whose surfaces partly do not look like its renders.
+    pub fn with_faces_of(&self, other: &BoxRoom, faces: &[usize]) -> BoxRoom {
+        let mut faces_now = self.faces.clone();
+        for &f in faces {
+            faces_now[f] = other.faces[f].clone();
+        }
+        BoxRoom {
+            min: self.min,
+            max: self.max,
+            faces: faces_now,
+        }
+    }
+
+    /// The room's six faces as a mesh (element 1).
+    pub fn mesh(&self) -> crate::geometry::Mesh {
+        let mut mesh = crate::geometry::Mesh::default();
+        mesh.push_box(self.min, self.max, 1);
+        mesh
+    }
+
+    /// Writes the room's mesh as `mesh.ply` into the dataset at `dir`.
+    pub fn write_mesh(&self, dir: &Path) -> std::io::Result<()> {
+        std::fs::write(dir.join("mesh.ply"), self.mesh().to_ply())
     }
 
     /// The standard test room: 6 x 4 x 3 m with its corner at the origin.

@@ -201,8 +201,8 @@ impl Mesh {
             return Err(err("`end_header` is not followed by a line break"));
         }
         body_start += 1;
-        let header = std::str::from_utf8(&bytes[..header_len])
-            .map_err(|_| err("the header is not text"))?;
+        let header =
+            std::str::from_utf8(&bytes[..header_len]).map_err(|_| err("the header is not text"))?;
         let specs = parse_header(header)?;
         let mut body = Body {
             bytes: &bytes[body_start..],
@@ -242,7 +242,11 @@ impl Mesh {
             return Err(err("it needs a `vertex` and a `face` element"));
         }
         let n = mesh.vertices.len();
-        if let Some(t) = mesh.triangles.iter().find(|t| t.iter().any(|&i| i as usize >= n)) {
+        if let Some(t) = mesh
+            .triangles
+            .iter()
+            .find(|t| t.iter().any(|&i| i as usize >= n))
+        {
             return Err(err(format!(
                 "a face refers to vertex {} of {n}",
                 t.iter().max().expect("3 indices")
@@ -309,7 +313,11 @@ impl Mesh {
     }
 }
 
-fn read_vertices(spec: &ElementSpec, body: &mut Body<'_>, mesh: &mut Mesh) -> Result<(), MeshError> {
+fn read_vertices(
+    spec: &ElementSpec,
+    body: &mut Body<'_>,
+    mesh: &mut Mesh,
+) -> Result<(), MeshError> {
     let mut slots = [None; 3];
     for (i, p) in spec.properties.iter().enumerate() {
         if let Property::Scalar(name, _) = p
@@ -395,7 +403,8 @@ fn read_faces(spec: &ElementSpec, body: &mut Body<'_>, mesh: &mut Mesh) -> Resul
             return Err(err(format!("more than {MAX_ELEMENTS} triangles")));
         }
         for k in 1..corners.len() - 1 {
-            mesh.triangles.push([corners[0], corners[k], corners[k + 1]]);
+            mesh.triangles
+                .push([corners[0], corners[k], corners[k + 1]]);
             mesh.elements.push(element_index);
         }
     }

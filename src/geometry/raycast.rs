@@ -9,8 +9,8 @@
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
-use super::{Intrinsics, WorldFromCamera};
 use super::mesh::Mesh;
+use super::{Intrinsics, WorldFromCamera};
 
 /// Most triangles in a leaf.
 const LEAF_SIZE: usize = 4;
@@ -337,9 +337,14 @@ mod tests {
         let mut rng = Rng::new(11);
         let mut mesh = Mesh::default();
         for t in 0..2000u32 {
-            let c = Point3::new(rng.range(-10.0, 10.0), rng.range(-10.0, 10.0), rng.range(0.0, 6.0));
+            let c = Point3::new(
+                rng.range(-10.0, 10.0),
+                rng.range(-10.0, 10.0),
+                rng.range(0.0, 6.0),
+            );
             for _ in 0..3 {
-                mesh.vertices.push(c + random_direction(&mut rng) * rng.range(0.05, 0.8));
+                mesh.vertices
+                    .push(c + random_direction(&mut rng) * rng.range(0.05, 0.8));
             }
             mesh.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
             mesh.elements.push(t);
@@ -347,7 +352,11 @@ mod tests {
         let caster = RayCaster::new(&mesh);
         let mut hits = 0;
         for _ in 0..3000 {
-            let origin = Point3::new(rng.range(-12.0, 12.0), rng.range(-12.0, 12.0), rng.range(-1.0, 7.0));
+            let origin = Point3::new(
+                rng.range(-12.0, 12.0),
+                rng.range(-12.0, 12.0),
+                rng.range(-1.0, 7.0),
+            );
             let dir = random_direction(&mut rng) * rng.range(0.5, 2.0);
             let fast = caster.first_hit(&origin, &dir, 1e9).map(|h| h.t);
             let slow = brute_force(&mesh, &origin, &dir);

@@ -44,6 +44,13 @@ pub fn routes() -> Vec<Route> {
             get,
         ),
         Route::new(
+            Method::DELETE,
+            "/v1/projects/{project}/keyframes/{keyframe}",
+            Admin,
+            Json,
+            delete_photo_keyframe,
+        ),
+        Route::new(
             Method::GET,
             "/v1/projects/{project}/keyframes/{keyframe}/image",
             Read,
@@ -261,6 +268,28 @@ async fn get(
         .await?
         .map(Json)
         .ok_or_else(|| keyframe_not_found(&keyframe))
+}
+
+/// Removes a keyframe kept from a photo (those imported with the set go with it, by a new
+/// import).
+async fn delete_photo_keyframe(
+    State(state): State<AppState>,
+    ApiPath((project, keyframe)): ApiPath<(String, String)>,
+) -> ApiResult<StatusCode> {
+    require_project(&state, &project).await?;
+    let id: i64 = keyframe
+        .parse()
+        .map_err(|_| keyframe_not_found(&keyframe))?;
+    match kf_store::delete_photo_keyframe(&state.pool, &project, id).await? {
+        kf_store::Removed::Deleted => Ok(StatusCode::NO_CONTENT),
+        kf_store::Removed::NotFound => Err(keyframe_not_found(&keyframe)),
+        kf_store::Removed::NotPhoto => Err(ApiError::conflict(
+            "keyframe_not_photo",
+            format!(
+                "keyframe {id} was imported with the set: only keyframes kept from photos are removed one by one (import the set again to change the others)"
+            ),
+        )),
+    }
 }
 
 async fn image(

@@ -80,6 +80,7 @@ fn photo_error(e: PhotoError) -> ApiError {
 async fn localize_photo(
     State(state): State<AppState>,
     ApiPath(project): ApiPath<String>,
+    axum::Extension(caller): axum::Extension<super::auth::Caller>,
     mut form: ApiMultipart,
 ) -> ApiResult<Response> {
     let max_image = state.config.max_image_bytes;
@@ -111,6 +112,12 @@ async fn localize_photo(
             Some("options") => options = parse_json("options", &field.text(4096).await?)?,
             _ => {}
         }
+    }
+    // Keeping a photo changes the project's map: with tokens configured, an admin's call.
+    if options.keep && caller.0 == Some(super::auth::Role::Client) {
+        return Err(ApiError::Forbidden(
+            "options.keep adds a keyframe to the project: it needs an admin token",
+        ));
     }
     if !projects::exists(&state.pool, &project).await? {
         return Err(ApiError::project_not_found(&project));
@@ -202,6 +209,8 @@ pub async fn localize_and_store(
         model,
     } = job;
     let store = options.store;
+    let keep = options.keep;
+    let index_for_keep = index.clone();
     let result = state
         .cpu
         .run(move || {
@@ -250,12 +259,22 @@ pub async fn localize_and_store(
                     LocalizeError::Model(m) => ApiError::internal(anyhow::anyhow!("PoseNet: {m}")),
                 })?;
             let thumbnail = store.then(|| thumbnail_jpeg(&photo.rgb)).flatten();
-            Ok((answer, thumbnail))
+            // Stage 7, on request: the photo as a keyframe of its set.
+            let kept = keep.then(|| match index.as_deref() {
+                None => Err(localize::keep::Refusal {
+                    reason: "no_keyframes",
+                    visible_share: None,
+                }),
+                Some(index) => {
+                    localize::keep::photo_keyframe(index, &photo, &answer, &config, &config.keep)
+                }
+            });
+            Ok((answer, thumbnail, kept))
         })
         .await;
     // The photo's pixels, features and matches are freed: the accept loop gives them back.
     crate::memory::note_freed();
-    let (answer, thumbnail) = result?;
+    let (mut answer, thumbnail, kept) = result?;
     tracing::info!(
         %project,
         refined = answer.refined,
@@ -266,7 +285,20 @@ pub async fn localize_and_store(
         total_ms = answer.timings_ms.total,
         "localized"
     );
-    let (id, body, stored) = records(&answer, store).map_err(ApiError::internal)?;
+    let id = uuid::Uuid::new_v4().to_string();
+    if let Some(kept) = kept {
+        answer.kept = Some(
+            keep_photo(
+                state,
+                &project,
+                index_for_keep.as_deref(),
+                kept,
+                store.then_some(&id),
+            )
+            .await?,
+        );
+    }
+    let (body, stored) = records(&id, &answer, store).map_err(ApiError::internal)?;
     if let Some(stored) = stored {
         localizations::insert(
             &state.pool,
@@ -289,15 +321,66 @@ pub async fn localize_and_store(
     Ok((answer, body))
 }
 
-/// A new localization's id, the answer's JSON, and with `store` the JSON kept in the history
-/// (the answer plus the image size, the thumbnail's scale and the inlier matches).
+/// Stores a photo keyframe that qualified, in the set the photo was localized against (not
+/// when that set was replaced meanwhile); the answer's `kept` report.
+async fn keep_photo(
+    state: &AppState,
+    project: &str,
+    index: Option<&localize::ProjectIndex>,
+    kept: Result<localize::keep::PhotoKeyframe, localize::keep::Refusal>,
+    localization_id: Option<&String>,
+) -> ApiResult<localize::keep::KeptReport> {
+    use crate::store::keyframes::{Kept, PhotoOrigin, add_photo_keyframe};
+    use localize::keep::KeptReport;
+    let (photo, index) = match (kept, index) {
+        (Err(refusal), _) => return Ok(KeptReport::refused(refusal.reason, refusal.visible_share)),
+        (Ok(_), None) => return Ok(KeptReport::refused("no_keyframes", None)),
+        (Ok(photo), Some(index)) => (photo, index),
+    };
+    let origin = PhotoOrigin {
+        localization_id: localization_id.map(String::as_str),
+    };
+    match add_photo_keyframe(
+        &state.pool,
+        project,
+        &index.set_id,
+        &photo.keyframe,
+        &origin,
+    )
+    .await?
+    {
+        Kept::Stored { id, revision } => {
+            tracing::info!(
+                %project,
+                keyframe = id,
+                revision,
+                features = photo.keyframe.features.len(),
+                visible_share = photo.visible_share,
+                "photo kept as a keyframe"
+            );
+            Ok(KeptReport {
+                keyframe_id: Some(id),
+                reason: None,
+                visible_share: Some(photo.visible_share),
+                features: Some(photo.keyframe.features.len()),
+            })
+        }
+        Kept::SetGone => Ok(KeptReport::refused(
+            "set_replaced",
+            Some(photo.visible_share),
+        )),
+    }
+}
+
+/// The answer's JSON with the localization's `id`, and with `store` the JSON kept in the
+/// history (the answer plus the image size, the thumbnail's scale and the inlier matches).
 pub(crate) fn records(
+    id: &str,
     answer: &localize::Answer,
     store: bool,
-) -> Result<(String, serde_json::Value, Option<serde_json::Value>), serde_json::Error> {
+) -> Result<(serde_json::Value, Option<serde_json::Value>), serde_json::Error> {
     let mut body = serde_json::to_value(answer)?;
-    let id = uuid::Uuid::new_v4().to_string();
-    body["id"] = id.clone().into();
+    body["id"] = id.into();
     body["created_at"] = crate::store::now().into();
     body["stored"] = store.into();
     let stored = if store {
@@ -311,7 +394,7 @@ pub(crate) fn records(
     } else {
         None
     };
-    Ok((id, body, stored))
+    Ok((body, stored))
 }
 
 /// Thumbnail pixels per photo pixel: the thumbnail's longer side is at most 640 pixels.

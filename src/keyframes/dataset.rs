@@ -130,6 +130,47 @@ pub struct Manifest {
     pub depth: Option<DepthSpec>,
     #[serde(default)]
     pub source: serde_json::Map<String, serde_json::Value>,
+    /// The building's mesh, when the dataset has one (`mesh.ply` is read without this field
+    /// too).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<MeshSpec>,
+}
+
+/// The manifest's `mesh` field.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeshSpec {
+    /// The file, at the dataset's root.
+    #[serde(default = "default_mesh_file")]
+    pub file: String,
+    /// Lower-case hex SHA-256 of the file, checked when given.
+    #[serde(default)]
+    pub sha256: Option<String>,
+    /// Triangles, as the writer counted them (informative).
+    #[serde(default)]
+    pub triangles: Option<u64>,
+}
+
+fn default_mesh_file() -> String {
+    MESH_FILE.into()
+}
+
+/// The mesh's file name when the manifest names none.
+pub const MESH_FILE: &str = "mesh.ply";
+
+/// Largest mesh file read, bytes.
+pub const MAX_MESH_BYTES: u64 = 768 << 20;
+
+/// The dataset's mesh, read and checked against its depth.
+#[derive(Debug, Clone)]
+pub struct MeshFile {
+    /// The file's bytes as imported.
+    pub bytes: Vec<u8>,
+    pub sha256: String,
+    pub mesh: crate::geometry::Mesh,
+    /// Of the sampled pixels with depth in both, the share within [`MESH_AGREEMENT_M`] (or 1 %
+    /// of the depth) of the ray-cast depth, and how many were compared.
+    pub agreement: f64,
+    pub compared: usize,
 }
 
 impl Manifest {
@@ -194,6 +235,7 @@ pub struct Dataset {
     pub manifest: Manifest,
     pub frames: Vec<Frame>,
     pub spaces: Vec<SpaceRecord>,
+    pub mesh: Option<MeshFile>,
 }
 
 /// Opens the dataset in `dir` (format v1 or Isaac Sim Replicator output), or in its single
@@ -249,14 +291,168 @@ fn open_v1(root: &Path) -> Result<Dataset, DatasetError> {
     let manifest = read_manifest(root)?;
     let frames = read_poses(root, &manifest)?;
     let spaces = read_spaces(root)?;
-    let dataset = Dataset {
+    let mut dataset = Dataset {
         root: root.to_path_buf(),
         manifest,
         frames,
         spaces,
+        mesh: None,
     };
     validate_files(&dataset)?;
+    dataset.mesh = read_mesh(&dataset)?;
     Ok(dataset)
+}
+
+/// A ray-cast depth agrees with a frame's depth within this many metres, or 1 % of the depth.
+pub const MESH_AGREEMENT_M: f64 = 0.02;
+
+/// Least share of the sampled pixels whose depth must agree with the mesh's
+/// ([`MESH_AGREEMENT_M`]): a mesh in another frame or of another building agrees nowhere, while
+/// the pipeline's renders agree at nearly every pixel (anti-aliased edges and png16 rounding
+/// aside).
+pub const MIN_MESH_AGREEMENT: f64 = 0.8;
+
+/// Frames and pixels sampled for the mesh check: up to this many frames, evenly spread, every
+/// [`MESH_CHECK_STRIDE`]-th pixel in both directions.
+const MESH_CHECK_FRAMES: usize = 8;
+const MESH_CHECK_STRIDE: usize = 8;
+
+/// Reads the mesh (the manifest's `mesh.file`, else `mesh.ply` when present) and checks it
+/// against the frames' depth: the depth the mesh gives along sampled pixel rays must agree with
+/// the frames' own (`mesh_mismatch` otherwise), so that depth later ray-cast from it, for photos
+/// kept as keyframes, is in the keyframes' frame.
+fn read_mesh(dataset: &Dataset) -> Result<Option<MeshFile>, DatasetError> {
+    use sha2::Digest as _;
+    let spec = dataset.manifest.mesh.as_ref();
+    let name = spec.map_or(MESH_FILE, |m| m.file.as_str());
+    let simple = !name.is_empty()
+        && name.len() <= 128
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "._-".contains(c))
+        && !name.starts_with('.');
+    if !simple {
+        return Err(DatasetError::new(
+            "manifest_invalid",
+            Some("manifest.json".to_string()),
+            format!(
+                "mesh.file {name:?} must be a file name at the dataset's root ([A-Za-z0-9._-])"
+            ),
+        ));
+    }
+    let path = dataset.root.join(name);
+    if !path.is_file() {
+        return match spec {
+            Some(_) => Err(DatasetError::new(
+                "file_missing",
+                Some(name.to_string()),
+                "the manifest names a mesh file that the dataset does not have",
+            )),
+            None => Ok(None),
+        };
+    }
+    let bad = |code: &'static str, message: String| {
+        DatasetError::new(code, Some(name.to_string()), message)
+    };
+    let size = std::fs::metadata(&path)
+        .map_err(|e| bad("mesh_invalid", e.to_string()))?
+        .len();
+    if size > MAX_MESH_BYTES {
+        return Err(bad(
+            "mesh_invalid",
+            format!("the mesh is {size} bytes, more than the limit of {MAX_MESH_BYTES}"),
+        ));
+    }
+    let bytes = std::fs::read(&path).map_err(|e| bad("mesh_invalid", e.to_string()))?;
+    let sha256 = hex::encode(sha2::Sha256::digest(&bytes));
+    if let Some(expected) = spec.and_then(|m| m.sha256.as_deref())
+        && !expected.eq_ignore_ascii_case(&sha256)
+    {
+        return Err(bad(
+            "mesh_invalid",
+            format!("its SHA-256 is {sha256}, the manifest says {expected}"),
+        ));
+    }
+    let mesh = crate::geometry::Mesh::from_ply(&bytes).map_err(|e| bad("mesh_invalid", e.0))?;
+    let (agreement, compared) = mesh_agreement(dataset, &mesh)
+        .map_err(|(file, e)| DatasetError::new("depth_invalid", Some(file), e))?;
+    if compared > 0 && agreement < MIN_MESH_AGREEMENT {
+        return Err(bad(
+            "mesh_mismatch",
+            format!(
+                "the mesh does not agree with the keyframes' depth: {:.0} % of {compared} sampled \
+                 pixels agree within {} cm (at least {:.0} % must); is it in the poses' frame and \
+                 in metres?",
+                agreement * 100.0,
+                MESH_AGREEMENT_M * 100.0,
+                MIN_MESH_AGREEMENT * 100.0
+            ),
+        ));
+    }
+    Ok(Some(MeshFile {
+        bytes,
+        sha256,
+        mesh,
+        agreement,
+        compared,
+    }))
+}
+
+/// The share of sampled depth pixels that the mesh's ray-cast depth agrees with, and how many
+/// were compared (pixels with depth in both).
+fn mesh_agreement(
+    dataset: &Dataset,
+    mesh: &crate::geometry::Mesh,
+) -> Result<(f64, usize), (String, String)> {
+    let with_depth: Vec<&Frame> = dataset
+        .frames
+        .iter()
+        .filter(|f| f.depth.is_some())
+        .collect();
+    if with_depth.is_empty() {
+        return Ok((1.0, 0));
+    }
+    let caster = crate::geometry::RayCaster::new(mesh);
+    let picks = MESH_CHECK_FRAMES.min(with_depth.len());
+    let (mut agree, mut compared) = (0usize, 0usize);
+    for k in 0..picks {
+        let frame = with_depth[k * with_depth.len() / picks];
+        let file = frame.depth.as_ref().expect("filtered");
+        let depth = super::depth::read(file).map_err(|e| (rel(&dataset.root, &file.path), e))?;
+        let rotation = frame.world_from_camera.orientation();
+        let origin = frame.world_from_camera.position();
+        let k_ = &frame.intrinsics;
+        for v in (MESH_CHECK_STRIDE / 2..frame.height as usize).step_by(MESH_CHECK_STRIDE) {
+            for u in (MESH_CHECK_STRIDE / 2..frame.width as usize).step_by(MESH_CHECK_STRIDE) {
+                let Some(d) = depth.at(u as i64, v as i64) else {
+                    continue;
+                };
+                let ray = rotation
+                    * nalgebra::Vector3::new(
+                        (u as f64 - k_.cx) / k_.fx,
+                        (v as f64 - k_.cy) / k_.fy,
+                        1.0,
+                    );
+                let Some(hit) = caster.first_hit(&origin, &ray, 1e4) else {
+                    compared += 1;
+                    continue;
+                };
+                compared += 1;
+                let d = d as f64;
+                if (hit.t - d).abs() <= MESH_AGREEMENT_M.max(0.01 * d) {
+                    agree += 1;
+                }
+            }
+        }
+    }
+    Ok((
+        if compared == 0 {
+            1.0
+        } else {
+            agree as f64 / compared as f64
+        },
+        compared,
+    ))
 }
 
 fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {

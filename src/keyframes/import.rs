@@ -217,6 +217,19 @@ pub struct ImportSummary {
     pub feature_kind: crate::vision::FeatureKind,
     /// The extractor's name with its settings, e.g. `sift-n2000-l3-c0.01-e10-s1.6-g8x6`.
     pub feature_config: String,
+    /// The mesh's triangles, when the dataset has `mesh.ply`, and the share of the sampled depth
+    /// pixels it agrees with.
+    pub mesh: Option<MeshSummary>,
+}
+
+/// The imported mesh, in the import's result.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MeshSummary {
+    pub triangles: usize,
+    pub bytes: usize,
+    /// Share of the sampled keyframe depth pixels within 2 cm (or 1 %) of the mesh's depth.
+    pub depth_agreement: f64,
+    pub pixels_compared: usize,
 }
 
 /// Imports the prepared dataset into `project_id` as a new job of this replica (see the module
@@ -311,10 +324,28 @@ async fn import(
         &options.features,
     )
     .await?;
-    let result = fill_and_activate(
-        pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
-    )
-    .await;
+    let result = match &dataset.mesh {
+        Some(mesh) => {
+            let name = dataset
+                .manifest
+                .mesh
+                .as_ref()
+                .map_or(dataset::MESH_FILE, |m| m.file.as_str());
+            store::keyframes::put_mesh(pool, &set_id, name, mesh)
+                .await
+                .map_err(ImportError::from)
+        }
+        None => Ok(()),
+    };
+    let result = match result {
+        Ok(()) => {
+            fill_and_activate(
+                pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
+            )
+            .await
+        }
+        Err(e) => Err(e),
+    };
     if result.is_err()
         && let Err(cleanup) = store::keyframes::delete_set(pool, &set_id).await
     {
@@ -386,6 +417,12 @@ async fn fill_and_activate(
         seconds: started.elapsed().as_secs_f64(),
         feature_kind: options.features.kind,
         feature_config: options.features.name(),
+        mesh: dataset.mesh.as_ref().map(|m| MeshSummary {
+            triangles: m.mesh.triangles.len(),
+            bytes: m.bytes.len(),
+            depth_agreement: m.agreement,
+            pixels_compared: m.compared,
+        }),
     };
     let result = serde_json::to_value(&summary).map_err(ImportError::server)?;
     match store::keyframes::activate(pool, project_id, set_id, spaces, job_id, &result).await? {
@@ -430,8 +467,14 @@ fn process_frame(
         depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale).map_err(|e| {
             ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path)))
         })?;
-    let extracted = extract_keyframe_features(&rgb, &depth_map, frame, features)
-        .map_err(|e| ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb))))?;
+    let extracted = extract_keyframe_features(
+        &rgb,
+        &depth_map,
+        &frame.intrinsics,
+        &frame.world_from_camera,
+        features,
+    )
+    .map_err(|e| ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb))))?;
     let depth_format = match depth_file.encoding {
         DepthEncoding::Png16 => "png16",
         DepthEncoding::Npy => "npy",

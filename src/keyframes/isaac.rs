@@ -195,12 +195,14 @@ pub fn open_replicator(root: &Path) -> Result<Dataset, DatasetError> {
             kind: "z".into(),
         }),
         source,
+        mesh: None,
     };
     let dataset = Dataset {
         root: root.to_path_buf(),
         manifest,
         frames,
         spaces: Vec::new(),
+        mesh: None,
     };
     super::dataset::validate_files(&dataset)?;
     Ok(dataset)

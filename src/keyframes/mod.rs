@@ -205,7 +205,8 @@ impl KeyframeFeatures {
 pub fn extract_keyframe_features(
     rgb: &image::RgbImage,
     depth: &depth::DepthMap,
-    frame: &Frame,
+    intrinsics: &crate::geometry::Intrinsics,
+    world_from_camera: &crate::geometry::WorldFromCamera,
     config: &FeatureConfig,
 ) -> Result<KeyframeFeatures, String> {
     if (depth.width, depth.height) != rgb.dimensions() {
@@ -224,13 +225,7 @@ pub fn extract_keyframe_features(
         .iter()
         .map(|k| Point2::new(k.uv_in_image[0] as f64, k.uv_in_image[1] as f64))
         .collect();
-    let lifted = lift::lift_keypoints(
-        &uv,
-        depth,
-        &frame.intrinsics,
-        &frame.world_from_camera,
-        &config.lift,
-    );
+    let lifted = lift::lift_keypoints(&uv, depth, intrinsics, world_from_camera, &config.lift);
     let keep: Vec<bool> = lifted.iter().map(Option::is_some).collect();
     let mut descriptors = features.descriptors;
     descriptors.retain_by(&keep);

@@ -174,14 +174,18 @@ pub fn resampled_gray(
     photo: &Photo,
     config: &LocalizeConfig,
 ) -> (image::GrayImage, Intrinsics, f64) {
-    let mut scale = 1.0;
+    gray_at(photo, resample_scale(index, photo, config))
+}
+
+/// The scale [`resampled_gray`] resamples the photo by (1: not resampled).
+pub fn resample_scale(index: &ProjectIndex, photo: &Photo, config: &LocalizeConfig) -> f64 {
     if config.resample_photo && index.median_fx > 0.0 {
         let s = (index.median_fx / photo.intrinsics.fx).clamp(0.2, 2.0);
         if (s - 1.0).abs() > 0.1 {
-            scale = s;
+            return s;
         }
     }
-    gray_at(photo, scale)
+    1.0
 }
 
 /// The photo in grey at `scale` (its own pixels at 1): the image, its intrinsics, and the scale
@@ -189,6 +193,16 @@ pub fn resampled_gray(
 fn gray_at(photo: &Photo, scale: f64) -> (image::GrayImage, Intrinsics, f64) {
     if scale == 1.0 {
         return (vision::to_gray(&photo.rgb), photo.intrinsics, 1.0);
+    }
+    let (rgb, intrinsics, actual) = rgb_at(photo, scale);
+    (vision::to_gray(&rgb), intrinsics, actual)
+}
+
+/// The photo at `scale` (its own pixels at 1; resampled with a triangle filter): the image, its
+/// intrinsics, and the scale the rounded size gives.
+pub fn rgb_at(photo: &Photo, scale: f64) -> (image::RgbImage, Intrinsics, f64) {
+    if scale == 1.0 {
+        return (photo.rgb.clone(), photo.intrinsics, 1.0);
     }
     let (w, h) = photo.rgb.dimensions();
     let (nw, nh) = (
@@ -198,11 +212,7 @@ fn gray_at(photo: &Photo, scale: f64) -> (image::GrayImage, Intrinsics, f64) {
     let resized =
         image::imageops::resize(&photo.rgb, nw, nh, image::imageops::FilterType::Triangle);
     let actual = nw as f64 / w as f64;
-    (
-        vision::to_gray(&resized),
-        photo.intrinsics.scaled(actual),
-        actual,
-    )
+    (resized, photo.intrinsics.scaled(actual), actual)
 }
 
 /// Where a correspondence came from.

@@ -15,6 +15,10 @@ use crate::vision::{FeatureKind, MatchSet};
 pub struct ProjectIndex {
     /// The keyframe set this was loaded from.
     pub set_id: String,
+    /// The set's revision when it was loaded (bumped when photo keyframes are kept or removed).
+    pub revision: i64,
+    /// The set's mesh, ready to ray-cast (`None` when the set has none).
+    pub raycaster: Option<Arc<crate::geometry::RayCaster>>,
     pub keyframes: Vec<IndexedKeyframe>,
     /// The features' extraction settings (the photo gets the same kind and settings).
     pub feature_config: FeatureConfig,
@@ -82,6 +86,8 @@ impl ProjectIndex {
             .collect();
         Self {
             set_id,
+            revision: 0,
+            raycaster: None,
             keyframes,
             feature_config,
             spaces,
@@ -129,6 +135,7 @@ impl ProjectIndex {
             })
             .sum();
         per_keyframe
+            + self.raycaster.as_ref().map_or(0, |r| r.approx_bytes())
             + self.places.as_ref().map_or(0, PlaceIndex::approx_bytes)
             + self.cells.iter().map(|c| c.len() * 8).sum::<usize>()
     }
@@ -246,20 +253,21 @@ impl IndexCache {
         project_id: &str,
     ) -> Result<Option<Arc<ProjectIndex>>, IndexError> {
         for _ in 0..Self::LOAD_TRIES {
-            let Some(set_id) = store::keyframes::active_set_id(pool, project_id).await? else {
+            let Some((set_id, revision)) = store::keyframes::active_set(pool, project_id).await?
+            else {
                 self.forget(project_id);
                 return Ok(None);
             };
-            if let Some(hit) = self.cached(project_id, &set_id) {
+            if let Some(hit) = self.cached(project_id, &set_id, revision) {
                 return Ok(Some(hit));
             }
             let _loading = self.loading.lock().await;
-            if let Some(hit) = self.cached(project_id, &set_id) {
+            if let Some(hit) = self.cached(project_id, &set_id, revision) {
                 return Ok(Some(hit));
             }
             // A replaced set's index goes before the new one is built, not after.
             self.forget(project_id);
-            if let Some(index) = self.load(pool, project_id, set_id).await? {
+            if let Some(index) = self.load(pool, project_id, set_id, revision).await? {
                 return Ok(Some(index));
             }
             tracing::info!(
@@ -276,13 +284,14 @@ impl IndexCache {
     /// Times [`Self::get`] loads before it gives up on a set replaced under each load.
     const LOAD_TRIES: usize = 4;
 
-    /// Loads and caches the index of set `set_id`; `None` when the set was no longer active once
-    /// everything was read (nothing is cached then).
+    /// Loads and caches the index of set `set_id` at `revision`; `None` when the set was no
+    /// longer active at that revision once everything was read (nothing is cached then).
     async fn load(
         &self,
         pool: &Pool,
         project_id: &str,
         set_id: String,
+        revision: i64,
     ) -> Result<Option<Arc<ProjectIndex>>, IndexError> {
         let started = std::time::Instant::now();
         let feature_config = match store::keyframes::feature_config(pool, &set_id).await? {
@@ -300,15 +309,24 @@ impl IndexCache {
         }
         let keyframes = store::keyframes::load_features(pool, &set_id, feature_config.kind).await?;
         let spaces = store::keyframes::spaces(pool, project_id).await?;
-        if store::keyframes::active_set_id(pool, project_id)
-            .await?
-            .as_deref()
-            != Some(set_id.as_str())
+        let mesh = store::keyframes::mesh(pool, &set_id).await?;
+        if store::keyframes::active_set(pool, project_id).await? != Some((set_id.clone(), revision))
         {
             return Ok(None);
         }
         let index = tokio::task::spawn_blocking(move || {
-            ProjectIndex::new(set_id, keyframes, feature_config, spaces)
+            // Checked at import; a stored mesh that no longer parses only loses the ray caster.
+            let raycaster = mesh.and_then(|bytes| match crate::geometry::Mesh::from_ply(&bytes) {
+                Ok(mesh) => Some(Arc::new(crate::geometry::RayCaster::new(&mesh))),
+                Err(e) => {
+                    tracing::error!(set = %set_id, error = %e, "the set's stored mesh does not parse");
+                    None
+                }
+            });
+            let mut index = ProjectIndex::new(set_id, keyframes, feature_config, spaces);
+            index.revision = revision;
+            index.raycaster = raycaster;
+            index
         })
         .await
         .map_err(|e| {
@@ -320,6 +338,8 @@ impl IndexCache {
         tracing::info!(
             project = project_id,
             keyframes = index.keyframes.len(),
+            revision = index.revision,
+            mesh_triangles = index.raycaster.as_ref().map_or(0, |r| r.triangles()),
             kind = %index.kind(),
             features = index.keyframes.iter().map(|kf| kf.features.len()).sum::<usize>(),
             mb = bytes as f64 / 1e6,
@@ -385,14 +405,14 @@ impl IndexCache {
         (cached.entries.len(), cached.bytes())
     }
 
-    fn cached(&self, project_id: &str, set_id: &str) -> Option<Arc<ProjectIndex>> {
+    fn cached(&self, project_id: &str, set_id: &str, revision: i64) -> Option<Arc<ProjectIndex>> {
         let mut cached = self.inner.lock().expect("index cache lock");
         cached.clock += 1;
         let now = cached.clock;
         let entry = cached
             .entries
             .get_mut(project_id)
-            .filter(|e| e.index.set_id == set_id)?;
+            .filter(|e| e.index.set_id == set_id && e.index.revision == revision)?;
         entry.used = now;
         Some(entry.index.clone())
     }

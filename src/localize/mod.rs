@@ -11,13 +11,16 @@
 //!    correspondences (per place without a prior);
 //! 5. [`solve`]: PnP-RANSAC, guided re-matching with the first pose until the inlier set
 //!    settles, and the checks a refined pose must pass;
-//! 6. the answer ([`answer`]: the room the pose lies in).
+//! 6. the answer ([`answer`]: the room the pose lies in);
+//! 7. on request, the photo kept as a keyframe of its set when its pose is confident and the
+//!    set's mesh agrees with it ([`keep`]).
 //!
-//! [`localize`] runs them all; `examples/bench.rs` calls them one by one.
+//! [`localize`] runs stages 1 to 6; `examples/bench.rs` calls them one by one.
 
 pub mod answer;
 pub mod correspondences;
 pub mod index;
+pub mod keep;
 pub mod photo;
 pub mod places;
 pub mod shortlist;
@@ -146,6 +149,8 @@ pub struct LocalizeConfig {
     /// earlier fix is near the truth but its nearest keyframes need not be the ones that see
     /// what the photo sees.
     pub prior_fallback_m: f64,
+    /// When a photo whose request asks to keep it qualifies as a keyframe ([`keep`]).
+    pub keep: keep::KeepConfig,
 }
 
 impl Default for LocalizeConfig {
@@ -166,6 +171,7 @@ impl Default for LocalizeConfig {
             max_position_std_m: 0.1,
             places_stop_inliers: 60,
             prior_fallback_m: 5.0,
+            keep: keep::KeepConfig::default(),
         }
     }
 }
@@ -190,6 +196,10 @@ pub struct Options {
     /// Keep the answer in the project's localization history.
     #[serde(default)]
     pub store: bool,
+    /// Keep the photo as a keyframe of the project's set when its pose is confident and the
+    /// set's mesh agrees with it (the answer's `kept` says whether it was, and why not).
+    #[serde(default)]
+    pub keep: bool,
 }
 
 fn yes() -> bool {
@@ -204,6 +214,7 @@ impl Default for Options {
             retrieval_k: None,
             max_features: None,
             store: false,
+            keep: false,
         }
     }
 }
@@ -340,6 +351,9 @@ pub struct Answer {
     /// The refined pose's uncertainty: the standard deviation of the camera centre along its
     /// least determined direction, metres (from the final fit; null when not refined).
     pub position_std_m: Option<f64>,
+    /// Whether the photo was kept as a keyframe (null unless the request's options asked to
+    /// keep it).
+    pub kept: Option<keep::KeptReport>,
     /// The inliers per keyframe, best keyframe first: kept with stored localizations, not part
     /// of the answer.
     #[serde(skip)]
@@ -919,6 +933,7 @@ pub fn localize(
         },
         retrieval,
         position_std_m: refinement.position_std_m,
+        kept: None,
         matches: refinement.matches,
     };
     Ok((answer, photo))

@@ -73,60 +73,198 @@ pub async fn insert(
 ) -> Result<(), sqlx::Error> {
     let mut tx = super::begin(pool).await?;
     for kf in keyframes {
-        let p = kf.world_from_camera.position();
-        let q = Quaternion::from_unit(&kf.world_from_camera.orientation());
-        let (depth_format, depth_scale, depth) = match &kf.depth {
-            Some((format, scale, bytes)) => (Some(*format), Some(*scale), Some(bytes.as_slice())),
-            None => (None, None, None),
-        };
-        let id: i64 = sqlx::query(
-            "insert into keyframe (set_id, name, x, y, z, qw, qx, qy, qz, width, height, fx, fy, cx, cy,
-                                   space_number, storey, path, path_index, image_format, image,
-                                   depth_format, depth_scale, depth)
-             values ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24)
-             returning id",
-        )
-        .bind(set_id)
-        .bind(&kf.name)
-        .bind(p.x)
-        .bind(p.y)
-        .bind(p.z)
-        .bind(q.qw)
-        .bind(q.qx)
-        .bind(q.qy)
-        .bind(q.qz)
-        .bind(kf.width as i64)
-        .bind(kf.height as i64)
-        .bind(kf.intrinsics.fx)
-        .bind(kf.intrinsics.fy)
-        .bind(kf.intrinsics.cx)
-        .bind(kf.intrinsics.cy)
-        .bind(&kf.space)
-        .bind(&kf.storey)
-        .bind(&kf.path)
-        .bind(kf.path_index)
-        .bind(kf.image_format)
-        .bind(kf.image.as_slice())
-        .bind(depth_format)
-        .bind(depth_scale)
-        .bind(depth)
-        .fetch_one(&mut *tx)
-        .await?
-        .get(0);
-        sqlx::query(
-            "insert into keyframe_feature (keyframe_id, feature_count, uv_in_image, keypoint_meta, descriptors, points_in_world)
-             values ($1, $2, $3, $4, $5, $6)",
-        )
-        .bind(id)
-        .bind(kf.features.len() as i64)
-        .bind(kf.features.uv_blob())
-        .bind(kf.features.meta_blob())
-        .bind(kf.features.descriptor_blob())
-        .bind(kf.features.points_blob())
-        .execute(&mut *tx)
-        .await?;
+        insert_one(&mut tx, set_id, kf, None).await?;
     }
     tx.commit().await
+}
+
+/// Where a photo keyframe came from.
+pub struct PhotoOrigin<'a> {
+    /// The stored localization it was kept from, when the answer was stored.
+    pub localization_id: Option<&'a str>,
+}
+
+async fn insert_one(
+    tx: &mut super::Transaction,
+    set_id: &str,
+    kf: &NewKeyframe,
+    photo: Option<&PhotoOrigin<'_>>,
+) -> Result<i64, sqlx::Error> {
+    let p = kf.world_from_camera.position();
+    let q = Quaternion::from_unit(&kf.world_from_camera.orientation());
+    let (depth_format, depth_scale, depth) = match &kf.depth {
+        Some((format, scale, bytes)) => (Some(*format), Some(*scale), Some(bytes.as_slice())),
+        None => (None, None, None),
+    };
+    let id: i64 = sqlx::query(
+        "insert into keyframe (set_id, name, x, y, z, qw, qx, qy, qz, width, height, fx, fy, cx, cy,
+                               space_number, storey, path, path_index, image_format, image,
+                               depth_format, depth_scale, depth, origin, localization_id, kept_at)
+         values ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25, $26, $27)
+         returning id",
+    )
+    .bind(set_id)
+    .bind(&kf.name)
+    .bind(p.x)
+    .bind(p.y)
+    .bind(p.z)
+    .bind(q.qw)
+    .bind(q.qx)
+    .bind(q.qy)
+    .bind(q.qz)
+    .bind(kf.width as i64)
+    .bind(kf.height as i64)
+    .bind(kf.intrinsics.fx)
+    .bind(kf.intrinsics.fy)
+    .bind(kf.intrinsics.cx)
+    .bind(kf.intrinsics.cy)
+    .bind(&kf.space)
+    .bind(&kf.storey)
+    .bind(&kf.path)
+    .bind(kf.path_index)
+    .bind(kf.image_format)
+    .bind(kf.image.as_slice())
+    .bind(depth_format)
+    .bind(depth_scale)
+    .bind(depth)
+    .bind(if photo.is_some() { "photo" } else { "render" })
+    .bind(photo.and_then(|p| p.localization_id))
+    .bind(photo.map(|_| now()))
+    .fetch_one(&mut **tx)
+    .await?
+    .get(0);
+    sqlx::query(
+        "insert into keyframe_feature (keyframe_id, feature_count, uv_in_image, keypoint_meta, descriptors, points_in_world)
+         values ($1, $2, $3, $4, $5, $6)",
+    )
+    .bind(id)
+    .bind(kf.features.len() as i64)
+    .bind(kf.features.uv_blob())
+    .bind(kf.features.meta_blob())
+    .bind(kf.features.descriptor_blob())
+    .bind(kf.features.points_blob())
+    .execute(&mut **tx)
+    .await?;
+    Ok(id)
+}
+
+/// Stores a (staging) set's mesh: the PLY file's bytes as imported.
+pub async fn put_mesh(
+    pool: &Pool,
+    set_id: &str,
+    file_name: &str,
+    mesh: &crate::keyframes::dataset::MeshFile,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "insert into keyframe_set_mesh (set_id, file_name, sha256, size_bytes, triangle_count, content)
+         values ($1, $2, $3, $4, $5, $6)",
+    )
+    .bind(set_id)
+    .bind(file_name)
+    .bind(&mesh.sha256)
+    .bind(mesh.bytes.len() as i64)
+    .bind(mesh.mesh.triangles.len() as i64)
+    .bind(mesh.bytes.as_slice())
+    .execute(pool)
+    .await
+    .map(|_| ())
+}
+
+/// A set's mesh file (PLY bytes), if it has one.
+pub async fn mesh(pool: &Pool, set_id: &str) -> Result<Option<Vec<u8>>, sqlx::Error> {
+    sqlx::query_scalar("select content from keyframe_set_mesh where set_id = $1")
+        .bind(set_id)
+        .fetch_optional(pool)
+        .await
+}
+
+/// What [`add_photo_keyframe`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kept {
+    /// Stored as keyframe `id`; the set is now at `revision`.
+    Stored { id: i64, revision: i64 },
+    /// The set is no longer the project's active set (replaced, or the project deleted).
+    SetGone,
+}
+
+/// Adds a photo keyframe to the active set `set_id` of `project_id` and bumps the set's revision
+/// and keyframe count, in one transaction.
+pub async fn add_photo_keyframe(
+    pool: &Pool,
+    project_id: &str,
+    set_id: &str,
+    keyframe: &NewKeyframe,
+    origin: &PhotoOrigin<'_>,
+) -> Result<Kept, sqlx::Error> {
+    let mut tx = super::begin(pool).await?;
+    // The update first: on PostgreSQL it locks the set's row against a concurrent swap.
+    let revision: Option<i64> = sqlx::query_scalar(
+        "update keyframe_set set revision = revision + 1, keyframe_count = keyframe_count + 1
+         where id = $1 and project_id = $2 and state = 'active' returning revision",
+    )
+    .bind(set_id)
+    .bind(project_id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(revision) = revision else {
+        tx.rollback().await?;
+        return Ok(Kept::SetGone);
+    };
+    let id = insert_one(&mut tx, set_id, keyframe, Some(origin)).await?;
+    super::projects::touch(&mut *tx, project_id).await?;
+    tx.commit().await?;
+    Ok(Kept::Stored { id, revision })
+}
+
+/// What [`delete_photo_keyframe`] found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Removed {
+    Deleted,
+    /// No such keyframe in the project's active set.
+    NotFound,
+    /// The keyframe came with the set's import: only photo keyframes are removed one by one.
+    NotPhoto,
+}
+
+/// Removes a photo keyframe of the project's active set and bumps the set's revision.
+pub async fn delete_photo_keyframe(
+    pool: &Pool,
+    project_id: &str,
+    keyframe_id: i64,
+) -> Result<Removed, sqlx::Error> {
+    let mut tx = super::begin(pool).await?;
+    let row = sqlx::query(
+        "select k.set_id, k.origin from keyframe k
+         join keyframe_set s on s.id = k.set_id and s.state = 'active' and s.project_id = $1
+         where k.id = $2",
+    )
+    .bind(project_id)
+    .bind(keyframe_id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(row) = row else {
+        tx.rollback().await?;
+        return Ok(Removed::NotFound);
+    };
+    let (set_id, origin): (String, String) = (row.get(0), row.get(1));
+    if origin != "photo" {
+        tx.rollback().await?;
+        return Ok(Removed::NotPhoto);
+    }
+    sqlx::query(
+        "update keyframe_set set revision = revision + 1, keyframe_count = keyframe_count - 1
+         where id = $1",
+    )
+    .bind(&set_id)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query("delete from keyframe where id = $1")
+        .bind(keyframe_id)
+        .execute(&mut *tx)
+        .await?;
+    super::projects::touch(&mut *tx, project_id).await?;
+    tx.commit().await?;
+    Ok(Removed::Deleted)
 }
 
 /// Makes the staging set `set_id` the project's active set, removing the previous one, replaces
@@ -214,10 +352,22 @@ pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
 
 /// The project's active set id, if any.
 pub async fn active_set_id(pool: &Pool, project_id: &str) -> Result<Option<String>, sqlx::Error> {
-    sqlx::query_scalar("select id from keyframe_set where project_id = $1 and state = 'active'")
-        .bind(project_id)
-        .fetch_optional(pool)
-        .await
+    Ok(active_set(pool, project_id).await?.map(|(id, _)| id))
+}
+
+/// The project's active set id and revision (bumped when keyframes are kept or removed after
+/// the import), if any.
+pub async fn active_set(
+    pool: &Pool,
+    project_id: &str,
+) -> Result<Option<(String, i64)>, sqlx::Error> {
+    let row = sqlx::query(
+        "select id, revision from keyframe_set where project_id = $1 and state = 'active'",
+    )
+    .bind(project_id)
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.map(|r| (r.get(0), r.get(1))))
 }
 
 /// The feature kind of the project's active set, if any.
@@ -247,6 +397,12 @@ pub struct KeyframeSummary {
     pub path: Option<String>,
     pub path_index: Option<i64>,
     pub feature_count: i64,
+    /// `render` (imported with the set) or `photo` (a localized photo kept as a keyframe).
+    pub origin: String,
+    /// Photo keyframes: the stored localization it was kept from.
+    pub localization_id: Option<String>,
+    /// Photo keyframes: when it was kept.
+    pub kept_at: Option<String>,
 }
 
 /// `{"position": {x, y, z}, "orientation": {qw, qx, qy, qz}}`.
@@ -287,7 +443,8 @@ impl PoseJson {
 }
 
 const SUMMARY_COLUMNS: &str = "k.id, k.name, k.x, k.y, k.z, k.qw, k.qx, k.qy, k.qz, k.width, k.height, k.fx, k.fy, k.cx, k.cy,
-     k.space_number, k.storey, k.path, k.path_index, coalesce(f.feature_count, 0) as feature_count";
+     k.space_number, k.storey, k.path, k.path_index, coalesce(f.feature_count, 0) as feature_count,
+     k.origin, k.localization_id, k.kept_at";
 
 fn summary_from_row(row: &sqlx::any::AnyRow) -> KeyframeSummary {
     let pose = PoseJson {
@@ -320,6 +477,9 @@ fn summary_from_row(row: &sqlx::any::AnyRow) -> KeyframeSummary {
         path: row.get("path"),
         path_index: row.get("path_index"),
         feature_count: row.get("feature_count"),
+        origin: row.get("origin"),
+        localization_id: row.get("localization_id"),
+        kept_at: row.get("kept_at"),
     }
 }
 
