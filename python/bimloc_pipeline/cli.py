@@ -3,7 +3,7 @@
     bimloc-pipeline rooms      MODEL.ifc [--out DIR]   -> DIR/spaces.json
     bimloc-pipeline viewpoints MODEL.ifc [--out DIR]   -> DIR/poses.csv
     bimloc-pipeline render     MODEL.ifc [--out DIR]   -> DIR/{rgb,depth,semantic}/
-    bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/
+    bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/ (--queries-dir NAME: DIR/NAME/)
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
     bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
@@ -58,6 +58,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
         qw = args.query_width
         query_camera = CameraConfig(qw, round(qw * base.height / base.width), base.hfov_deg)
         changed["query_width"] = qw
+    if getattr(args, "query_texture_seed", None) is not None:
+        q = dataclasses.replace(q, texture_seed=args.query_texture_seed)
+        changed["query_texture_seed"] = args.query_texture_seed
     if getattr(args, "query_samples", None):
         q = dataclasses.replace(q, render=dataclasses.replace(q.render, samples=args.query_samples))
         changed["query_samples"] = args.query_samples
@@ -95,6 +98,19 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--query-samples", type=int, dest="query_samples", help="path-tracing samples per query pixel"
         )
+        if stage in ("queries", "dataset", "all"):
+            p.add_argument(
+                "--query-texture-seed",
+                type=int,
+                dest="query_texture_seed",
+                help="seed of the queries' surface patterns (default: the keyframes'); poses and tints stay",
+            )
+            p.add_argument(
+                "--queries-dir",
+                default="queries",
+                dest="queries_dir",
+                help="the query set's directory under --out (default queries), e.g. queries-retextured",
+            )
         p.add_argument("--spacing", type=float, help="override the viewpoint spacing (m)")
         p.add_argument("--offset", type=float, help="override the inward offset (m)")
         p.add_argument("--orientations", type=int, help="override the orientations per position")
@@ -173,9 +189,19 @@ def run_posenet(args: argparse.Namespace) -> dict:
 
 
 def run_stage(
-    stage: str, model_path: Path, preset: Preset, out: Path, overwrite: bool, tar: bool, changed: dict
+    stage: str,
+    model_path: Path,
+    preset: Preset,
+    out: Path,
+    overwrite: bool,
+    tar: bool,
+    changed: dict,
+    queries_dir: str = "queries",
 ) -> dict:
-    """Run one stage (or all) and return a summary of what it did."""
+    """Run one stage (or all) and return a summary of what it did.
+
+    The query set goes to ``out/queries_dir``; the ``queries`` stage alone also writes its
+    manifest and validates it (``dataset`` and ``all`` write every set's manifest)."""
     from . import dataset, queries, render, rooms, viewpoints
     from .ifcmodel import load_model
 
@@ -211,11 +237,16 @@ def run_stage(
         stats = render.run(model, preset, out, overwrite)
         summary["render"] = stats.summary()
     if stage in ("queries", "all"):
-        views, stats = queries.run(model, preset, out, overwrite)
+        views, stats = queries.run(model, preset, out, overwrite, queries_dir)
         summary["queries"] = len(views)
         summary["queries_render"] = stats.summary()
+        if stage == "queries":
+            base = dataset.source_base(model, preset, changed)
+            summary["validation"] = {
+                queries_dir: dataset.write_set_manifest("queries", out / queries_dir, preset, base)
+            }
     if stage in ("dataset", "all"):
-        summary["validation"] = dataset.run(model, preset, out, tar, changed)
+        summary["validation"] = dataset.run(model, preset, out, tar, changed, queries_dir)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     return summary
 
@@ -239,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     from .ifcmodel import IfcModelError
 
     try:
-        summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed)
+        qdir = getattr(args, "queries_dir", "queries")
+        summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed, qdir)
     except DatasetError as e:
         print(f"error: dataset invalid: {e}", file=sys.stderr)
         return 1

@@ -330,15 +330,11 @@ def pack_tar(dataset_dir: str | Path, tar_path: str | Path | None = None) -> Pat
     return tar_path
 
 
-def run(model, preset, out_dir: str | Path, tar: bool = False, overrides: dict | None = None) -> dict:
-    """CLI entry: manifests for ``<out>`` (keyframes) and ``<out>/queries``, validation of both,
-    and ``<out>.tar`` (keyframes) if asked. Returns the validation reports."""
+def source_base(model, preset, overrides: dict | None = None) -> dict:
+    """The ``source`` fields every set of a run shares: the BIM file, pipeline, preset, seed."""
     from . import __version__
-    from .blender import import_bpy
 
-    out = Path(out_dir)
-    bpy = import_bpy()
-    base = {
+    return {
         "bim": model.path.name,
         "bim_sha256": model.sha256,
         "bim_schema": model.schema,
@@ -347,29 +343,49 @@ def run(model, preset, out_dir: str | Path, tar: bool = False, overrides: dict |
         "overrides": overrides or {},
         "seed": preset.seed,
     }
+
+
+def write_set_manifest(role: str, root: Path, preset, base: dict) -> dict:
+    """``<root>/manifest.json`` of one set (its renderer settings and timings from
+    ``render-stats.json``), then :func:`validate`; returns the validation report."""
+    from .blender import import_bpy
+
+    intr = preset.camera.intrinsics() if role == "keyframes" else preset.query_intrinsics
+    stats_path = root / "render-stats.json"
+    stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    settings = stats.get("settings", {})
+    renderer = settings.get("renderer") or f"blender-{import_bpy().app.version_string} cycles"
+    source = {
+        **base,
+        "renderer": renderer,
+        "render": {k: v for k, v in settings.items() if k != "renderer"},
+        "timing": stats.get("timing", {}),
+    }
+    if role == "keyframes":
+        source["viewpoints"] = preset.as_dict()["viewpoints"]
+    else:
+        source["queries"] = preset.as_dict()["queries"]
+    write_manifest(root, role, intr, source, with_depth=(root / "depth").is_dir())
+    return validate(root).as_dict()
+
+
+def run(
+    model,
+    preset,
+    out_dir: str | Path,
+    tar: bool = False,
+    overrides: dict | None = None,
+    queries_dir: str = "queries",
+) -> dict:
+    """CLI entry: manifests for ``<out>`` (keyframes) and ``<out>/<queries_dir>``, validation of
+    both, and ``<out>.tar`` (keyframes) if asked. Returns the validation reports (also written to
+    ``<out>/validation.json``, the queries' keyed by their directory's name)."""
+    out = Path(out_dir)
+    base = source_base(model, preset, overrides)
     reports = {}
-    for role, root, intr in (
-        ("keyframes", out, preset.camera.intrinsics()),
-        ("queries", out / "queries", preset.query_intrinsics),
-    ):
-        if not (root / "poses.csv").exists():
-            continue
-        stats_path = root / "render-stats.json"
-        stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
-        settings = stats.get("settings", {})
-        source = {
-            **base,
-            "renderer": settings.get("renderer", f"blender-{bpy.app.version_string} cycles"),
-            "render": {k: v for k, v in settings.items() if k != "renderer"},
-            "timing": stats.get("timing", {}),
-        }
-        if role == "keyframes":
-            source["viewpoints"] = preset.as_dict()["viewpoints"]
-        else:
-            source["queries"] = preset.as_dict()["queries"]
-        write_manifest(root, role, intr, source, with_depth=(root / "depth").is_dir())
-        report = validate(root)
-        reports[role] = report.as_dict()
+    for role, root, key in (("keyframes", out, "keyframes"), ("queries", out / queries_dir, queries_dir)):
+        if (root / "poses.csv").exists():
+            reports[key] = write_set_manifest(role, root, preset, base)
     (out / "validation.json").write_text(json.dumps(reports, indent=1))
     if tar:
         pack_tar(out)

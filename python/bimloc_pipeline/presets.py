@@ -98,6 +98,10 @@ class QueryConfig:
     blur_sigma: tuple[float, float] = (0.0, 1.0)
     """Gaussian blur in pixels (at 640 px width; scaled with the image)."""
     render: RenderConfig = field(default_factory=lambda: RenderConfig(samples=16, max_bounces=4))
+    texture_seed: int | None = None
+    """Seeds the surface patterns of the query scene (``None``: the keyframes' patterns, from the
+    run's seed). Another seed gives the same walls another surface (another realisation of the
+    same procedural patterns); poses, tints, light and degradation do not depend on it."""
 
 
 @dataclass(frozen=True)

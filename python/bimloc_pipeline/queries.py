@@ -8,7 +8,9 @@ like keyframes, to imitate the gap between renders and real images:
 * path-traced Cycles lighting (keyframes use the noise-free unlit look), with the room lights'
   power and colour temperature, and the daylight, changed per frame;
 * material variation: another seed for the per-element colour tints, twice as strong (the
-  surface patterns stay the keyframes': a photo shows the same walls, in other light);
+  surface patterns stay the keyframes': a photo shows the same walls, in other light; with
+  ``QueryConfig.texture_seed`` they are another realisation of the same patterns, as a real
+  building's surfaces never look like the renders, while poses and tints stay as they were);
 * sensor noise (Gaussian, per channel) and defocus blur, drawn per frame from the preset's
   ranges, and a camera's auto white balance (grey world) with a small residual error.
 
@@ -175,9 +177,10 @@ def degrade_photo(path: Path, view: QueryView, intrinsics: Intrinsics, seed: int
 
 
 def query_look(preset) -> SceneLook:
+    texture_seed = preset.queries.texture_seed
     return SceneLook(
         seed=preset.seed + 1,
-        pattern_seed=preset.seed,
+        pattern_seed=preset.seed if texture_seed is None else texture_seed,
         tint_strength=0.12,
         # The room lights are sized for the unlit keyframes' brightness; path-traced, they
         # overexpose white walls (and clip their patterns) by about a stop and a half.
@@ -186,25 +189,37 @@ def query_look(preset) -> SceneLook:
     )
 
 
-def run(model, preset, out_dir: str | Path, overwrite: bool = False):
-    """CLI entry: ``<out>/queries/``: poses, photo-like RGB, depth and semantic images."""
-    from .render import BlenderScene, Frame, _write_stats, render_frames
+def plan_queries(model, preset, out_dir: str | Path) -> list[QueryView]:
+    """The query views of a run (no rendering): :func:`sample_queries` in the rooms of
+    ``<out>/spaces.json``, off the keyframes of ``<out>/poses.csv``, with the model's clearance."""
     from .rooms import read_spaces_json
     from .viewpoints import ModelClearance, read_poses_csv
 
     out = Path(out_dir)
-    qdir = out / "queries"
-    qdir.mkdir(parents=True, exist_ok=True)
     rooms = read_spaces_json(out / "spaces.json")
     kf = (
         np.array([r.pose.t for r in read_poses_csv(out / "poses.csv")])
         if (out / "poses.csv").exists()
         else np.zeros((0, 3))
     )
-    cfg = preset.queries
     raycaster = model.raycaster()
     clearance = ModelClearance(raycaster, preset.viewpoints)
-    views = sample_queries(rooms, kf, cfg, preset.seed, clearance, raycaster=raycaster)
+    return sample_queries(rooms, kf, preset.queries, preset.seed, clearance, raycaster=raycaster)
+
+
+def run(model, preset, out_dir: str | Path, overwrite: bool = False, queries_dir: str = "queries"):
+    """CLI entry: ``<out>/<queries_dir>/`` (default ``queries``): poses, photo-like RGB, depth
+    and semantic images. The poses depend on the keyframes' ``<out>/poses.csv`` and the seed
+    only, so a set in another directory (e.g. retextured) has the same poses."""
+    from .render import BlenderScene, Frame, _write_stats, render_frames
+    from .rooms import read_spaces_json
+
+    out = Path(out_dir)
+    qdir = out / queries_dir
+    qdir.mkdir(parents=True, exist_ok=True)
+    rooms = read_spaces_json(out / "spaces.json")
+    cfg = preset.queries
+    views = plan_queries(model, preset, out)
     write_queries_csv(views, qdir / "poses.csv")
     (qdir / "spaces.json").write_text((out / "spaces.json").read_text())
     intr = preset.query_intrinsics

@@ -61,9 +61,12 @@ class SceneLook:
     seed: int = 0
     """Seeds the per-element colour tints."""
     pattern_seed: int | None = None
-    """Seeds the per-element surface patterns (``None``: :attr:`seed`). Queries change the tints
-    but must keep the keyframes' patterns: a wall is the same wall in a photo, only its colour
-    and light change, and the patterns are what ORB matches."""
+    """Seeds the per-element surface patterns (``None``: :attr:`seed`, with the tints drawn from
+    the same generator). Given, the tints come from a generator of their own seeded by
+    :attr:`seed`, so they do not depend on it. Queries change the tints but keep the keyframes'
+    patterns: a wall is the same wall in a photo, only its colour and light change, and the
+    patterns are what ORB matches. Retextured queries (``--query-texture-seed``) keep the
+    queries' tints and draw other patterns: the same walls with another surface."""
     tint_strength: float = 0.06
     """Per-element colour jitter (relative)."""
     light_power_per_m2: float = 12.0
@@ -207,6 +210,28 @@ def _light_points(room: Room, spacing: float = 4.0) -> list[tuple[float, float]]
     return pts
 
 
+def element_looks(count: int, look: SceneLook) -> list[tuple[float, np.ndarray]]:
+    """Per element (in :attr:`IfcModel.elements` order): its pattern seed (``bimloc_seed``, in
+    [0, 100)) and its RGB tint (``bimloc_tint``, 1 ± :attr:`SceneLook.tint_strength`).
+
+    One draw sequence (pattern, tint, pattern, tint, ...) from the pattern seed, so the
+    keyframes' patterns do not depend on the tint seed; with an explicit
+    :attr:`SceneLook.pattern_seed` the tints come from their own generator (seeded by
+    :attr:`SceneLook.seed`), so the patterns can change without the tints.
+    """
+    pattern_seed = look.seed if look.pattern_seed is None else look.pattern_seed
+    rng = np.random.default_rng(pattern_seed)
+    tint_rng = None if look.pattern_seed is None else np.random.default_rng(look.seed)
+    out = []
+    for _ in range(count):
+        el_seed = float(rng.uniform(0.0, 100.0))
+        el_jitter = rng.uniform(-1.0, 1.0, size=3)
+        if tint_rng is not None:
+            el_jitter = tint_rng.uniform(-1.0, 1.0, size=3)
+        out.append((el_seed, 1.0 + look.tint_strength * el_jitter))
+    return out
+
+
 class BlenderScene:
     """A bpy scene of the building, ready to render frames from OpenCV poses."""
 
@@ -220,21 +245,12 @@ class BlenderScene:
         self.elements = model.elements
         labels = semantic_labels(self.elements)
         class_index = {c: int(i) for i, c in labels["classes"].items()}
-        pattern_seed = look.seed if look.pattern_seed is None else look.pattern_seed
-        # One draw sequence (pattern, tint, pattern, tint, ...) from the pattern seed, so the
-        # keyframes' patterns do not depend on the tint seed; other tints come from their own.
-        rng = np.random.default_rng(pattern_seed)
-        tint_rng = None if pattern_seed == look.seed else np.random.default_rng(look.seed)
         self.glass_objects = []
         self.lights = []
         materials: dict[tuple[str, str], object] = {}
         collection = self.scene.collection
-        for el in self.elements:
-            el_seed = float(rng.uniform(0.0, 100.0))
-            el_jitter = rng.uniform(-1.0, 1.0, size=3)
-            if tint_rng is not None:
-                el_jitter = tint_rng.uniform(-1.0, 1.0, size=3)
-            el_tint = 1.0 + look.tint_strength * el_jitter
+        looks = element_looks(len(self.elements), look)
+        for el, (el_seed, el_tint) in zip(self.elements, looks, strict=True):
             for k, part in enumerate(el.parts):
                 family = family_for(el.ifc_class, part.style.is_glass)
                 key = (family, part.style.name)
