@@ -62,6 +62,34 @@ class Element:
         return sum(len(p.triangles) for p in self.parts)
 
 
+@dataclass
+class SurfaceMesh:
+    """Triangles of many elements in one mesh, each triangle with its element's index."""
+
+    vertices: np.ndarray  # (N, 3) float64, world metres
+    triangles: np.ndarray  # (M, 3) int64, indices into vertices
+    element: np.ndarray  # (M,) int64: Element.index (1-based; 0: none)
+
+
+def surface_mesh(elements: list[Element], include_glass: bool = False) -> SurfaceMesh:
+    """The surfaces of ``elements`` in one mesh, in element and part order: what the depth and
+    semantic images show (glass left out unless asked), so the label mesh of the renders, the
+    ray caster and ``mesh.ply`` are the same triangles."""
+    verts, tris, owner = [], [], []
+    offset = 0
+    for el in elements:
+        for part in el.parts:
+            if part.style.is_glass and not include_glass:
+                continue
+            verts.append(part.vertices)
+            tris.append(part.triangles.astype(np.int64) + offset)
+            owner.append(np.full(len(part.triangles), el.index, dtype=np.int64))
+            offset += len(part.vertices)
+    if not tris:
+        return SurfaceMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64))
+    return SurfaceMesh(np.concatenate(verts), np.concatenate(tris), np.concatenate(owner))
+
+
 def sha256_file(path: str | os.PathLike) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -337,18 +365,15 @@ class IfcModel:
             out[shape.id] = (verts, faces)
         return out
 
+    def surface_mesh(self, include_glass: bool = False) -> SurfaceMesh:
+        """Every element's surfaces in one mesh (:func:`surface_mesh`): glass left out unless
+        asked, as the depth images leave it out."""
+        return surface_mesh(self.elements, include_glass)
+
     def raycaster(self, include_glass: bool = False) -> RayCaster:
         """A ray caster over every element (glass left out unless asked)."""
-        verts, tris = [], []
-        offset = 0
-        for el in self.elements:
-            for part in el.parts:
-                if part.style.is_glass and not include_glass:
-                    continue
-                verts.append(part.vertices)
-                tris.append(part.triangles + offset)
-                offset += len(part.vertices)
-        return RayCaster(np.concatenate(verts), np.concatenate(tris))
+        mesh = self.surface_mesh(include_glass)
+        return RayCaster(mesh.vertices, mesh.triangles)
 
 
 def load_model(path: str | os.PathLike) -> IfcModel:
@@ -371,10 +396,17 @@ class RayCaster:
 
     def ray_distance(self, origin: np.ndarray, direction: np.ndarray, max_distance: float = 1e4) -> float:
         """Distance along the (normalised) direction to the first hit, ``inf`` if none."""
+        return self.first_hit(origin, direction, max_distance)[0]
+
+    def first_hit(
+        self, origin: np.ndarray, direction: np.ndarray, max_distance: float = 1e4
+    ) -> tuple[float, int | None]:
+        """Distance along the (normalised) direction to the first hit and the index of the
+        triangle hit (in ``triangles``' order); ``(inf, None)`` if none."""
         d = np.asarray(direction, dtype=float)
         d = d / np.linalg.norm(d)
-        hit, _normal, _index, dist = self._tree.ray_cast(tuple(origin), tuple(d), max_distance)
-        return float("inf") if hit is None else float(dist)
+        hit, _normal, index, dist = self._tree.ray_cast(tuple(origin), tuple(d), max_distance)
+        return (float("inf"), None) if hit is None else (float(dist), int(index))
 
     def nearest_distance(self, point: np.ndarray, max_distance: float) -> float:
         """Distance to the nearest surface if it is within ``max_distance``, else ``inf``."""

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from .blender import import_bpy, quiet_stdout
 from .frames import Intrinsics, WorldFromCamera, blender_from_opencv_camera
-from .ifcmodel import Element, IfcModel
+from .ifcmodel import Element, IfcModel, surface_mesh
 from .materials import build_material, family_for
 from .presets import RenderConfig
 from .rooms import Room
@@ -317,20 +317,12 @@ class BlenderScene:
         Workbench draws one object in a fraction of the time it takes for a thousand, and the
         colours are exact (a float attribute, flat-shaded, no anti-aliasing).
         """
-        verts, tris, colors = [], [], []
-        offset = 0
+        mesh = surface_mesh(self.elements)  # the triangles of mesh.ply (dataset.write_mesh)
+        color_of = np.zeros((max(el.index for el in self.elements) + 1, 3), dtype=np.float32)
         for el in self.elements:
-            c = np.array(semantic_color(class_index[el.ifc_class], el.index), dtype=np.float32) / 255.0
-            for part in el.parts:
-                if part.style.is_glass:
-                    continue
-                verts.append(part.vertices)
-                tris.append(part.triangles + offset)
-                colors.append(np.repeat(c[None], len(part.triangles) * 3, axis=0))
-                offset += len(part.vertices)
-        obj = _mesh_object(
-            bpy, "bimloc-labels", np.concatenate(verts), np.concatenate(tris), np.concatenate(colors)
-        )
+            color_of[el.index] = np.array(semantic_color(class_index[el.ifc_class], el.index)) / 255.0
+        corner_rgb = np.repeat(color_of[mesh.element], 3, axis=0)
+        obj = _mesh_object(bpy, "bimloc-labels", mesh.vertices, mesh.triangles, corner_rgb)
         obj.hide_render = True
         return obj
 
