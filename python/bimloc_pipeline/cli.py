@@ -6,6 +6,7 @@
     bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/ (--queries-dir NAME: DIR/NAME/)
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
+    bimloc-pipeline mesh       MODEL.ifc --out DIR     -> DIR/mesh.ply (+ manifest.mesh, validation)
     bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
     bimloc-pipeline evaluate   MODEL.onnx|CKPT.pt DATASET --out DIR  -> DIR/evaluation.json + plots
     bimloc-pipeline export     CHECKPOINT.pt --out FILE.onnx    -> FILE.onnx + FILE.model-card.json
@@ -31,6 +32,7 @@ log = logging.getLogger("bimloc_pipeline")
 
 STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
 POSENET_STAGES = ("train", "evaluate", "export")
+MESH_STAGE = "mesh"
 
 
 def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, dict]:
@@ -117,8 +119,51 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--max-positions", type=int, dest="max_positions", help="keep the first N positions")
         p.add_argument("--queries", type=int, help="override the number of query views")
         p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser(MESH_STAGE, help="write DIR/mesh.ply (and manifest.mesh) into an existing dataset")
+    p.add_argument("model", type=Path, help="the IFC file the dataset was rendered from")
+    p.add_argument("--out", type=Path, required=True, help="the keyframe dataset's directory")
+    p.add_argument("--no-validate", action="store_false", dest="validate", help="skip the validation")
+    p.add_argument("-v", "--verbose", action="store_true")
     add_posenet_parsers(sub)
     return parser
+
+
+def run_mesh(model_path: Path, out: Path, validate: bool = True) -> dict:
+    """``mesh``: ``out/mesh.ply`` from the IFC file and, for an existing keyframe dataset, its
+    ``manifest.mesh`` entry and validation (the mesh ray-cast against the depth maps). Refuses a
+    dataset rendered from another file (``source.bim_sha256``) or a query set."""
+    from . import dataset
+    from .ifcmodel import load_model
+    from .mesh import add_to_manifest, write_dataset_mesh
+
+    model = load_model(model_path)
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+    if manifest is not None:
+        if manifest.get("role") != "keyframes":
+            raise dataset.DatasetError([f"{out}: role {manifest.get('role')!r}: mesh.ply is for keyframes"])
+        rendered_from = str(manifest.get("source", {}).get("bim_sha256", "")).lower()
+        if rendered_from and rendered_from != model.sha256:
+            raise dataset.DatasetError(
+                [
+                    f"{out} was rendered from another file: its bim_sha256 is {rendered_from}, "
+                    f"{model_path.name}'s {model.sha256}"
+                ]
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    entry = write_dataset_mesh(model, out)
+    summary: dict[str, object] = {
+        "out": str(out),
+        "mesh": entry,
+        "bytes": (out / entry["file"]).stat().st_size,
+    }
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    if manifest is not None:
+        add_to_manifest(out, entry)
+        if validate:
+            summary["validation"] = dataset.validate(out).as_dict()
+    return summary
 
 
 def add_posenet_parsers(sub) -> None:
@@ -264,12 +309,15 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model.is_file():
         print(f"error: {args.model} is not a file", file=sys.stderr)
         return 2
-    preset, changed = apply_overrides(get_preset(args.preset), args)
-    out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
     from .dataset import DatasetError
     from .ifcmodel import IfcModelError
 
     try:
+        if args.stage == MESH_STAGE:
+            print(json.dumps(run_mesh(args.model, args.out, args.validate), indent=1, ensure_ascii=False))
+            return 0
+        preset, changed = apply_overrides(get_preset(args.preset), args)
+        out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
         qdir = getattr(args, "queries_dir", "queries")
         summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed, qdir)
     except DatasetError as e:

@@ -6,6 +6,9 @@ depth agrees with the poses. For pairs of overlapping frames (a position's neigh
 orientations, and one orientation at neighbouring positions) pixels of the first are
 back-projected with their depth and pose, projected into the second, and compared with the
 second's depth there. Occlusions make some disagree, so the check is on the fraction.
+
+With ``mesh.ply`` (:mod:`bimloc_pipeline.mesh`) it also checks the mesh against the depth maps:
+pixel rays of some keyframes, cast at the mesh, must hit where their depth says.
 """
 
 from __future__ import annotations
@@ -47,6 +50,9 @@ class ValidationReport:
     depth_agreement: float | None = None
     """Fraction of co-visible reprojected points whose depths agree (within 2 cm or 1 %)."""
     median_depth_error_m: float | None = None
+    mesh: dict | None = None
+    """With ``mesh.ply``: :func:`mesh_depth_check`'s figures (frames, pixels, |ray-cast depth -
+    depth map| median and 95th percentile, agreement, misses)."""
     warnings: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -59,6 +65,7 @@ def write_manifest(
     intrinsics: Intrinsics,
     source: dict,
     with_depth: bool = True,
+    mesh: dict | None = None,
 ) -> dict:
     manifest = {
         "format": FORMAT,
@@ -69,6 +76,8 @@ def write_manifest(
     }
     if with_depth:
         manifest["depth"] = {"encoding": "png16", "scale": 0.001, "kind": "z"}
+    if mesh is not None:
+        manifest["mesh"] = mesh
     manifest["source"] = source
     Path(out_dir, "manifest.json").write_text(json.dumps(manifest, indent=1, ensure_ascii=False))
     return manifest
@@ -189,6 +198,76 @@ def reprojection_check(
     return np.column_stack([z[seen], z[seen] - db[seen]])
 
 
+#: Keyframes whose pixel rays are cast at ``mesh.ply`` (spread evenly over poses.csv).
+MESH_CHECK_FRAMES = 24
+#: mesh.ply agrees with the depth maps when the median |difference| is at most this (metres) ...
+MESH_MAX_MEDIAN_M = 0.02
+#: ... and at least this fraction of pixels agree within 2 cm or 1 % of their depth (and, with
+#: semantic images, hit the element they show).
+MESH_MIN_AGREEMENT = 0.9
+
+
+def mesh_depth_check(
+    mesh,
+    frames: list[tuple[WorldFromCamera, np.ndarray, np.ndarray | None]],
+    intr: Intrinsics,
+    pixels: int = 400,
+    rng: np.random.Generator | None = None,
+) -> dict:
+    """Cast pixel rays of each ``(pose, depth, semantic or None)`` at ``mesh`` and compare.
+
+    Pixels are drawn uniformly from each image. Where the depth map has a depth, the ray's first
+    hit gives a planar depth (hit distance over the ray's length at z = 1) to compare, and the
+    hit triangle's element index is compared with the semantic image's (``G * 256 + B``); where
+    it has none (sky through a window, or beyond 65.535 m), a hit nearer than 65.535 m counts as
+    ``unexpected_hits``. Returns the counts, the |difference| median and 95th percentile, the
+    fraction within 2 cm or 1 % (``agreement``) and the fraction of the same element.
+    """
+    from .ifcmodel import RayCaster
+
+    rng = rng or np.random.default_rng(0)
+    caster = RayCaster(mesh.vertices, mesh.triangles)
+    diffs, depth_of_diff, same_element = [], [], []
+    missed = unexpected = background = 0
+    for pose, depth, semantic in frames:
+        n = min(pixels, depth.size)
+        v, u = np.unravel_index(rng.choice(depth.size, size=n, replace=False), depth.shape)
+        rays = intr.backproject(u, v, np.ones(n))  # camera frame, z = 1
+        dirs = rays @ pose.R.T
+        for k in range(n):
+            dist, tri = caster.first_hit(pose.t, dirs[k], 1e4)
+            z = dist / float(np.linalg.norm(rays[k]))
+            d = depth[v[k], u[k]]
+            if d <= 0:
+                background += 1
+                unexpected += int(z <= 65.535)
+            elif tri is None:
+                missed += 1
+            else:
+                diffs.append(abs(z - d))
+                depth_of_diff.append(d)
+                if semantic is not None:
+                    label = int(semantic[v[k], u[k], 1]) * 256 + int(semantic[v[k], u[k], 2])
+                    same_element.append(label == int(mesh.element[tri]))
+    out = {
+        "frames": len(frames),
+        "pixels_compared": len(diffs),
+        "missed": missed,
+        "background_pixels": background,
+        "unexpected_hits": unexpected,
+        "median_error_m": None,
+        "p95_error_m": None,
+        "agreement": None,
+        "element_agreement": float(np.mean(same_element)) if same_element else None,
+    }
+    if diffs:
+        a, d = np.array(diffs), np.array(depth_of_diff)
+        out["median_error_m"] = float(np.median(a))
+        out["p95_error_m"] = float(np.percentile(a, 95))
+        out["agreement"] = float((a <= np.maximum(0.02, 0.01 * d)).mean())
+    return out
+
+
 def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int = 200) -> ValidationReport:
     """Check a dataset directory; raise :class:`DatasetError` listing every problem."""
     root = Path(dataset_dir)
@@ -263,6 +342,7 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
     if not rows:
         problems.append("poses.csv has no frames")
     report = ValidationReport(role=str(role), frames=len(rows), width=intr.width, height=intr.height)
+    mesh = _read_dataset_mesh(root, manifest, problems, report)
     if problems:
         raise DatasetError(problems)
 
@@ -307,7 +387,73 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
                 )
         else:
             report.warnings.append("no overlapping frame pairs: depth/pose consistency not checked")
+    if check_depth and depth_info and mesh is not None:
+        # Keyframes spread over the whole set (every room's path), a fixed sample of pixels each.
+        picks = np.unique(
+            np.linspace(0, len(rows) - 1, min(MESH_CHECK_FRAMES, len(rows))).round().astype(int)
+        )
+        frames = []
+        for i in picks:
+            name = rows[i]["name"]
+            sem = root / "semantic" / f"{name}.png"
+            labels = np.asarray(Image.open(sem).convert("RGB")) if has_semantic and sem.is_file() else None
+            frames.append((poses[i], load_depth(root / "depth" / f"{name}.png", scale), labels))
+        report.mesh = {"triangles": len(mesh.triangles), **mesh_depth_check(mesh, frames, intr)}
+        med, agree = report.mesh["median_error_m"], report.mesh["agreement"]
+        same = report.mesh["element_agreement"]
+        if med is None:
+            raise DatasetError(["mesh.ply: no sampled depth pixel was hit by a ray cast at the mesh"])
+        if med > MESH_MAX_MEDIAN_M or agree < MESH_MIN_AGREEMENT:
+            raise DatasetError(
+                [
+                    f"mesh.ply disagrees with the depth maps: median |ray-cast depth - depth| "
+                    f"{med * 100:.1f} cm, {agree:.0%} of pixels within 2 cm or 1 %"
+                ]
+            )
+        if same is not None and same < MESH_MIN_AGREEMENT:
+            raise DatasetError(
+                [f"mesh.ply's element indices disagree with the semantic images: {same:.0%} agree"]
+            )
     return report
+
+
+def _read_dataset_mesh(root: Path, manifest: dict, problems: list[str], report: ValidationReport):
+    """``mesh.ply`` if there is one, checked against ``manifest.mesh`` (file, sha256, triangle
+    count) and ``semantic/labels.json`` (element indices); ``None`` if there is none or it is bad."""
+    from .ifcmodel import sha256_file
+    from .mesh import FILE, MeshFormatError, read_ply
+
+    entry = manifest.get("mesh")
+    if entry is not None and (not isinstance(entry, dict) or entry.get("file") != FILE):
+        problems.append(f"manifest.mesh must be an object with file {FILE!r}")
+        return None
+    path = root / FILE
+    if not path.is_file():
+        if entry is not None:
+            problems.append(f"manifest.mesh names {FILE}, which is missing")
+        return None
+    if entry is None:
+        report.warnings.append(f"{FILE} is not in manifest.mesh")
+    elif str(entry.get("sha256", "")).lower() != sha256_file(path):
+        problems.append(f"{FILE}: its sha256 is not manifest.mesh.sha256")
+    try:
+        mesh = read_ply(path)
+    except MeshFormatError as e:
+        problems.append(f"{FILE}: {e}")
+        return None
+    if entry is not None and entry.get("triangles") != len(mesh.triangles):
+        problems.append(
+            f"{FILE}: {len(mesh.triangles)} triangles, manifest.mesh says {entry.get('triangles')}"
+        )
+    if len(mesh.triangles) == 0:
+        problems.append(f"{FILE}: no triangles")
+    labels_path = root / "semantic" / "labels.json"
+    if labels_path.is_file():
+        known = {int(k) for k in json.loads(labels_path.read_text()).get("elements", {})} | {0}
+        unknown = set(np.unique(mesh.element).tolist()) - known
+        if unknown:
+            problems.append(f"{FILE}: element indices not in semantic/labels.json: {sorted(unknown)[:5]}")
+    return mesh
 
 
 def pack_tar(dataset_dir: str | Path, tar_path: str | Path | None = None) -> Path:
@@ -316,7 +462,7 @@ def pack_tar(dataset_dir: str | Path, tar_path: str | Path | None = None) -> Pat
     root = Path(dataset_dir)
     tar_path = Path(tar_path) if tar_path else root.with_suffix(".tar")
     keep_dirs = {"rgb", "depth", "semantic"}
-    keep_files = {"manifest.json", "poses.csv", "spaces.json"}
+    keep_files = {"manifest.json", "poses.csv", "spaces.json", "mesh.ply"}
     with tarfile.open(tar_path, "w") as tar:
         tar.add(root, arcname=root.name, recursive=False)
         for p in sorted(root.iterdir()):
@@ -345,9 +491,10 @@ def source_base(model, preset, overrides: dict | None = None) -> dict:
     }
 
 
-def write_set_manifest(role: str, root: Path, preset, base: dict) -> dict:
+def write_set_manifest(role: str, root: Path, preset, base: dict, mesh: dict | None = None) -> dict:
     """``<root>/manifest.json`` of one set (its renderer settings and timings from
-    ``render-stats.json``), then :func:`validate`; returns the validation report."""
+    ``render-stats.json``, and ``mesh``, the entry of its ``mesh.ply``), then :func:`validate`;
+    returns the validation report."""
     from .blender import import_bpy
 
     intr = preset.camera.intrinsics() if role == "keyframes" else preset.query_intrinsics
@@ -365,7 +512,7 @@ def write_set_manifest(role: str, root: Path, preset, base: dict) -> dict:
         source["viewpoints"] = preset.as_dict()["viewpoints"]
     else:
         source["queries"] = preset.as_dict()["queries"]
-    write_manifest(root, role, intr, source, with_depth=(root / "depth").is_dir())
+    write_manifest(root, role, intr, source, with_depth=(root / "depth").is_dir(), mesh=mesh)
     return validate(root).as_dict()
 
 
@@ -377,15 +524,20 @@ def run(
     overrides: dict | None = None,
     queries_dir: str = "queries",
 ) -> dict:
-    """CLI entry: manifests for ``<out>`` (keyframes) and ``<out>/<queries_dir>``, validation of
-    both, and ``<out>.tar`` (keyframes) if asked. Returns the validation reports (also written to
-    ``<out>/validation.json``, the queries' keyed by their directory's name)."""
+    """CLI entry: ``<out>/mesh.ply``, manifests for ``<out>`` (keyframes) and
+    ``<out>/<queries_dir>``, validation of both, and ``<out>.tar`` (keyframes) if asked. Returns
+    the validation reports (also written to ``<out>/validation.json``, the queries' keyed by
+    their directory's name)."""
+    from .mesh import write_dataset_mesh
+
     out = Path(out_dir)
     base = source_base(model, preset, overrides)
     reports = {}
-    for role, root, key in (("keyframes", out, "keyframes"), ("queries", out / queries_dir, queries_dir)):
-        if (root / "poses.csv").exists():
-            reports[key] = write_set_manifest(role, root, preset, base)
+    if (out / "poses.csv").exists():
+        mesh = write_dataset_mesh(model, out)
+        reports["keyframes"] = write_set_manifest("keyframes", out, preset, base, mesh)
+    if (out / queries_dir / "poses.csv").exists():
+        reports[queries_dir] = write_set_manifest("queries", out / queries_dir, preset, base)
     (out / "validation.json").write_text(json.dumps(reports, indent=1))
     if tar:
         pack_tar(out)
