@@ -24,7 +24,7 @@ src, dst = Path(sys.argv[1]), Path(sys.argv[2])
 
 def compact(src: Path, dst: Path) -> None:
     (dst / "rgb").mkdir(parents=True)
-    for name in ("manifest.json", "poses.csv", "spaces.json"):
+    for name in ("manifest.json", "poses.csv", "spaces.json", "mesh.ply"):
         if (src / name).exists():
             shutil.copy(src / name, dst / name)
     for folder in ("depth", "semantic"):
