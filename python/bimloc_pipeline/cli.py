@@ -35,6 +35,13 @@ POSENET_STAGES = ("train", "evaluate", "export")
 MESH_STAGE = "mesh"
 
 
+def directory_name(text: str) -> str:
+    """A directory directly under ``--out``: one path component, no ``..``."""
+    if text in ("", ".", "..") or "/" in text or "\\" in text:
+        raise argparse.ArgumentTypeError(f"{text!r} must name a directory directly under --out")
+    return text
+
+
 def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, dict]:
     """Command-line overrides of a preset; returns the new preset and what changed."""
     changed: dict[str, object] = {}
@@ -109,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
             )
             p.add_argument(
                 "--queries-dir",
+                type=directory_name,
                 default="queries",
                 dest="queries_dir",
                 help="the query set's directory under --out (default queries), e.g. queries-retextured",

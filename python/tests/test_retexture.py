@@ -49,6 +49,9 @@ def test_the_cli_sets_the_texture_seed_and_the_directory():
     args = build_parser().parse_args(["all", "m.ifc"])
     assert apply_overrides(get_preset("demo"), args)[0].queries.texture_seed is None
     assert args.queries_dir == "queries"
+    for bad in ("../elsewhere", "a/b", ".."):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["queries", "m.ifc", "--queries-dir", bad])
 
 
 def test_retextured_queries_have_the_same_poses_and_geometry(fzk_tiny, fzk_path, fzk_model, tmp_path):
