@@ -3,9 +3,10 @@
     bimloc-pipeline rooms      MODEL.ifc [--out DIR]   -> DIR/spaces.json
     bimloc-pipeline viewpoints MODEL.ifc [--out DIR]   -> DIR/poses.csv
     bimloc-pipeline render     MODEL.ifc [--out DIR]   -> DIR/{rgb,depth,semantic}/
-    bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/
+    bimloc-pipeline queries    MODEL.ifc [--out DIR]   -> DIR/queries/ (--queries-dir NAME: DIR/NAME/)
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
+    bimloc-pipeline mesh       MODEL.ifc --out DIR     -> DIR/mesh.ply (+ manifest.mesh, validation)
     bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
     bimloc-pipeline evaluate   MODEL.onnx|CKPT.pt DATASET --out DIR  -> DIR/evaluation.json + plots
     bimloc-pipeline export     CHECKPOINT.pt --out FILE.onnx    -> FILE.onnx + FILE.model-card.json
@@ -31,6 +32,14 @@ log = logging.getLogger("bimloc_pipeline")
 
 STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
 POSENET_STAGES = ("train", "evaluate", "export")
+MESH_STAGE = "mesh"
+
+
+def directory_name(text: str) -> str:
+    """A directory directly under ``--out``: one path component, no ``..``."""
+    if text in ("", ".", "..") or "/" in text or "\\" in text:
+        raise argparse.ArgumentTypeError(f"{text!r} must name a directory directly under --out")
+    return text
 
 
 def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, dict]:
@@ -58,6 +67,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
         qw = args.query_width
         query_camera = CameraConfig(qw, round(qw * base.height / base.width), base.hfov_deg)
         changed["query_width"] = qw
+    if getattr(args, "query_texture_seed", None) is not None:
+        q = dataclasses.replace(q, texture_seed=args.query_texture_seed)
+        changed["query_texture_seed"] = args.query_texture_seed
     if getattr(args, "query_samples", None):
         q = dataclasses.replace(q, render=dataclasses.replace(q.render, samples=args.query_samples))
         changed["query_samples"] = args.query_samples
@@ -95,14 +107,71 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--query-samples", type=int, dest="query_samples", help="path-tracing samples per query pixel"
         )
+        if stage in ("queries", "dataset", "all"):
+            p.add_argument(
+                "--query-texture-seed",
+                type=int,
+                dest="query_texture_seed",
+                help="seed of the queries' surface patterns (default: the keyframes'); poses and tints stay",
+            )
+            p.add_argument(
+                "--queries-dir",
+                type=directory_name,
+                default="queries",
+                dest="queries_dir",
+                help="the query set's directory under --out (default queries), e.g. queries-retextured",
+            )
         p.add_argument("--spacing", type=float, help="override the viewpoint spacing (m)")
         p.add_argument("--offset", type=float, help="override the inward offset (m)")
         p.add_argument("--orientations", type=int, help="override the orientations per position")
         p.add_argument("--max-positions", type=int, dest="max_positions", help="keep the first N positions")
         p.add_argument("--queries", type=int, help="override the number of query views")
         p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser(MESH_STAGE, help="write DIR/mesh.ply (and manifest.mesh) into an existing dataset")
+    p.add_argument("model", type=Path, help="the IFC file the dataset was rendered from")
+    p.add_argument("--out", type=Path, required=True, help="the keyframe dataset's directory")
+    p.add_argument("--no-validate", action="store_false", dest="validate", help="skip the validation")
+    p.add_argument("-v", "--verbose", action="store_true")
     add_posenet_parsers(sub)
     return parser
+
+
+def run_mesh(model_path: Path, out: Path, validate: bool = True) -> dict:
+    """``mesh``: ``out/mesh.ply`` from the IFC file and, for an existing keyframe dataset, its
+    ``manifest.mesh`` entry and validation (the mesh ray-cast against the depth maps). Refuses a
+    dataset rendered from another file (``source.bim_sha256``) or a query set."""
+    from . import dataset
+    from .ifcmodel import load_model
+    from .mesh import add_to_manifest, write_dataset_mesh
+
+    model = load_model(model_path)
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+    if manifest is not None:
+        if manifest.get("role") != "keyframes":
+            raise dataset.DatasetError([f"{out}: role {manifest.get('role')!r}: mesh.ply is for keyframes"])
+        rendered_from = str(manifest.get("source", {}).get("bim_sha256", "")).lower()
+        if rendered_from and rendered_from != model.sha256:
+            raise dataset.DatasetError(
+                [
+                    f"{out} was rendered from another file: its bim_sha256 is {rendered_from}, "
+                    f"{model_path.name}'s {model.sha256}"
+                ]
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    entry = write_dataset_mesh(model, out)
+    summary: dict[str, object] = {
+        "out": str(out),
+        "mesh": entry,
+        "bytes": (out / entry["file"]).stat().st_size,
+    }
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    if manifest is not None:
+        add_to_manifest(out, entry)
+        if validate:
+            summary["validation"] = dataset.validate(out).as_dict()
+    return summary
 
 
 def add_posenet_parsers(sub) -> None:
@@ -173,9 +242,19 @@ def run_posenet(args: argparse.Namespace) -> dict:
 
 
 def run_stage(
-    stage: str, model_path: Path, preset: Preset, out: Path, overwrite: bool, tar: bool, changed: dict
+    stage: str,
+    model_path: Path,
+    preset: Preset,
+    out: Path,
+    overwrite: bool,
+    tar: bool,
+    changed: dict,
+    queries_dir: str = "queries",
 ) -> dict:
-    """Run one stage (or all) and return a summary of what it did."""
+    """Run one stage (or all) and return a summary of what it did.
+
+    The query set goes to ``out/queries_dir``; the ``queries`` stage alone also writes its
+    manifest and validates it (``dataset`` and ``all`` write every set's manifest)."""
     from . import dataset, queries, render, rooms, viewpoints
     from .ifcmodel import load_model
 
@@ -211,11 +290,16 @@ def run_stage(
         stats = render.run(model, preset, out, overwrite)
         summary["render"] = stats.summary()
     if stage in ("queries", "all"):
-        views, stats = queries.run(model, preset, out, overwrite)
+        views, stats = queries.run(model, preset, out, overwrite, queries_dir)
         summary["queries"] = len(views)
         summary["queries_render"] = stats.summary()
+        if stage == "queries":
+            base = dataset.source_base(model, preset, changed)
+            summary["validation"] = {
+                queries_dir: dataset.write_set_manifest("queries", out / queries_dir, preset, base)
+            }
     if stage in ("dataset", "all"):
-        summary["validation"] = dataset.run(model, preset, out, tar, changed)
+        summary["validation"] = dataset.run(model, preset, out, tar, changed, queries_dir)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     return summary
 
@@ -233,13 +317,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.model.is_file():
         print(f"error: {args.model} is not a file", file=sys.stderr)
         return 2
-    preset, changed = apply_overrides(get_preset(args.preset), args)
-    out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
     from .dataset import DatasetError
     from .ifcmodel import IfcModelError
 
     try:
-        summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed)
+        if args.stage == MESH_STAGE:
+            print(json.dumps(run_mesh(args.model, args.out, args.validate), indent=1, ensure_ascii=False))
+            return 0
+        preset, changed = apply_overrides(get_preset(args.preset), args)
+        out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
+        qdir = getattr(args, "queries_dir", "queries")
+        summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed, qdir)
     except DatasetError as e:
         print(f"error: dataset invalid: {e}", file=sys.stderr)
         return 1
