@@ -282,8 +282,13 @@ paths:
         `--max-archive-expanded-bytes`), `manifest_missing`, `manifest_invalid`,
         `unsupported_version`, `poses_missing`, `csv_invalid`, `pose_invalid` (NaN, non-unit
         quaternion), `duplicate_name`, `file_missing`, `image_size_mismatch`,
-        `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`; the
-        message names the file and, for poses.csv, the line. Failures while features are
+        `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`,
+        `mesh_invalid` (an optional `mesh.ply` that is not a binary little-endian PLY of
+        triangles, or whose SHA-256 is not the manifest's), `mesh_mismatch` (under 80 % of the
+        keyframe depth pixels sampled agree with the mesh's depth within 2 cm or 1 %: another
+        frame or unit); the message names the file and, for poses.csv, the line. The mesh,
+        when given, is stored with the set (the job's `result.mesh` gives its triangles and
+        depth agreement): photos localized with `options.keep` get their depth from it. Failures while features are
         extracted (e.g. `image_invalid`, also for a truncated or corrupt JPEG; `depth_invalid`)
         fail the job with that code. The archive is stored with the job in the database before the
         answer, so any replica may run it: the job waits, `queued`, for an import worker of any
@@ -369,6 +374,27 @@ paths:
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
         '404': {$ref: '#/components/responses/KeyframeNotFound'}
+    delete:
+      tags: [keyframes]
+      operationId: delete_keyframe
+      summary: Remove a keyframe kept from a photo.
+      description: |
+        Removes a keyframe whose `origin` is `photo` (kept by a localize request with
+        `options.keep`) from the active set; later localizations no longer match it. Keyframes
+        imported with the set (`origin` `render`) are not removed one by one: 409
+        `keyframe_not_photo` (import the set again to change them).
+      security: [{bearerAuth: []}]
+      responses:
+        '204':
+          description: Removed.
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
+        '404': {$ref: '#/components/responses/KeyframeNotFound'}
+        '409':
+          description: '`keyframe_not_photo`: the keyframe came with the set''s import.'
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
   /v1/projects/{project}/keyframes/{keyframe}/image:
     parameters:
       - $ref: '#/components/parameters/project'
@@ -538,6 +564,7 @@ paths:
               schema: {$ref: '#/components/schemas/Localization'}
         '400': {$ref: '#/components/responses/BadRequest'}
         '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
         '409':
           description: '`keyframe_set_unreadable`: the active keyframe set''s stored feature config cannot be read; import the keyframes again.'
@@ -902,7 +929,7 @@ components:
 
     Keyframe:
       type: object
-      required: [id, name, pose, width, height, intrinsics, space, storey, path, path_index, feature_count]
+      required: [id, name, pose, width, height, intrinsics, space, storey, path, path_index, feature_count, origin, localization_id, kept_at]
       properties:
         id: {type: integer, format: int64}
         name: {type: string, description: The dataset frame name.}
@@ -915,6 +942,12 @@ components:
         path: {type: [string, 'null'], description: Inspection path id.}
         path_index: {type: [integer, 'null']}
         feature_count: {type: integer, minimum: 0, description: Features (of the set's kind) lifted to 3D.}
+        origin:
+          type: string
+          enum: [render, photo]
+          description: '`render`: imported with the set; `photo`: a localized photo kept as a keyframe (`options.keep`), its depth ray-cast from the set''s mesh at the refined pose.'
+        localization_id: {type: [string, 'null'], description: 'Photo keyframes: the stored localization it was kept from (null when the answer was not stored).'}
+        kept_at: {type: [string, 'null'], format: date-time, description: 'Photo keyframes: when it was kept.'}
     KeyframePage:
       type: object
       required: [feature_kind, keyframes, next_cursor]
@@ -1014,6 +1047,20 @@ components:
         retrieval_k: {type: integer, minimum: 0, description: "Without a prior: the keyframes place recognition ranks and groups into places (default 100); 0 turns place recognition off (only the keyframes around PoseNet's coarse pose). With a prior: further keyframes matched against, those with the most votes when the photo's features are matched against every keyframe feature of the project at once (hashed); default 0 (the client's pose is trusted)."}
         max_features: {type: integer, minimum: 100, description: Features (of the keyframe set's kind) extracted from the photo.}
         store: {type: boolean, default: false, description: Keep the answer (and a thumbnail) in the project's history.}
+        keep:
+          type: boolean
+          default: false
+          description: 'Keep the photo as a keyframe of the project''s set when its pose is confident, so that later photos of the place match its real appearance (the map learns). Needs an admin token when the service has tokens (403 otherwise), and a set imported with a mesh. Qualifies: a refined pose with at least 40 inliers, a camera-centre standard deviation of at most 5 cm, inliers reprojecting within 2 px (median, rechecked at the pose), and at least 90 % of the inliers'' 3D points the first surface the mesh shows from the camera centre. The answer''s `kept` says what happened.'
+    KeptReport:
+      type: object
+      required: [keyframe_id, reason, visible_share, features]
+      properties:
+        keyframe_id: {type: [integer, 'null'], format: int64, description: 'The new keyframe (null: not kept).'}
+        reason:
+          type: [string, 'null']
+          description: 'Why not: `not_refined`, `no_keyframes`, `no_mesh` (the set was imported without `mesh.ply`), `few_inliers`, `uncertain`, `inconsistent` (the inliers do not reproject at the pose), `mesh_disagrees` (the mesh shows other surfaces first along the inliers'' rays), `few_features` (under 100 lifted), `set_replaced` (a new import replaced the set meanwhile).'
+        visible_share: {type: [number, 'null'], minimum: 0, maximum: 1, description: 'Share of the inliers'' 3D points that the mesh shows first from the refined camera centre (null when not checked).'}
+        features: {type: [integer, 'null'], minimum: 0, description: Features of the new keyframe, lifted with the mesh's depth.}
     UsedIntrinsics:
       type: object
       required: [fx, fy, cx, cy, source]
@@ -1061,7 +1108,7 @@ components:
       type: object
       required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source, feature_kind, guided_rounds,
                  inliers, inlier_ratio, reprojection_error_px, correspondences, keyframes, intrinsics,
-                 image_size, space, timings_ms, model_sha256, retrieval, position_std_m]
+                 image_size, space, timings_ms, model_sha256, retrieval, position_std_m, kept]
       properties:
         id: {type: string, description: 'The localization''s id (a UUID); in the history when `stored`.'}
         created_at: {type: string, format: date-time}
@@ -1113,6 +1160,11 @@ components:
         position_std_m:
           type: [number, 'null']
           description: The refined pose's uncertainty from the final fit, the camera centre's standard deviation along its least determined direction, metres (null when no pose was fitted).
+        kept:
+          oneOf:
+            - $ref: '#/components/schemas/KeptReport'
+            - type: 'null'
+          description: Whether the photo was kept as a keyframe (null unless `options.keep`).
     Retrieval:
       type: object
       required: [ranked, places, ms]

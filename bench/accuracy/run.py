@@ -37,6 +37,13 @@ feature kind, the machine's load average and core count) and prints a table. ``-
 also sends N keyframe images as photos (with a prior drawn the same way when one is asked for),
 reported apart: they must refine to millimetres, or something is broken. ``--smoke`` runs on the
 committed demo (its query photos and 2 controls, seconds) and writes nothing unless ``--out``.
+
+The map that learns (``--halves``): the queries are split into two halves taken in the same rooms
+(per room, by name, alternately; rooms with one photo are left out). ``--halves teach`` first
+sends the first half with ``options.keep`` (each photo kept as a keyframe when its pose qualifies;
+the keyframes need a ``mesh.ply``), then measures the second half; ``--halves measure`` measures
+the same second half without teaching, the baseline. The result counts the kept photos and those
+kept more than 25 cm or 5 deg off (a poisoned map).
 """
 
 from __future__ import annotations
@@ -129,11 +136,52 @@ def prior_settings(args: argparse.Namespace) -> dict | None:
     return {"metres": args.prior_m or 0.0, "degrees": args.prior_deg or 0.0, "seed": args.prior_seed}
 
 
+def split_halves(queries: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The queries in two halves taken in the same rooms: per room, by name, alternately the first
+    half's and the second's; a room with one photo gives it to neither (nothing of it to learn
+    from, or nothing to measure)."""
+    by_room: dict[str, list[dict]] = {}
+    for q in queries:
+        by_room.setdefault(q["space"] or "", []).append(q)
+    first, second = [], []
+    for room in sorted(by_room):
+        photos = sorted(by_room[room], key=lambda q: q["name"])
+        if len(photos) < 2:
+            continue
+        for i, q in enumerate(photos):
+            (first if i % 2 == 0 else second).append(q)
+    return first, second
+
+
+def localize_one(client, project: str, q: dict, prior: dict | None, options: dict):
+    mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
+    data = {"intrinsics": json.dumps(q["intrinsics"]), "options": json.dumps(options)}
+    sent_prior = None
+    if prior:
+        sent_prior = seeded_prior(q["truth"], q["name"], prior["metres"], prior["degrees"], prior["seed"])
+        data["prior"] = json.dumps(sent_prior)
+    started = time.perf_counter()
+    res = client.post(
+        f"/v1/projects/{project}/localize",
+        files={"image": (q["image"].name, q["image"].read_bytes(), mime)},
+        data=data,
+    )
+    client_ms = (time.perf_counter() - started) * 1000.0
+    if res.status_code != 200:
+        raise RuntimeError(f"localize {q['name']}: {res.status_code} {res.text[:500]}")
+    return res.json(), sent_prior, client_ms
+
+
 def run(args: argparse.Namespace) -> dict:
     binary = Path(args.bin) if args.bin else default_binary()
     manifest, queries = read_queries(args.queries)
     if args.limit:
         queries = queries[: args.limit]
+    teach: list[dict] = []
+    if args.halves != "off":
+        first, second = split_halves(queries)
+        queries = second
+        teach = first if args.halves == "teach" else []
     controls = read_controls(args.keyframes, args.controls)
     kf_cam = json.loads((args.keyframes / "manifest.json").read_text())["camera"]
     cam = manifest["camera"]
@@ -145,27 +193,33 @@ def run(args: argparse.Namespace) -> dict:
     try:
         project = "bench"
         imported, model = set_up_rust(service, args.keyframes, args.model, work, project, args.features)
+        # The first half kept as keyframes (`options.keep`), before the measured photos.
+        taught = []
+        for q in teach:
+            answer, _, _ = localize_one(client, project, q, prior, {"store": False, "keep": True})
+            error = pose_error(answer, q["truth"])
+            kept = answer.get("kept") or {}
+            taught.append(
+                {
+                    "name": q["name"],
+                    "space": q["space"],
+                    "refined": answer["refined"],
+                    "reason": answer.get("reason"),
+                    "inliers": answer["inliers"],
+                    "error_m": error[0],
+                    "error_deg": error[1],
+                    "kept_keyframe": kept.get("keyframe_id"),
+                    "kept_reason": kept.get("reason"),
+                    "kept_visible_share": kept.get("visible_share"),
+                    "kept_features": kept.get("features"),
+                }
+            )
+            if args.verbose:
+                print(json.dumps(taught[-1]), file=sys.stderr)
         poses = keyframe_poses(client, project)
         rows = []
         for q in queries + controls:
-            mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
-            data = {"intrinsics": json.dumps(q["intrinsics"]), "options": json.dumps({"store": False})}
-            sent_prior = None
-            if prior:
-                sent_prior = seeded_prior(
-                    q["truth"], q["name"], prior["metres"], prior["degrees"], prior["seed"]
-                )
-                data["prior"] = json.dumps(sent_prior)
-            started = time.perf_counter()
-            res = client.post(
-                f"/v1/projects/{project}/localize",
-                files={"image": (q["image"].name, q["image"].read_bytes(), mime)},
-                data=data,
-            )
-            client_ms = (time.perf_counter() - started) * 1000.0
-            if res.status_code != 200:
-                raise RuntimeError(f"localize {q['name']}: {res.status_code} {res.text[:500]}")
-            answer = res.json()
+            answer, sent_prior, client_ms = localize_one(client, project, q, prior, {"store": False})
             coarse = pose_error({"pose": answer["coarse_pose"]}, q["truth"])
             final = pose_error(answer, q["truth"])
             space = (answer.get("space") or {}).get("number")
@@ -230,6 +284,12 @@ def run(args: argparse.Namespace) -> dict:
         },
         "queries": {"dataset": str(args.queries), "count": n, "camera": cam},
         "model": {"file": str(args.model), "sha256": model.get("sha256")} if args.model else None,
+        "halves": args.halves,
+        "taught": taught if args.halves == "teach" else None,
+        "kept": sum(1 for t in taught if t["kept_keyframe"] is not None),
+        "kept_wrong": sum(
+            1 for t in taught if t["kept_keyframe"] is not None and (t["error_m"] > 0.25 or t["error_deg"] > 5.0)
+        ),
         **accuracy_summary(rows),
         "place_recall": place_recall(rows, poses, queries),
         "server_total_ms_p50": sorted(r["timings_ms"]["total"] for r in rows)[len(rows) // 2] if rows else None,
@@ -267,6 +327,13 @@ def table(result: dict) -> str:
             + ", ".join(f"@{c} {100 * pr[f'at_{c}']:.0f} %" for c in PLACE_CUTOFFS)
             + f"; reachable {100 * pr['reachable']:.0f} %"
         )
+    if result.get("taught") is not None:
+        t = result["taught"]
+        lines.append(
+            f"taught first (options.keep): {len(t)} photos, {sum(1 for r in t if r['refined'])} refined,"
+            f" {result['kept']} kept ({result['kept_wrong']} of them over 25 cm or 5 deg off); not kept: "
+            + ", ".join(sorted({str(r['kept_reason']) for r in t if r['kept_keyframe'] is None}))
+        )
     for c in result["controls"]:
         lines.append(
             f"control {c['name']} (a keyframe as the photo): refined {c['refined']},"
@@ -303,6 +370,14 @@ def main(argv: list[str] | None = None) -> int:
         "--features",
         choices=("orb", "sift"),
         help="the keyframe import's `features` field (not sent when not given: the service's default)",
+    )
+    p.add_argument(
+        "--halves",
+        choices=("off", "measure", "teach"),
+        default="off",
+        help="split the queries into two halves taken in the same rooms (per room, alternately); "
+        "measure: only the second half; teach: localize the first half with options.keep first "
+        "(the map learns), then measure the second (the keyframes need a mesh.ply)",
     )
     p.add_argument("--smoke", action="store_true", help="the committed demo, seconds; writes only --out")
     p.add_argument("-v", "--verbose", action="store_true")
