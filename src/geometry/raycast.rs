@@ -28,9 +28,9 @@ impl Aabb {
     };
 
     fn grow(&mut self, p: &[f64; 3]) {
-        for a in 0..3 {
-            self.min[a] = self.min[a].min(p[a]);
-            self.max[a] = self.max[a].max(p[a]);
+        for ((lo, hi), &c) in self.min.iter_mut().zip(self.max.iter_mut()).zip(p) {
+            *lo = lo.min(c);
+            *hi = hi.max(c);
         }
     }
 
