@@ -8,7 +8,7 @@ use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::keep::{self, KeepConfig};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
-use bimloc::store::{self, keyframes::PoseJson};
+use bimloc::store::keyframes::PoseJson;
 use bimloc::synthetic::{BoxRoom, ring_keyframes, write_dataset};
 use serde_json::{Value, json};
 use support::{TestServer, expect_error, expect_json};
@@ -63,19 +63,7 @@ async fn index_of(
 ) -> (tempfile::TempDir, std::sync::Arc<localize::ProjectIndex>) {
     let dir = tempfile::tempdir().unwrap();
     keyframe_set(&dir.path().join("set"), room, with_mesh);
-    let pool = store::open(&dir.path().join("bimloc.db").into())
-        .await
-        .unwrap();
-    store::projects::create(
-        &pool,
-        &store::projects::NewProject {
-            id: "box",
-            name: "Box",
-            description: "",
-        },
-    )
-    .await
-    .unwrap();
+    let pool = support::database_with_project(dir.path(), "box").await;
     let summary = import::import_path(
         &pool,
         "box",
@@ -194,10 +182,9 @@ async fn a_wrong_or_uncertain_pose_is_never_kept() {
     };
     // 30 cm and 5 degrees off, with the inliers of the right pose: they do not reproject.
     assert_eq!(keep_of(&with_pose(nudged(&truth))), Some("inconsistent"));
-    // The same view from behind the wall the photo looks at (the room beyond it): the camera
-    // sees that wall's back before any of the points. Inliers are made consistent with that
-    // pose by moving the camera along its optical axis only... which changes the projection,
-    // so build the case from the visibility test directly.
+    // A pose behind a wall (in the room beyond it) that the inliers fit cannot be made from
+    // these correspondences, so the visibility check is tested directly: from outside the room
+    // the mesh shows the wall's back before the points.
     let raycaster = index.raycaster.as_deref().unwrap();
     let points: Vec<Point3<f64>> = answer
         .matches

@@ -4,10 +4,11 @@
 //! 20 degrees. At least 95 % of the queries must refine to within 5 cm and 1 degree, with each
 //! feature kind (ORB and RootSIFT), guided re-matching included.
 
+mod support;
+
 use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
-use bimloc::store;
 use bimloc::synthetic::{BoxRoom, Rng, perturb, ring_keyframes, write_dataset};
 use bimloc::vision::FeatureKind;
 
@@ -48,19 +49,7 @@ async fn box_room_index(
         "keyframes",
     )
     .unwrap();
-    let pool = store::open(&dir.path().join("bimloc.db").into())
-        .await
-        .unwrap();
-    store::projects::create(
-        &pool,
-        &store::projects::NewProject {
-            id: "box",
-            name: "Box",
-            description: "",
-        },
-    )
-    .await
-    .unwrap();
+    let pool = support::database_with_project(dir.path(), "box").await;
     import::import_path(
         &pool,
         "box",

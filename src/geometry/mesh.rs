@@ -69,21 +69,20 @@ impl Scalar {
         }
     }
 
+    /// The value at the start of `bytes` (at least [`Self::size`] of them).
     fn read(self, bytes: &[u8]) -> f64 {
-        let b = |n: usize| -> [u8; 8] {
-            let mut a = [0u8; 8];
-            a[..n].copy_from_slice(&bytes[..n]);
-            a
-        };
+        fn le<const N: usize>(bytes: &[u8]) -> [u8; N] {
+            bytes[..N].try_into().expect("the caller took size() bytes")
+        }
         match self {
             Self::I8 => bytes[0] as i8 as f64,
             Self::U8 => bytes[0] as f64,
-            Self::I16 => i16::from_le_bytes([bytes[0], bytes[1]]) as f64,
-            Self::U16 => u16::from_le_bytes([bytes[0], bytes[1]]) as f64,
-            Self::I32 => i32::from_le_bytes(b(4)[..4].try_into().expect("4 bytes")) as f64,
-            Self::U32 => u32::from_le_bytes(b(4)[..4].try_into().expect("4 bytes")) as f64,
-            Self::F32 => f32::from_le_bytes(b(4)[..4].try_into().expect("4 bytes")) as f64,
-            Self::F64 => f64::from_le_bytes(b(8)),
+            Self::I16 => i16::from_le_bytes(le(bytes)) as f64,
+            Self::U16 => u16::from_le_bytes(le(bytes)) as f64,
+            Self::I32 => i32::from_le_bytes(le(bytes)) as f64,
+            Self::U32 => u32::from_le_bytes(le(bytes)) as f64,
+            Self::F32 => f32::from_le_bytes(le(bytes)) as f64,
+            Self::F64 => f64::from_le_bytes(le(bytes)),
         }
     }
 }

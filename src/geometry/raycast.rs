@@ -243,12 +243,8 @@ impl RayCaster {
             .flat_map_iter(|v| {
                 (0..width).map(move |u| {
                     // A camera-frame direction with z = 1: the hit's t is its planar depth.
-                    let ray_in_camera = Vector3::new(
-                        (u as f64 - intrinsics.cx) / intrinsics.fx,
-                        (v as f64 - intrinsics.cy) / intrinsics.fy,
-                        1.0,
-                    );
-                    let dir = rotation * ray_in_camera;
+                    let uv = nalgebra::Point2::new(u as f64, v as f64);
+                    let dir = rotation * intrinsics.back_project(&uv, 1.0).coords;
                     self.first_hit(&origin, &dir, max_depth)
                         .map_or(0.0, |h| h.t as f32)
                 })

@@ -210,7 +210,6 @@ pub async fn localize_and_store(
     } = job;
     let store = options.store;
     let keep = options.keep;
-    let index_for_keep = index.clone();
     let result = state
         .cpu
         .run(move || {
@@ -287,16 +286,7 @@ pub async fn localize_and_store(
     );
     let id = uuid::Uuid::new_v4().to_string();
     if let Some(kept) = kept {
-        answer.kept = Some(
-            keep_photo(
-                state,
-                &project,
-                index_for_keep.as_deref(),
-                kept,
-                store.then_some(&id),
-            )
-            .await?,
-        );
+        answer.kept = Some(keep_photo(state, &project, kept, store.then_some(&id)).await?);
     }
     let (body, stored) = records(&id, &answer, store).map_err(ApiError::internal)?;
     if let Some(stored) = stored {
@@ -326,16 +316,14 @@ pub async fn localize_and_store(
 async fn keep_photo(
     state: &AppState,
     project: &str,
-    index: Option<&localize::ProjectIndex>,
     kept: Result<localize::keep::PhotoKeyframe, localize::keep::Refusal>,
     localization_id: Option<&String>,
 ) -> ApiResult<localize::keep::KeptReport> {
     use crate::store::keyframes::{Kept, PhotoOrigin, add_photo_keyframe};
     use localize::keep::KeptReport;
-    let (photo, index) = match (kept, index) {
-        (Err(refusal), _) => return Ok(KeptReport::refused(refusal.reason, refusal.visible_share)),
-        (Ok(_), None) => return Ok(KeptReport::refused("no_keyframes", None)),
-        (Ok(photo), Some(index)) => (photo, index),
+    let photo = match kept {
+        Err(refusal) => return Ok(KeptReport::refused(refusal.reason, refusal.visible_share)),
+        Ok(photo) => photo,
     };
     let origin = PhotoOrigin {
         localization_id: localization_id.map(String::as_str),
@@ -343,7 +331,7 @@ async fn keep_photo(
     match add_photo_keyframe(
         &state.pool,
         project,
-        &index.set_id,
+        &photo.set_id,
         &photo.keyframe,
         &origin,
     )

@@ -163,10 +163,12 @@ pub const MAX_MESH_BYTES: u64 = 768 << 20;
 /// The dataset's mesh, read and checked against its depth.
 #[derive(Debug, Clone)]
 pub struct MeshFile {
+    /// Its name in the dataset.
+    pub file_name: String,
     /// The file's bytes as imported.
     pub bytes: Vec<u8>,
     pub sha256: String,
-    pub mesh: crate::geometry::Mesh,
+    pub triangles: usize,
     /// Of the sampled pixels with depth in both, the share within [`MESH_AGREEMENT_M`] (or 1 %
     /// of the depth) of the ray-cast depth, and how many were compared.
     pub agreement: f64,
@@ -325,13 +327,7 @@ fn read_mesh(dataset: &Dataset) -> Result<Option<MeshFile>, DatasetError> {
     use sha2::Digest as _;
     let spec = dataset.manifest.mesh.as_ref();
     let name = spec.map_or(MESH_FILE, |m| m.file.as_str());
-    let simple = !name.is_empty()
-        && name.len() <= 128
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || "._-".contains(c))
-        && !name.starts_with('.');
-    if !simple {
+    if !valid_frame_name(name) || name.starts_with('.') {
         return Err(DatasetError::new(
             "manifest_invalid",
             Some("manifest.json".to_string()),
@@ -390,9 +386,10 @@ fn read_mesh(dataset: &Dataset) -> Result<Option<MeshFile>, DatasetError> {
         ));
     }
     Ok(Some(MeshFile {
+        file_name: name.to_string(),
         bytes,
         sha256,
-        mesh,
+        triangles: mesh.triangles.len(),
         agreement,
         compared,
     }))
@@ -421,25 +418,20 @@ fn mesh_agreement(
         let depth = super::depth::read(file).map_err(|e| (rel(&dataset.root, &file.path), e))?;
         let rotation = frame.world_from_camera.orientation();
         let origin = frame.world_from_camera.position();
-        let k_ = &frame.intrinsics;
         for v in (MESH_CHECK_STRIDE / 2..frame.height as usize).step_by(MESH_CHECK_STRIDE) {
             for u in (MESH_CHECK_STRIDE / 2..frame.width as usize).step_by(MESH_CHECK_STRIDE) {
                 let Some(d) = depth.at(u as i64, v as i64) else {
                     continue;
                 };
-                let ray = rotation
-                    * nalgebra::Vector3::new(
-                        (u as f64 - k_.cx) / k_.fx,
-                        (v as f64 - k_.cy) / k_.fy,
-                        1.0,
-                    );
-                let Some(hit) = caster.first_hit(&origin, &ray, 1e4) else {
-                    compared += 1;
-                    continue;
-                };
+                let uv = nalgebra::Point2::new(u as f64, v as f64);
+                let ray = rotation * frame.intrinsics.back_project(&uv, 1.0).coords;
                 compared += 1;
+                // A miss where the frame has depth disagrees.
                 let d = d as f64;
-                if (hit.t - d).abs() <= MESH_AGREEMENT_M.max(0.01 * d) {
+                if caster
+                    .first_hit(&origin, &ray, 1e4)
+                    .is_some_and(|hit| (hit.t - d).abs() <= MESH_AGREEMENT_M.max(0.01 * d))
+                {
                     agree += 1;
                 }
             }

@@ -324,28 +324,16 @@ async fn import(
         &options.features,
     )
     .await?;
-    let result = match &dataset.mesh {
-        Some(mesh) => {
-            let name = dataset
-                .manifest
-                .mesh
-                .as_ref()
-                .map_or(dataset::MESH_FILE, |m| m.file.as_str());
-            store::keyframes::put_mesh(pool, &set_id, name, mesh)
-                .await
-                .map_err(ImportError::from)
+    let result = async {
+        if let Some(mesh) = &dataset.mesh {
+            store::keyframes::put_mesh(pool, &set_id, mesh).await?;
         }
-        None => Ok(()),
-    };
-    let result = match result {
-        Ok(()) => {
-            fill_and_activate(
-                pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
-            )
-            .await
-        }
-        Err(e) => Err(e),
-    };
+        fill_and_activate(
+            pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
+        )
+        .await
+    }
+    .await;
     if result.is_err()
         && let Err(cleanup) = store::keyframes::delete_set(pool, &set_id).await
     {
@@ -418,7 +406,7 @@ async fn fill_and_activate(
         feature_kind: options.features.kind,
         feature_config: options.features.name(),
         mesh: dataset.mesh.as_ref().map(|m| MeshSummary {
-            triangles: m.mesh.triangles.len(),
+            triangles: m.triangles,
             bytes: m.bytes.len(),
             depth_agreement: m.agreement,
             pixels_compared: m.compared,

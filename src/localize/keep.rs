@@ -93,6 +93,8 @@ impl KeptReport {
 
 /// A keyframe made from a photo, ready to store.
 pub struct PhotoKeyframe {
+    /// The keyframe set it was made for (the index's).
+    pub set_id: String,
     pub keyframe: NewKeyframe,
     pub visible_share: f64,
 }
@@ -234,10 +236,11 @@ pub fn photo_keyframe(
     let mut image = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut image, 92)
         .encode_image(&rgb)
-        .map_err(|_| refuse("few_features"))?;
+        .expect("JPEG encoding of an RGB image into memory");
     let depth_png = png16_millimetres(&depth);
     let name = format!("photo-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
     Ok(PhotoKeyframe {
+        set_id: index.set_id.clone(),
         keyframe: NewKeyframe {
             name,
             world_from_camera: pose,

@@ -152,7 +152,6 @@ async fn insert_one(
 pub async fn put_mesh(
     pool: &Pool,
     set_id: &str,
-    file_name: &str,
     mesh: &crate::keyframes::dataset::MeshFile,
 ) -> Result<(), sqlx::Error> {
     sqlx::query(
@@ -160,10 +159,10 @@ pub async fn put_mesh(
          values ($1, $2, $3, $4, $5, $6)",
     )
     .bind(set_id)
-    .bind(file_name)
+    .bind(&mesh.file_name)
     .bind(&mesh.sha256)
     .bind(mesh.bytes.len() as i64)
-    .bind(mesh.mesh.triangles.len() as i64)
+    .bind(mesh.triangles as i64)
     .bind(mesh.bytes.as_slice())
     .execute(pool)
     .await

@@ -481,3 +481,23 @@ pub async fn finished_job(server: &TestServer, id: &str, within: Duration) -> se
         tokio::time::sleep(Duration::from_millis(25)).await;
     }
 }
+
+/// A fresh SQLite database `bimloc.db` in `dir` holding the project `id` (named `Box`), for
+/// tests that import and localize without a server.
+pub async fn database_with_project(dir: &Path, id: &str) -> bimloc::store::Pool {
+    let pool = bimloc::store::open(&dir.join("bimloc.db").into())
+        .await
+        .expect("database");
+    bimloc::store::projects::create(
+        &pool,
+        &bimloc::store::projects::NewProject {
+            id,
+            name: "Box",
+            description: "",
+        },
+    )
+    .await
+    .expect("create the project")
+    .expect("a new project");
+    pool
+}
