@@ -7,6 +7,8 @@
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
     bimloc-pipeline mesh       MODEL.ifc --out DIR     -> DIR/mesh.ply (+ manifest.mesh, validation)
+    bimloc-pipeline register   CAPTURE --pairs PAIRS.csv --out DIR  -> DIR: the capture in BIM coordinates
+    bimloc-pipeline capture-sim MODEL.ifc --poses POSES.csv --out DIR -> DIR: a simulated phone capture
     bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
     bimloc-pipeline evaluate   MODEL.onnx|CKPT.pt DATASET --out DIR  -> DIR/evaluation.json + plots
     bimloc-pipeline export     CHECKPOINT.pt --out FILE.onnx    -> FILE.onnx + FILE.model-card.json
@@ -33,6 +35,8 @@ log = logging.getLogger("bimloc_pipeline")
 STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
 POSENET_STAGES = ("train", "evaluate", "export")
 MESH_STAGE = "mesh"
+REGISTER_STAGE = "register"
+CAPTURE_SIM_STAGE = "capture-sim"
 
 
 def directory_name(text: str) -> str:
@@ -133,7 +137,104 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-validate", action="store_false", dest="validate", help="skip the validation")
     p.add_argument("-v", "--verbose", action="store_true")
     add_posenet_parsers(sub)
+    add_capture_parsers(sub)
     return parser
+
+
+def add_capture_parsers(sub) -> None:
+    from .capture import CaptureConfig
+    from .register import RegistrationConfig, Up
+
+    reg, sim = RegistrationConfig(), CaptureConfig()
+    p = sub.add_parser(
+        REGISTER_STAGE, help="bring a capture (a keyframe set in its own frame) into BIM coordinates"
+    )
+    p.add_argument("capture", type=Path, help="a keyframe dataset whose poses are in the capture's frame")
+    p.add_argument(
+        "--pairs",
+        type=Path,
+        required=True,
+        help="CSV: capture_x,capture_y,capture_z,bim_x,bim_y,bim_z[,name]",
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="the registered dataset's directory (must be empty)"
+    )
+    p.add_argument(
+        "--up",
+        choices=[u.value for u in Up],
+        default=reg.up.value,
+        help="the capture's up axis: y (ARKit/ARCore) or z: solve yaw + translation; none: a full rotation",
+    )
+    p.add_argument(
+        "--max-residual-m",
+        type=float,
+        default=reg.max_residual_m,
+        dest="max_residual_m",
+        help="refuse when a pair lands further than this from its BIM point (m)",
+    )
+    p.add_argument(
+        "--allow-scale", action="store_true", dest="allow_scale", help="solve and apply a scale too"
+    )
+    p.add_argument(
+        "--spaces", type=Path, help="a spaces.json in BIM coordinates to put into the registered set"
+    )
+    p.add_argument(
+        "--compare-to", type=Path, dest="compare_to", help="poses.csv in BIM coordinates: report the error"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p = sub.add_parser(
+        CAPTURE_SIM_STAGE, help="simulate a phone's RGB-D capture of the building at given poses"
+    )
+    p.add_argument("model", type=Path, help="the IFC file")
+    p.add_argument("--poses", type=Path, required=True, help="poses.csv (format v1) in BIM coordinates")
+    p.add_argument("--out", type=Path, required=True, help="the capture's directory")
+    p.add_argument(
+        "--preset", default="demo", choices=sorted(PRESETS), help="camera field of view, render settings"
+    )
+    for flag, kind, helptext in (
+        ("width", int, "RGB width (the preset camera's field of view and aspect)"),
+        ("texture-seed", int, "seed of the surface patterns (the 'real building': as --query-texture-seed)"),
+        ("depth-width", int, "depth map width (same aspect; a phone's is 256 beside 1920)"),
+        ("depth-sigma-m", float, "depth noise, metres (manifest depth.sigma_m)"),
+        ("depth-holes", float, "fraction of depth pixels zeroed in small blobs"),
+        ("pair-noise-m", float, "noise of the pairs' capture coordinates, metres per axis"),
+        ("pair-count", int, "how many room corners go into pairs.csv"),
+        ("seed", int, "seed of the capture frame, the pairs and the depth noise"),
+    ):
+        dest = flag.replace("-", "_")
+        p.add_argument(
+            f"--{flag}",
+            type=kind,
+            dest=dest,
+            default=getattr(sim, dest),
+            help=f"{helptext} (default {getattr(sim, dest)})",
+        )
+    p.add_argument("--samples", type=int, help="Cycles samples per pixel (default: the preset's keyframes')")
+    p.add_argument("--overwrite", action="store_true", help="re-render frames that already exist")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def run_capture(args: argparse.Namespace) -> dict:
+    """``register`` and ``capture-sim``."""
+    if args.stage == REGISTER_STAGE:
+        from .register import RegistrationConfig, Up, register
+
+        cfg = RegistrationConfig(
+            up=Up(args.up), max_residual_m=args.max_residual_m, allow_scale=args.allow_scale
+        )
+        return register(args.capture, args.pairs, args.out, cfg, args.overwrite, args.spaces, args.compare_to)
+    from . import capture
+    from .ifcmodel import load_model
+
+    keys = [f.name for f in dataclasses.fields(capture.CaptureConfig) if hasattr(args, f.name)]
+    cfg = capture.CaptureConfig(**{k: getattr(args, k) for k in keys})
+    t0 = time.perf_counter()
+    summary = capture.run(
+        load_model(args.model), args.poses, args.out, cfg, get_preset(args.preset), args.overwrite
+    )
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    return summary
 
 
 def run_mesh(model_path: Path, out: Path, validate: bool = True) -> dict:
@@ -314,6 +415,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage in POSENET_STAGES:
         print(json.dumps(run_posenet(args), indent=1, ensure_ascii=False))
         return 0
+    if args.stage == REGISTER_STAGE:
+        from .dataset import DatasetError
+        from .register import RegistrationError
+
+        try:
+            print(json.dumps(run_capture(args), indent=1, ensure_ascii=False))
+        except (RegistrationError, DatasetError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        return 0
     if not args.model.is_file():
         print(f"error: {args.model} is not a file", file=sys.stderr)
         return 2
@@ -323,6 +434,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.stage == MESH_STAGE:
             print(json.dumps(run_mesh(args.model, args.out, args.validate), indent=1, ensure_ascii=False))
+            return 0
+        if args.stage == CAPTURE_SIM_STAGE:
+            try:
+                print(json.dumps(run_capture(args), indent=1, ensure_ascii=False))
+            except ValueError as e:
+                if isinstance(e, IfcModelError):
+                    raise
+                print(f"error: {e}", file=sys.stderr)
+                return 2
             return 0
         preset, changed = apply_overrides(get_preset(args.preset), args)
         out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"

@@ -9,6 +9,11 @@ second's depth there. Occlusions make some disagree, so the check is on the frac
 
 With ``mesh.ply`` (:mod:`bimloc_pipeline.mesh`) it also checks the mesh against the depth maps:
 pixel rays of some keyframes, cast at the mesh, must hit where their depth says.
+
+Depth may be smaller than its image with the same aspect ratio (a phone's 256x192 depth map
+beside 1920x1440 colour): both checks work on the depth map's own pixels, with the image's
+intrinsics scaled to it (:meth:`Intrinsics.scaled_to`). Sensor depth declares its noise
+(``manifest.depth.sigma_m``, metres); the checks then allow three standard deviations more.
 """
 
 from __future__ import annotations
@@ -29,6 +34,28 @@ from .frames import Intrinsics, WorldFromCamera
 FORMAT = "bimloc-keyframes"
 VERSION = 1
 NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
+#: The largest depth noise a set may declare (``depth.sigma_m``, metres), as the importer.
+MAX_DEPTH_SIGMA_M = 0.5
+#: Depth agrees within this (metres), or 1 % of the depth, or 3 sigma of sensor noise.
+DEPTH_AGREEMENT_M = 0.02
+
+
+def depth_size_fits(depth_width: int, depth_height: int, width: int, height: int) -> bool:
+    """Does a ``depth_width`` x ``depth_height`` depth map cover a ``width`` x ``height`` image?
+    The same size, or smaller (at least 8x8) with the same aspect ratio: ``depth_width / width``
+    and ``depth_height / height`` within 1 % of each other (the importer's rule)."""
+    if (depth_width, depth_height) == (width, height):
+        return True
+    sx, sy = depth_width / width, depth_height / height
+    return depth_width >= 8 and depth_height >= 8 and sx <= 1 and sy <= 1 and abs(sx - sy) <= 0.01 * sx
+
+
+def depth_tolerance(depth: np.ndarray, sigma_m: float = 0.0, noisy_values: int = 1) -> np.ndarray:
+    """Largest |difference| (metres) at which a depth ``depth`` agrees: 2 cm, 1 % of the depth,
+    or 3 standard deviations of the difference of ``noisy_values`` sensor depths of noise
+    ``sigma_m`` (0 for rendered depth)."""
+    floor = max(DEPTH_AGREEMENT_M, 3.0 * sigma_m * math.sqrt(noisy_values))
+    return np.maximum(floor, 0.01 * np.asarray(depth))
 
 
 class DatasetError(Exception):
@@ -50,6 +77,10 @@ class ValidationReport:
     depth_agreement: float | None = None
     """Fraction of co-visible reprojected points whose depths agree (within 2 cm or 1 %)."""
     median_depth_error_m: float | None = None
+    depth_size: tuple[int, int] | None = None
+    """The depth maps' width and height when they are smaller than the images."""
+    depth_sigma_m: float = 0.0
+    """``manifest.depth.sigma_m``: sensor depth's noise, 0 for rendered depth."""
     mesh: dict | None = None
     """With ``mesh.ply``: :func:`mesh_depth_check`'s figures (frames, pixels, |ray-cast depth -
     depth map| median and 95th percentile, agreement, misses)."""
@@ -66,7 +97,10 @@ def write_manifest(
     source: dict,
     with_depth: bool = True,
     mesh: dict | None = None,
+    depth_sigma_m: float | None = None,
 ) -> dict:
+    """``<out>/manifest.json``; ``depth_sigma_m`` (sensor depth's noise, metres) goes into
+    ``depth.sigma_m`` when given and not 0."""
     manifest = {
         "format": FORMAT,
         "version": VERSION,
@@ -76,6 +110,8 @@ def write_manifest(
     }
     if with_depth:
         manifest["depth"] = {"encoding": "png16", "scale": 0.001, "kind": "z"}
+        if depth_sigma_m:
+            manifest["depth"]["sigma_m"] = float(depth_sigma_m)
     if mesh is not None:
         manifest["mesh"] = mesh
     manifest["source"] = source
@@ -171,29 +207,37 @@ def reprojection_check(
     intr: Intrinsics,
     samples: int = 400,
     rng: np.random.Generator | None = None,
+    sigma_m: float = 0.0,
 ) -> np.ndarray:
-    """Points of A seen in B: ``(N, 2)`` columns ``z_predicted_in_b, z_predicted - depth_b``."""
+    """Points of A seen in B: ``(N, 2)`` columns ``z_predicted_in_b, z_predicted - depth_b``.
+
+    ``intr`` is the images'; depth maps smaller than the images are read at their own pixels
+    (``intr`` scaled to them). ``sigma_m``, sensor depth's noise, widens the test that B's four
+    neighbouring depths lie on one surface."""
     rng = rng or np.random.default_rng(0)
+    intr_a = intr.scaled_to(depth_a.shape[1], depth_a.shape[0])
+    intr_b = intr.scaled_to(depth_b.shape[1], depth_b.shape[0])
     v, u = np.nonzero(depth_a > 0)
     if len(u) == 0:
         return np.zeros((0, 2))
     pick = rng.choice(len(u), size=min(samples, len(u)), replace=False)
     u, v = u[pick], v[pick]
-    pts_world = pose_a.apply(intr.backproject(u, v, depth_a[v, u]))
+    pts_world = pose_a.apply(intr_a.backproject(u, v, depth_a[v, u]))
     pts_b = pose_b.inverse().apply(pts_world)
     front = pts_b[:, 2] > 0.05
     pts_b = pts_b[front]
     if len(pts_b) == 0:
         return np.zeros((0, 2))
-    uv = intr.project(pts_b)
+    uv = intr_b.project(pts_b)
     # Bilinear depth of B at the projection, only where the 4 neighbours lie on one surface.
     u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    inside = (u0 >= 0) & (u0 + 1 < intr.width) & (v0 >= 0) & (v0 + 1 < intr.height)
+    inside = (u0 >= 0) & (u0 + 1 < intr_b.width) & (v0 >= 0) & (v0 + 1 < intr_b.height)
     u0, v0, uv, z = u0[inside], v0[inside], uv[inside], pts_b[inside, 2]
     quad = np.stack(
         [depth_b[v0, u0], depth_b[v0, u0 + 1], depth_b[v0 + 1, u0], depth_b[v0 + 1, u0 + 1]], axis=1
     )
-    seen = (quad.min(axis=1) > 0) & (quad.max(axis=1) - quad.min(axis=1) < 0.05 * quad.max(axis=1))
+    spread = np.maximum(0.05 * quad.max(axis=1), 4.0 * sigma_m)
+    seen = (quad.min(axis=1) > 0) & (quad.max(axis=1) - quad.min(axis=1) < spread)
     db = interpolate_depth(quad, uv[:, 0] - u0, uv[:, 1] - v0)
     return np.column_stack([z[seen], z[seen] - db[seen]])
 
@@ -213,15 +257,19 @@ def mesh_depth_check(
     intr: Intrinsics,
     pixels: int = 400,
     rng: np.random.Generator | None = None,
+    sigma_m: float = 0.0,
 ) -> dict:
     """Cast pixel rays of each ``(pose, depth, semantic or None)`` at ``mesh`` and compare.
 
-    Pixels are drawn uniformly from each image. Where the depth map has a depth, the ray's first
-    hit gives a planar depth (hit distance over the ray's length at z = 1) to compare, and the
-    hit triangle's element index is compared with the semantic image's (``G * 256 + B``); where
-    it has none (sky through a window, or beyond 65.535 m), a hit nearer than 65.535 m counts as
-    ``unexpected_hits``. Returns the counts, the |difference| median and 95th percentile, the
-    fraction within 2 cm or 1 % (``agreement``) and the fraction of the same element.
+    Pixels are drawn uniformly from each depth map (``intr`` is the images', scaled to a smaller
+    depth map; the semantic image is read at the pixel nearest the depth pixel's centre). With
+    sensor depth (``sigma_m > 0``) a pixel agrees within 3 sigma too (:func:`depth_tolerance`).
+    Where the depth map has a depth, the ray's first hit gives a planar depth (hit distance over
+    the ray's length at z = 1) to compare, and the hit triangle's element index is compared with
+    the semantic image's (``G * 256 + B``); where it has none (sky through a window, or beyond
+    65.535 m), a hit nearer than 65.535 m counts as ``unexpected_hits``. Returns the counts, the
+    |difference| median and 95th percentile, the fraction within 2 cm or 1 % (``agreement``) and
+    the fraction of the same element.
     """
     from .ifcmodel import RayCaster
 
@@ -232,7 +280,12 @@ def mesh_depth_check(
     for pose, depth, semantic in frames:
         n = min(pixels, depth.size)
         v, u = np.unravel_index(rng.choice(depth.size, size=n, replace=False), depth.shape)
-        rays = intr.backproject(u, v, np.ones(n))  # camera frame, z = 1
+        intr_d = intr.scaled_to(depth.shape[1], depth.shape[0])
+        rays = intr_d.backproject(u, v, np.ones(n))  # camera frame, z = 1
+        if semantic is not None:  # the image pixel under each depth pixel's centre
+            su = np.clip(np.rint((u + 0.5) * intr.width / intr_d.width - 0.5), 0, intr.width - 1)
+            sv = np.clip(np.rint((v + 0.5) * intr.height / intr_d.height - 0.5), 0, intr.height - 1)
+            su, sv = su.astype(int), sv.astype(int)
         dirs = rays @ pose.R.T
         for k in range(n):
             dist, tri = caster.first_hit(pose.t, dirs[k], 1e4)
@@ -247,7 +300,7 @@ def mesh_depth_check(
                 diffs.append(abs(z - d))
                 depth_of_diff.append(d)
                 if semantic is not None:
-                    label = int(semantic[v[k], u[k], 1]) * 256 + int(semantic[v[k], u[k], 2])
+                    label = int(semantic[sv[k], su[k], 1]) * 256 + int(semantic[sv[k], su[k], 2])
                     same_element.append(label == int(mesh.element[tri]))
     out = {
         "frames": len(frames),
@@ -264,7 +317,7 @@ def mesh_depth_check(
         a, d = np.array(diffs), np.array(depth_of_diff)
         out["median_error_m"] = float(np.median(a))
         out["p95_error_m"] = float(np.percentile(a, 95))
-        out["agreement"] = float((a <= np.maximum(0.02, 0.01 * d)).mean())
+        out["agreement"] = float((a <= depth_tolerance(d, sigma_m)).mean())
     return out
 
 
@@ -299,6 +352,8 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
     if depth_info and (depth_info.get("encoding") != "png16" or depth_info.get("kind") != "z"):
         problems.append("this writer only produces depth png16, kind z")
     scale = float(depth_info.get("scale", 0.001)) if depth_info else 0.001
+    sigma_m = _depth_sigma(depth_info, problems)
+    depth_sizes: set[tuple[int, int]] = set()
 
     rows = _read_rows(root / "poses.csv", problems)
     names: set[str] = set()
@@ -331,8 +386,12 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
                 with Image.open(d) as im:
                     if im.mode not in ("I;16", "I;16B", "I"):
                         problems.append(f"{name}: depth is {im.mode}, not 16-bit grey")
-                    if im.size != (intr.width, intr.height):
-                        problems.append(f"{name}: depth is {im.size}")
+                    if not depth_size_fits(*im.size, intr.width, intr.height):
+                        problems.append(
+                            f"{name}: depth is {im.size}, the image {(intr.width, intr.height)}: "
+                            "depth must be the image's size, or smaller with its aspect ratio"
+                        )
+                    depth_sizes.add(im.size)
         if has_semantic:
             s = root / "semantic" / f"{name}.png"
             if s.is_file():
@@ -342,6 +401,12 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
     if not rows:
         problems.append("poses.csv has no frames")
     report = ValidationReport(role=str(role), frames=len(rows), width=intr.width, height=intr.height)
+    report.depth_sigma_m = sigma_m
+    smaller = sorted(s for s in depth_sizes if s != (intr.width, intr.height))
+    if smaller:
+        report.depth_size = smaller[0]
+        if len(depth_sizes) > 1:
+            report.warnings.append(f"depth maps of {len(depth_sizes)} sizes: {sorted(depth_sizes)}")
     mesh = _read_dataset_mesh(root, manifest, problems, report)
     if problems:
         raise DatasetError(problems)
@@ -363,7 +428,9 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
 
         moved = []  # pairs with a baseline: only they reveal a wrong depth scale
         for a, b in pairs:
-            d = reprojection_check(depth_of(a), poses[a], depth_of(b), poses[b], intr, rng=rng)
+            d = reprojection_check(
+                depth_of(a), poses[a], depth_of(b), poses[b], intr, rng=rng, sigma_m=sigma_m
+            )
             if len(d):
                 report.pairs_checked += 1
                 diffs.append(d)
@@ -372,7 +439,7 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
 
         def agreement(parts: list[np.ndarray]) -> float:
             both = np.concatenate(parts)
-            return float((np.abs(both[:, 1]) <= np.maximum(0.02, 0.01 * both[:, 0])).mean())
+            return float((np.abs(both[:, 1]) <= depth_tolerance(both[:, 0], sigma_m, 2)).mean())
 
         if diffs:
             both = np.concatenate(diffs)
@@ -398,16 +465,22 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
             sem = root / "semantic" / f"{name}.png"
             labels = np.asarray(Image.open(sem).convert("RGB")) if has_semantic and sem.is_file() else None
             frames.append((poses[i], load_depth(root / "depth" / f"{name}.png", scale), labels))
-        report.mesh = {"triangles": len(mesh.triangles), **mesh_depth_check(mesh, frames, intr)}
+        report.mesh = {
+            "triangles": len(mesh.triangles),
+            **mesh_depth_check(mesh, frames, intr, sigma_m=sigma_m),
+        }
         med, agree = report.mesh["median_error_m"], report.mesh["agreement"]
+        # Sensor noise: the median |difference| of N(0, sigma) is 0.67 sigma.
+        max_median = max(MESH_MAX_MEDIAN_M, sigma_m)
         same = report.mesh["element_agreement"]
         if med is None:
             raise DatasetError(["mesh.ply: no sampled depth pixel was hit by a ray cast at the mesh"])
-        if med > MESH_MAX_MEDIAN_M or agree < MESH_MIN_AGREEMENT:
+        if med > max_median or agree < MESH_MIN_AGREEMENT:
+            noise = f" or 3 x sigma_m {sigma_m} m" if sigma_m else ""
             raise DatasetError(
                 [
                     f"mesh.ply disagrees with the depth maps: median |ray-cast depth - depth| "
-                    f"{med * 100:.1f} cm, {agree:.0%} of pixels within 2 cm or 1 %"
+                    f"{med * 100:.1f} cm, {agree:.0%} of pixels within 2 cm or 1 %{noise}"
                 ]
             )
         if same is not None and same < MESH_MIN_AGREEMENT:
@@ -415,6 +488,18 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
                 [f"mesh.ply's element indices disagree with the semantic images: {same:.0%} agree"]
             )
     return report
+
+
+def _depth_sigma(depth_info: dict | None, problems: list[str]) -> float:
+    """``depth.sigma_m``: absent or 0 for rendered depth; else a number in [0, 0.5] (metres)."""
+    value = (depth_info or {}).get("sigma_m", 0.0)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        problems.append(f"manifest.depth.sigma_m must be a number (metres), is {value!r}")
+        return 0.0
+    if not 0.0 <= value <= MAX_DEPTH_SIGMA_M:
+        problems.append(f"manifest.depth.sigma_m {value} must be between 0 and {MAX_DEPTH_SIGMA_M} (metres)")
+        return 0.0
+    return float(value)
 
 
 def _read_dataset_mesh(root: Path, manifest: dict, problems: list[str], report: ValidationReport):

@@ -179,6 +179,18 @@ class Intrinsics:
         """Focal length in mm for a Blender camera with ``sensor_fit = 'HORIZONTAL'``."""
         return self.fx * sensor_width / self.width
 
+    def scaled_to(self, width: int, height: int) -> Intrinsics:
+        """The intrinsics of an image of ``width`` x ``height`` covering this one (a depth map
+        smaller than its colour image). Pixel centres map per axis by
+        ``uv_in_this = (uv_in_scaled + 0.5) / s - 0.5`` with ``s = width / self.width`` (and
+        ``height / self.height`` for ``v``), so ``f' = s f`` and ``c' = s (c + 0.5) - 0.5``."""
+        if (width, height) == (self.width, self.height):
+            return self
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(
+            width, height, self.fx * sx, self.fy * sy, sx * (self.cx + 0.5) - 0.5, sy * (self.cy + 0.5) - 0.5
+        )
+
     def as_dict(self) -> dict[str, float | int | str]:
         return {
             "model": "pinhole",

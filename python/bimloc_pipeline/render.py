@@ -67,6 +67,11 @@ class SceneLook:
     patterns: a wall is the same wall in a photo, only its colour and light change, and the
     patterns are what ORB matches. Retextured queries (``--query-texture-seed``) keep the
     queries' tints and draw other patterns: the same walls with another surface."""
+    keyframe_tints: bool = False
+    """With :attr:`pattern_seed`: the tints are exactly those of a scene of :attr:`seed` without
+    one (the keyframes' tints, drawn between its patterns), on the patterns of
+    :attr:`pattern_seed`. A simulated capture of the real building (:mod:`bimloc_pipeline.capture`)
+    shows the keyframes' colours on the retextured queries' surfaces."""
     tint_strength: float = 0.06
     """Per-element colour jitter (relative)."""
     light_power_per_m2: float = 12.0
@@ -217,7 +222,9 @@ def element_looks(count: int, look: SceneLook) -> list[tuple[float, np.ndarray]]
     One draw sequence (pattern, tint, pattern, tint, ...) from the pattern seed, so the
     keyframes' patterns do not depend on the tint seed; with an explicit
     :attr:`SceneLook.pattern_seed` the tints come from their own generator (seeded by
-    :attr:`SceneLook.seed`), so the patterns can change without the tints.
+    :attr:`SceneLook.seed`), so the patterns can change without the tints; with
+    :attr:`SceneLook.keyframe_tints` that generator draws as a keyframe scene's does (pattern,
+    tint, ...), so the tints are the keyframes'.
     """
     pattern_seed = look.seed if look.pattern_seed is None else look.pattern_seed
     rng = np.random.default_rng(pattern_seed)
@@ -227,6 +234,8 @@ def element_looks(count: int, look: SceneLook) -> list[tuple[float, np.ndarray]]
         el_seed = float(rng.uniform(0.0, 100.0))
         el_jitter = rng.uniform(-1.0, 1.0, size=3)
         if tint_rng is not None:
+            if look.keyframe_tints:
+                tint_rng.uniform(0.0, 100.0)  # the pattern that this tint follows in a keyframe scene
             el_jitter = tint_rng.uniform(-1.0, 1.0, size=3)
         out.append((el_seed, 1.0 + look.tint_strength * el_jitter))
     return out
