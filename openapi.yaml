@@ -264,7 +264,7 @@ paths:
     post:
       tags: [keyframes]
       operationId: import_keyframes
-      summary: Import a keyframe dataset (replaces the active keyframe set when it succeeds).
+      summary: Import a keyframe dataset (replaces the active keyframe set when it succeeds, or adds to it with `mode` `append`).
       description: |
         The dataset (format v1, `docs/dataset-format.md`, or Isaac Sim Replicator BasicWriter
         output) as a `.zip`, `.tar` or `.tar.gz` archive. The import runs in the background:
@@ -274,7 +274,17 @@ paths:
         `bim_mismatch` (409) unless `force` is true. `features` chooses the feature kind of the
         new set (`orb` or `sift`, RootSIFT; default: the service's `--features`, `sift` unless
         configured otherwise): photos localized against the set are described with the same
-        kind and settings. The archive is unpacked and validated
+        kind and settings. `mode` `append` adds the dataset's frames to the active set instead
+        (a capture of the real building beside the BIM's renders, `docs/dataset-format.md`):
+        they are described with the set's own feature kind and settings, the set's spaces and
+        mesh stay (the dataset's are not read), and the set's `revision` goes up; all or nothing
+        as a replacing import. It answers 409 `no_keyframe_set` without an active set,
+        `keyframe_name_taken` when a frame's name is one of the set's, `feature_kind_mismatch`
+        when `features` names another kind than the set's, `keyframe_set_unreadable` when the
+        set's stored feature config does not parse, and the job fails `set_replaced` when the
+        set was replaced while the frames were described. Sensor depth (a phone's, a scanner's)
+        may be smaller than the image with its aspect ratio, and declares its noise as the
+        manifest's `depth.sigma_m`. The archive is unpacked and validated
         before the job starts, so bad input answers at once: 415 `archive_format_unknown`; 422
         `archive_unsafe_path` (zip-slip, links), `archive_path_conflict` (a file and a directory
         of the same name), `archive_name_too_long` (a name over 255 bytes, a path over 1024),
@@ -316,6 +326,11 @@ paths:
                   type: string
                   enum: [orb, sift]
                   description: 'The feature kind to extract: `orb` (256-bit ORB, Hamming matching) or `sift` (RootSIFT, 128 dimensions, Euclidean matching). Default: the service''s `--features` (`BIMLOC_FEATURES`). Anything else answers 400 `invalid_field`.'
+                mode:
+                  type: string
+                  enum: [replace, append]
+                  default: replace
+                  description: '`replace`: the dataset becomes the project''s keyframe set. `append`: its frames are added to the active set, described with the set''s feature kind and settings. Anything else answers 400 `invalid_field`.'
       responses:
         '202':
           description: Accepted; the import job.
@@ -331,7 +346,7 @@ paths:
         '403': {$ref: '#/components/responses/Forbidden'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
         '409':
-          description: '`bim_mismatch`: the dataset was rendered from another BIM file than the project''s (see `force`). Imports queue one after the other; a second one waits as a `queued` job.'
+          description: '`bim_mismatch`: the dataset was rendered from another BIM file than the project''s (see `force`). With `mode` `append`: `no_keyframe_set`, `keyframe_name_taken`, `feature_kind_mismatch`, `keyframe_set_unreadable`. Imports queue one after the other; a second one waits as a `queued` job.'
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Error'}

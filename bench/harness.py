@@ -219,14 +219,34 @@ def set_up_rust(rust, keyframes, model, tmp, project, features=None):
     client = httpx.Client(base_url=rust.base, timeout=3600)
     res = client.post("/v1/projects", json={"name": project, "id": project})
     res.raise_for_status()
+    imported = import_keyframes(client, project, keyframes, tmp, {"features": features} if features else None)
+    if features:
+        imported["features"] = features
+    if model is None:
+        return imported, {}
+    with open(model, "rb") as f:
+        res = client.put(f"/v1/projects/{project}/model", files={"model": (Path(model).name, f)})
+    if res.status_code != 200:
+        raise RuntimeError(f"model refused: {res.status_code} {res.text}")
+    return imported, res.json()
+
+
+def append_keyframes(rust, project, keyframes, tmp):
+    """Adds the dataset ``keyframes`` (a capture) to the project's keyframe set (``mode=append``);
+    the import numbers."""
+    client = httpx.Client(base_url=rust.base, timeout=3600)
+    return import_keyframes(client, project, keyframes, tmp, {"mode": "append"})
+
+
+def import_keyframes(client, project, keyframes, tmp, fields):
+    """``POST .../keyframes`` of the dataset directory as a tar archive with the text ``fields``,
+    then the job until it ends; the import numbers."""
     archive = tar_of(keyframes, tmp)
     started = time.perf_counter()
     while True:
         with open(archive, "rb") as f:
             res = client.post(
-                f"/v1/projects/{project}/keyframes",
-                files={"archive": (archive.name, f)},
-                data={"features": features} if features else None,
+                f"/v1/projects/{project}/keyframes", files={"archive": (archive.name, f)}, data=fields
             )
         if res.status_code != 503:
             break
@@ -245,7 +265,7 @@ def set_up_rust(rust, keyframes, model, tmp, project, features=None):
     wall = time.perf_counter() - started
     result = job["result"]
     n = int(result["keyframes"])
-    imported = {
+    return {
         "keyframes": n,
         "archive_bytes": archive.stat().st_size,
         "client_seconds": wall,
@@ -254,15 +274,6 @@ def set_up_rust(rust, keyframes, model, tmp, project, features=None):
         "keyframes_per_s_server": n / result["seconds"] if result.get("seconds") else None,
         "job_result": result,
     }
-    if features:
-        imported["features"] = features
-    if model is None:
-        return imported, {}
-    with open(model, "rb") as f:
-        res = client.put(f"/v1/projects/{project}/model", files={"model": (Path(model).name, f)})
-    if res.status_code != 200:
-        raise RuntimeError(f"model refused: {res.status_code} {res.text}")
-    return imported, res.json()
 
 
 def default_binary():

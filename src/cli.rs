@@ -30,6 +30,7 @@ pub async fn import(args: ImportArgs) -> anyhow::Result<()> {
     }
     let mut options = ImportOptions {
         force: args.force,
+        append: args.append,
         features: crate::keyframes::FeatureConfig::of_kind(args.features),
         ..Default::default()
     };

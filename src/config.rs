@@ -50,6 +50,12 @@ pub struct ImportArgs {
     #[arg(long)]
     pub force: bool,
 
+    /// Add the dataset's frames to the project's keyframe set (described with the set's feature
+    /// config; `--features` is not used) instead of replacing it: a capture of the real building
+    /// beside the BIM's renders.
+    #[arg(long)]
+    pub append: bool,
+
     /// Threads extracting features. Default: the number of CPU cores.
     #[arg(long, env = "BIMLOC_IMPORT_THREADS")]
     pub threads: Option<usize>,

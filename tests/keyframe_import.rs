@@ -469,6 +469,35 @@ async fn bad_datasets_get_clear_errors() {
     .await;
     expect_error(res, 422, "depth_encoding_mismatch").await;
 
+    // Depth smaller than the image is a sensor's, but only with the image's aspect ratio.
+    let res = import_spoiled(&server, &dir(), |d, frames| {
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(W / 2, H / 3)
+            .save(d.join("depth").join(format!("{}.png", frames[0].name)))
+            .unwrap();
+    })
+    .await;
+    let body = expect_error(res, 422, "image_size_mismatch").await;
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("aspect ratio"),
+        "{body}"
+    );
+
+    // A depth noise that is not a standard deviation in metres.
+    for sigma in [json!(-0.01), json!(0.8), json!("1cm")] {
+        let res = import_spoiled(&server, &dir(), |d, _| {
+            let path = d.join("manifest.json");
+            let mut manifest: Value =
+                serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+            manifest["depth"]["sigma_m"] = sigma.clone();
+            std::fs::write(&path, serde_json::to_vec(&manifest).unwrap()).unwrap();
+        })
+        .await;
+        expect_error(res, 422, "manifest_invalid").await;
+    }
+
     // A missing depth file.
     let res = import_spoiled(&server, &dir(), |d, frames| {
         std::fs::remove_file(d.join("depth").join(format!("{}.png", frames[0].name))).unwrap();

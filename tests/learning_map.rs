@@ -224,29 +224,7 @@ async fn localize_http(
     options: Value,
     token: &str,
 ) -> reqwest::Response {
-    let k = PHOTO_K;
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "image",
-            reqwest::multipart::Part::bytes(image).file_name("photo.png"),
-        )
-        .text(
-            "intrinsics",
-            json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
-        )
-        .text(
-            "prior",
-            serde_json::to_string(&PoseJson::from_pose(prior)).unwrap(),
-        )
-        .text("options", options.to_string());
-    server
-        .client
-        .post(server.url("/v1/projects/box/localize"))
-        .bearer_auth(token)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
+    support::localize_photo(server, "box", image, &PHOTO_K, prior, options, token).await
 }
 
 fn error_m(answer: &Value, truth: &WorldFromCamera) -> f64 {
@@ -270,23 +248,7 @@ async fn a_place_the_renders_cannot_localize_refines_after_a_photo_of_it_was_kep
     let work = tempfile::tempdir().unwrap();
     let set = work.path().join("set");
     keyframe_set(&set, &rendered, true);
-    let form = reqwest::multipart::Form::new().part(
-        "archive",
-        reqwest::multipart::Part::bytes(support::tar_gz_dir(&set)).file_name("set.tar.gz"),
-    );
-    let res = server
-        .admin(server.client.post(server.url("/v1/projects/box/keyframes")))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    let job = expect_json(res, 202).await;
-    let job = support::finished_job(
-        &server,
-        job["id"].as_str().unwrap(),
-        std::time::Duration::from_secs(120),
-    )
-    .await;
+    let job = support::import_dir(&server, "box", &set, None).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["result"]["mesh"]["triangles"], 12, "{job}");
 

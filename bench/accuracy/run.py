@@ -64,6 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from harness import (  # bench/harness.py, shared with bench/latency and bench/peer
     ROOT,
     accuracy_summary,
+    append_keyframes,
     default_binary,
     machine_load,
     pose_error,
@@ -193,6 +194,8 @@ def run(args: argparse.Namespace) -> dict:
     try:
         project = "bench"
         imported, model = set_up_rust(service, args.keyframes, args.model, work, project, args.features)
+        # Captures of the real building added to the set (`mode=append`), before any photo.
+        appended = [append_keyframes(service, project, d, work) for d in args.append]
         # The first half kept as keyframes (`options.keep`), before the measured photos.
         taught = []
         for q in teach:
@@ -276,11 +279,15 @@ def run(args: argparse.Namespace) -> dict:
         "features": args.features,
         "keyframes": {
             "dataset": str(args.keyframes),
-            "count": imported["keyframes"],
+            "count": appended[-1]["job_result"]["set_keyframes"] if appended else imported["keyframes"],
             "import": imported["job_result"],
             "camera": kf_cam,
             "import_seconds_client": imported["client_seconds"],
             "features_sent": args.features,
+            "appended": [
+                {"dataset": str(d), "count": a["keyframes"], "import": a["job_result"]}
+                for d, a in zip(args.append, appended)
+            ],
         },
         "queries": {"dataset": str(args.queries), "count": n, "camera": cam},
         "model": {"file": str(args.model), "sha256": model.get("sha256")} if args.model else None,
@@ -370,6 +377,15 @@ def main(argv: list[str] | None = None) -> int:
         "--features",
         choices=("orb", "sift"),
         help="the keyframe import's `features` field (not sent when not given: the service's default)",
+    )
+    p.add_argument(
+        "--append",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="after the import, add this keyframe dataset (a capture of the building, in BIM "
+        "coordinates) to the set with mode=append (repeatable)",
     )
     p.add_argument(
         "--halves",

@@ -136,26 +136,35 @@ class KeyframeSet:
     def __init__(self, directory, kind):
         directory = Path(directory)
         self.directory, self.kind = directory, kind
+        self.keyframes, self._fxs, self.seconds = [], [], 0.0
+        self.extend(directory)
+
+    def extend(self, directory):
+        """Adds the frames of another dataset (a capture appended to the renders), described with
+        this set's kind. Depth may be smaller than the image (same aspect): each keypoint reads
+        the depth pixel whose centre is nearest, as a user's script would."""
+        directory = Path(directory)
         started = time.perf_counter()
         manifest = json.loads((directory / "manifest.json").read_text())
         camera, depth = manifest["camera"], manifest.get("depth") or {}
         if depth.get("encoding", "png16") != "png16":
             raise ValueError(f"{directory}: depth encoding {depth.get('encoding')!r}; the peer reads png16")
         scale = float(depth.get("scale", 0.001))
+        kind = self.kind
         detector = extractor(kind)
-        self.keyframes, fxs = [], []
         with open(directory / "poses.csv", newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         for row in rows:
             k = {c: float(row[c]) if row.get(c) else float(camera[c]) for c in ("fx", "fy", "cx", "cy")}
-            fxs.append(k["fx"])
+            self._fxs.append(k["fx"])
             image = next(directory.glob(f"rgb/{row['name']}.*"))
             gray = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)
             depth_m = cv2.imread(str(directory / "depth" / f"{row['name']}.png"), cv2.IMREAD_UNCHANGED)
             uv, descriptors = features(detector, kind, gray)
             h, w = depth_m.shape
-            col = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
-            line = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+            sx, sy = w / gray.shape[1], h / gray.shape[0]
+            col = np.clip(np.rint((uv[:, 0] + 0.5) * sx - 0.5).astype(int), 0, w - 1)
+            line = np.clip(np.rint((uv[:, 1] + 0.5) * sy - 0.5).astype(int), 0, h - 1)
             d = depth_m[line, col].astype(np.float64) * scale
             keep = d > 0
             uv, d, descriptors = uv[keep], d[keep], descriptors[keep]
@@ -170,8 +179,8 @@ class KeyframeSet:
                     row["name"], position, rotation, quaternion, in_camera @ rotation.T + position, descriptors
                 )
             )
-        self.median_fx = float(np.median(fxs))
-        self.seconds = time.perf_counter() - started
+        self.median_fx = float(np.median(self._fxs))
+        self.seconds += time.perf_counter() - started
         self.positions = np.array([k.position for k in self.keyframes])
         self.forwards = np.array([k.forward for k in self.keyframes])
 

@@ -44,7 +44,7 @@ from harness import (  # noqa: E402  bench/harness.py, shared with bench/accurac
     seeded_prior,
     summary_lines,
 )
-from localize import KINDS, keyframe_set, localize  # noqa: E402  bench/peer/localize.py
+from localize import KINDS, KeyframeSet, keyframe_set, localize  # noqa: E402  bench/peer/localize.py
 
 STAGES = ("decode_features", "matching", "pnp", "total")
 
@@ -64,7 +64,12 @@ def run(args):
     if args.limit:
         queries = queries[: args.limit]
     controls = read_controls(args.keyframes, args.controls)
-    keyframes = keyframe_set(args.keyframes, args.features)
+    if args.append:
+        keyframes = KeyframeSet(args.keyframes, args.features)
+        for directory in args.append:
+            keyframes.extend(directory)
+    else:
+        keyframes = keyframe_set(args.keyframes, args.features)
     rows, times = [], []
     for rep in range(args.repeats):
         for q in queries + controls:
@@ -129,6 +134,7 @@ def run(args):
         "features": args.features,
         "keyframes": {
             "dataset": str(args.keyframes),
+            "appended": [str(d) for d in args.append],
             "count": len(keyframes.keyframes),
             "features_with_depth": keyframes.feature_count(),
             "median_fx": keyframes.median_fx,
@@ -179,6 +185,14 @@ def main(argv=None):
     p.add_argument("--prior-deg", type=float, default=10.0, help="... and this many degrees off")
     p.add_argument("--prior-seed", type=int, default=0, help="seed of the priors' directions and axes")
     p.add_argument("--features", choices=KINDS, default="orb")
+    p.add_argument(
+        "--append",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="also a capture's keyframe dataset, as bench/accuracy --append adds it (repeatable)",
+    )
     p.add_argument("--name", help="results name (default: the queries' parent folder name and the kind)")
     p.add_argument("--out", type=Path, help="JSON result file (default bench/results/peer-NAME.json)")
     p.add_argument("--limit", type=int, help="only the first N queries")

@@ -61,6 +61,52 @@ def test_keyframe_photos_refine_to_their_own_pose(tmp_path, kind):
         assert set(answer["timings_ms"]) >= {"decode", "features", "matching", "pnp", "total"}
 
 
+def _capture_like(tmp_path, every, offset):
+    """Every ``every``-th demo keyframe from ``offset``, renamed ``cap_*``, its depth a quarter
+    of the image's size (nearest pixel centre, as a phone's): what --append adds."""
+    import cv2
+
+    out = tmp_path / "capture"
+    (out / "rgb").mkdir(parents=True)
+    (out / "depth").mkdir()
+    manifest = json.loads((DEMO / "keyframes" / "manifest.json").read_text())
+    with open(DEMO / "keyframes" / "poses.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)[offset::every]
+        fields = reader.fieldnames
+    for row in rows:
+        image = next((DEMO / "keyframes" / "rgb").glob(f"{row['name']}.*"))
+        depth = cv2.imread(str(DEMO / "keyframes" / "depth" / f"{row['name']}.png"), cv2.IMREAD_UNCHANGED)
+        h, w = depth.shape
+        small = depth[2::4, 2::4][: h // 4, : w // 4]
+        row["name"] = f"cap_{row['name']}"
+        os.symlink(image, out / "rgb" / f"{row['name']}{image.suffix}")
+        cv2.imwrite(str(out / "depth" / f"{row['name']}.png"), small)
+    with open(out / "poses.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def test_an_appended_capture_with_smaller_depth_lifts_the_points_full_depth_does(tmp_path):
+    keyframes = peer.KeyframeSet(DEMO / "keyframes", "orb")
+    before = len(keyframes.keyframes)
+    capture = _capture_like(tmp_path, 40, 3)
+    keyframes.extend(capture)
+    assert len(keyframes.keyframes) == before + len(list((capture / "rgb").iterdir()))
+    assert keyframes.positions.shape == (len(keyframes.keyframes), 3)
+    # Each keyframe's 3D points from the quarter-size depth lie within 5 cm of the full-size
+    # depth's (the nearest depth pixel centre, not the pixel of the same index).
+    by_name = {k.name: k for k in keyframes.keyframes}
+    for k in keyframes.keyframes[before:]:
+        original = by_name[k.name.removeprefix("cap_")]
+        assert len(k.points) > 0.5 * len(original.points)
+        d = np.linalg.norm(k.points[:, None, :] - original.points[None, :, :], axis=2).min(axis=1)
+        assert np.median(d) < 0.05, (k.name, float(np.median(d)))
+
+
 def test_a_photo_of_noise_is_not_refined():
     """Noise matches nothing consistently: the answer is the prior, unrefined, with a reason."""
     photo = read_controls(DEMO / "keyframes", 1)[0]

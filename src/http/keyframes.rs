@@ -77,7 +77,7 @@ pub fn import_error(e: ImportError) -> ApiError {
             code: e.code,
             message: e.message,
         },
-        "bim_mismatch" => ApiError::conflict(e.code, e.message),
+        code if ImportError::CONFLICTS.contains(&code) => ApiError::conflict(e.code, e.message),
         "archive_too_large" => ApiError::Unprocessable {
             code: e.code,
             message: e.message,
@@ -95,8 +95,10 @@ async fn require_project(state: &AppState, project: &str) -> ApiResult<()> {
 }
 
 /// Streams the `archive` field to a temporary file, validates the dataset, stores the archive
-/// with a new import job in the queue that replicas share, and answers 202 with the job. Field `force` (`true`) imports despite a BIM mismatch; field
-/// `features` (`orb` or `sift`) chooses the feature kind (default: the service's `--features`).
+/// with a new import job in the queue that replicas share, and answers 202 with the job. Field
+/// `force` (`true`) imports despite a BIM mismatch; field `features` (`orb` or `sift`) chooses
+/// the feature kind (default: the service's `--features`); field `mode` `append` adds the frames
+/// to the active set (with its feature kind) instead of replacing it.
 async fn import_archive(
     State(state): State<AppState>,
     ApiPath(project): ApiPath<String>,
@@ -106,6 +108,7 @@ async fn import_archive(
     std::fs::create_dir_all(&work_dir).map_err(ApiError::internal)?;
     let mut archive: Option<tempfile::NamedTempFile> = None;
     let mut force = false;
+    let mut append = false;
     let mut features = None;
     let limit = form.limit();
     while let Some(mut field) = form.next_field().await? {
@@ -136,6 +139,19 @@ async fn import_archive(
                     )
                 })?);
             }
+            Some("mode") => {
+                let text = field.text(64).await?;
+                append = match text.trim() {
+                    "replace" | "" => false,
+                    "append" => true,
+                    other => {
+                        return Err(ApiError::invalid(
+                            "invalid_field",
+                            format!("mode must be replace or append, not {other:?}"),
+                        ));
+                    }
+                };
+            }
             Some("force") => {
                 let text = field.text(64).await?;
                 force = match text.trim().to_ascii_lowercase().as_str() {
@@ -156,7 +172,26 @@ async fn import_archive(
     let archive = archive.ok_or_else(|| {
         ApiError::invalid("missing_field", "the multipart form has no `archive` field")
     })?;
-    let options = state.config.import_options(force, features);
+    let mut options = state.config.import_options(force, features);
+    if append {
+        // Appended frames are described with the set's own feature config.
+        let target = import::append_target(&state.pool, &project)
+            .await
+            .map_err(import_error)?;
+        if let Some(kind) = features
+            && kind != target.features.kind
+        {
+            return Err(ApiError::conflict(
+                "feature_kind_mismatch",
+                format!(
+                    "features {kind} asked for, but the keyframe set appended to has {}",
+                    target.features.kind
+                ),
+            ));
+        }
+        options.features = target.features;
+        options.append = true;
+    }
     let prepare_options = options.clone();
     let archive = std::sync::Arc::new(archive);
     let unpack = archive.clone();
@@ -166,7 +201,7 @@ async fn import_archive(
             import::prepare(unpack.path(), &work_dir, &prepare_options).map_err(import_error)
         })
         .await?;
-    import::check(&state.pool, &project, &prepared.dataset, force)
+    import::check(&state.pool, &project, &prepared.dataset, force, append)
         .await
         .map_err(import_error)?;
     let frames = prepared.dataset.frames.len();
@@ -180,6 +215,7 @@ async fn import_archive(
             archive.path(),
             prepared,
             force,
+            append,
             options.features.kind,
             state.config.job_lease(),
         )

@@ -108,7 +108,21 @@ pub struct DepthSpec {
     pub scale: f64,
     #[serde(default = "default_depth_kind")]
     pub kind: String,
+    /// Standard deviation of the depth values in metres: `0` (the default) for rendered depth,
+    /// exact up to its quantisation; a sensor's noise for a capture (a phone's LiDAR, a scanner).
+    /// The lifting of keypoints fits a plane over a window of sensor depth instead of reading it
+    /// pixel by pixel (`lift::depth_at_noisy`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sigma_m: f64,
 }
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// The largest depth noise a set may declare (metres): beyond it a plane fit over a few pixels
+/// places points no better than a decimetre.
+pub const MAX_DEPTH_SIGMA_M: f64 = 0.5;
 
 fn default_depth_scale() -> f64 {
     0.001
@@ -192,6 +206,23 @@ pub struct DepthFile {
     pub encoding: DepthEncoding,
     /// Metres per stored unit.
     pub scale: f64,
+    /// The manifest's `depth.sigma_m`: 0 for rendered depth.
+    pub sigma_m: f64,
+}
+
+/// Does a depth image of `depth_width` x `depth_height` cover an image of `width` x `height`?
+/// The same size, or smaller with the same aspect ratio (within 1 %): a phone's depth map is
+/// 256x192 beside its 1920x1440 colour image. Depth pixel centres sit at
+/// `uv_in_image = (uv_in_depth + 0.5) * width / depth_width - 0.5`.
+pub fn depth_size_fits(depth_width: u32, depth_height: u32, width: u32, height: u32) -> bool {
+    if (depth_width, depth_height) == (width, height) {
+        return true;
+    }
+    let (sx, sy) = (
+        depth_width as f64 / width as f64,
+        depth_height as f64 / height as f64,
+    );
+    depth_width >= 8 && depth_height >= 8 && sx <= 1.0 && sy <= 1.0 && (sx - sy).abs() <= 0.01 * sx
 }
 
 /// One frame with everything checked.
@@ -418,19 +449,28 @@ fn mesh_agreement(
         let depth = super::depth::read(file).map_err(|e| (rel(&dataset.root, &file.path), e))?;
         let rotation = frame.world_from_camera.orientation();
         let origin = frame.world_from_camera.position();
-        for v in (MESH_CHECK_STRIDE / 2..frame.height as usize).step_by(MESH_CHECK_STRIDE) {
-            for u in (MESH_CHECK_STRIDE / 2..frame.width as usize).step_by(MESH_CHECK_STRIDE) {
+        // A depth map smaller than the image (a sensor's) is compared at its own pixels, a
+        // noisy one within three of its standard deviations.
+        let stride = (MESH_CHECK_STRIDE * depth.width as usize / frame.width as usize).max(1);
+        let (sx, sy) = (
+            frame.width as f64 / depth.width as f64,
+            frame.height as f64 / depth.height as f64,
+        );
+        let tolerance = MESH_AGREEMENT_M.max(3.0 * file.sigma_m);
+        for v in (stride / 2..depth.height as usize).step_by(stride) {
+            for u in (stride / 2..depth.width as usize).step_by(stride) {
                 let Some(d) = depth.at(u as i64, v as i64) else {
                     continue;
                 };
-                let uv = nalgebra::Point2::new(u as f64, v as f64);
+                let uv =
+                    nalgebra::Point2::new((u as f64 + 0.5) * sx - 0.5, (v as f64 + 0.5) * sy - 0.5);
                 let ray = rotation * frame.intrinsics.back_project(&uv, 1.0).coords;
                 compared += 1;
                 // A miss where the frame has depth disagrees.
                 let d = d as f64;
                 if caster
                     .first_hit(&origin, &ray, 1e4)
-                    .is_some_and(|hit| (hit.t - d).abs() <= MESH_AGREEMENT_M.max(0.01 * d))
+                    .is_some_and(|hit| (hit.t - d).abs() <= tolerance.max(0.01 * d))
                 {
                     agree += 1;
                 }
@@ -513,6 +553,12 @@ fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
             }
             if !(depth.scale.is_finite() && depth.scale > 0.0) {
                 return bad(format!("depth scale {} must be positive", depth.scale));
+            }
+            if !(depth.sigma_m.is_finite() && (0.0..=MAX_DEPTH_SIGMA_M).contains(&depth.sigma_m)) {
+                return bad(format!(
+                    "depth sigma_m {} must be between 0 and {MAX_DEPTH_SIGMA_M} (metres)",
+                    depth.sigma_m
+                ));
             }
         }
         None if manifest.role == Role::Keyframes => {
@@ -703,6 +749,7 @@ fn read_poses(root: &Path, manifest: &Manifest) -> Result<Vec<Frame>, DatasetErr
                         path,
                         encoding: spec.encoding,
                         scale: spec.scale,
+                        sigma_m: spec.sigma_m,
                     })
                 } else if manifest.role == Role::Keyframes {
                     return Err(DatasetError::new(
@@ -801,36 +848,38 @@ pub fn validate_files(dataset: &Dataset) -> Result<(), DatasetError> {
                             ),
                         ));
                     }
-                    if (w, h) != (frame.width, frame.height) {
-                        return Err(DatasetError::new(
-                            "image_size_mismatch",
-                            Some(depth_name),
-                            format!(
-                                "depth is {w}x{h}, the intrinsics are for {}x{}",
-                                frame.width, frame.height
-                            ),
-                        ));
+                    if !depth_size_fits(w, h, frame.width, frame.height) {
+                        return Err(depth_size_error(depth_name, w, h, frame));
                     }
                 }
                 DepthEncoding::Npy => {
                     let (h, w) = super::depth::npy_shape(&depth.path).map_err(|e| {
                         DatasetError::new("depth_encoding_mismatch", Some(depth_name.clone()), e)
                     })?;
-                    if (w, h) != (frame.width as usize, frame.height as usize) {
-                        return Err(DatasetError::new(
-                            "image_size_mismatch",
-                            Some(depth_name),
-                            format!(
-                                "depth is {w}x{h}, the intrinsics are for {}x{}",
-                                frame.width, frame.height
-                            ),
-                        ));
+                    let (w, h) = (
+                        u32::try_from(w).unwrap_or(u32::MAX),
+                        u32::try_from(h).unwrap_or(u32::MAX),
+                    );
+                    if !depth_size_fits(w, h, frame.width, frame.height) {
+                        return Err(depth_size_error(depth_name, w, h, frame));
                     }
                 }
             }
         }
     }
     Ok(())
+}
+
+fn depth_size_error(depth_name: String, w: u32, h: u32, frame: &Frame) -> DatasetError {
+    DatasetError::new(
+        "image_size_mismatch",
+        Some(depth_name),
+        format!(
+            "depth is {w}x{h}, the image {}x{}: depth must be the image's size, or smaller with \
+             its aspect ratio",
+            frame.width, frame.height
+        ),
+    )
 }
 
 fn image_header(path: &Path) -> Result<(u32, u32, image::ColorType), String> {

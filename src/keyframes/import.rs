@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 use super::archive::{self, ArchiveLimits};
 use super::dataset::{self, Dataset, DatasetError, DepthEncoding, Role};
+use super::lift::KeyframeDepth;
 use super::{FeatureConfig, depth, extract_keyframe_features};
 use crate::store::{self, Pool, keyframes::NewKeyframe};
 
@@ -37,6 +38,20 @@ impl ImportError {
             client: true,
         }
     }
+
+    /// A client error about the project's state rather than the dataset (HTTP 409).
+    fn conflict(code: &'static str, message: impl Into<String>) -> Self {
+        Self::client(code, message)
+    }
+
+    /// The codes of [`Self::conflict`]: the project's state, not the input, is in the way.
+    pub const CONFLICTS: [&'static str; 5] = [
+        "bim_mismatch",
+        "no_keyframe_set",
+        "keyframe_set_unreadable",
+        "set_replaced",
+        "keyframe_name_taken",
+    ];
 
     pub(crate) fn server(message: impl std::fmt::Display) -> Self {
         Self {
@@ -73,6 +88,10 @@ impl From<sqlx::Error> for ImportError {
 pub struct ImportOptions {
     /// Import even when the dataset was rendered from another BIM file than the project's.
     pub force: bool,
+    /// Add the dataset's frames to the project's active set (described with its feature config,
+    /// `features` is not used) instead of replacing the set: a capture of the real building
+    /// beside the BIM's renders. The set's spaces and mesh stay; the dataset's are not read.
+    pub append: bool,
     pub archive_limits: ArchiveLimits,
     pub features: FeatureConfig,
     /// Threads for feature extraction.
@@ -88,6 +107,7 @@ impl Default for ImportOptions {
     fn default() -> Self {
         Self {
             force: false,
+            append: false,
             archive_limits: ArchiveLimits::default(),
             features: FeatureConfig::default(),
             threads: std::thread::available_parallelism()
@@ -207,8 +227,15 @@ pub type ProgressFn = Arc<dyn Fn(&'static str, u64, u64) + Send + Sync>;
 /// What an import did.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ImportSummary {
+    /// The set made active, or (`append`) the active set the keyframes were added to.
     pub keyframe_set: String,
+    /// `replace` or `append`.
+    pub mode: &'static str,
+    /// Keyframes imported (appended).
     pub keyframes: u64,
+    /// Keyframes in the set after the import: `keyframes`, or with `append` the set's earlier
+    /// ones too.
+    pub set_keyframes: u64,
     pub spaces: Option<usize>,
     pub features_total: u64,
     pub features_median: u64,
@@ -312,7 +339,16 @@ async fn import(
 ) -> Result<ImportSummary, ImportError> {
     let started = std::time::Instant::now();
     let dataset = Arc::new(prepared.dataset);
-    check(pool, project_id, &dataset, options.force).await?;
+    check(pool, project_id, &dataset, options.force, options.append).await?;
+    // Appended frames are described exactly as the set's own were.
+    let target = match options.append {
+        true => Some(append_target(pool, project_id).await?),
+        false => None,
+    };
+    let mut options = options.clone();
+    if let Some(target) = &target {
+        options.features = target.features;
+    }
     let manifest_json = serde_json::to_value(&dataset.manifest).map_err(ImportError::server)?;
     let set_id = store::keyframes::create_staging(
         pool,
@@ -325,13 +361,18 @@ async fn import(
     )
     .await?;
     let result = async {
-        if let Some(mesh) = &dataset.mesh {
+        if target.is_none()
+            && let Some(mesh) = &dataset.mesh
+        {
             store::keyframes::put_mesh(pool, &set_id, mesh).await?;
         }
-        fill_and_activate(
-            pool, job_id, lease, project_id, &set_id, dataset, options, progress, started,
-        )
-        .await
+        let summary = fill(pool, lease, &set_id, &dataset, &options, &progress, started).await?;
+        match &target {
+            None => activate(pool, job_id, project_id, &set_id, &dataset, summary).await,
+            Some(target) => {
+                append_to(pool, job_id, project_id, &target.set_id, &set_id, summary).await
+            }
+        }
     }
     .await;
     if result.is_err()
@@ -350,16 +391,15 @@ fn interrupted() -> ImportError {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-async fn fill_and_activate(
+/// Extracts and lifts the features of every frame into the staging set `set_id`, chunk by chunk;
+/// the summary of what it wrote (`mode` replace).
+async fn fill(
     pool: &Pool,
-    job_id: &str,
     lease: &store::jobs::Lease,
-    project_id: &str,
     set_id: &str,
-    dataset: Arc<Dataset>,
+    dataset: &Arc<Dataset>,
     options: &ImportOptions,
-    progress: ProgressFn,
+    progress: &ProgressFn,
     started: std::time::Instant,
 ) -> Result<ImportSummary, ImportError> {
     let total = dataset.frames.len() as u64;
@@ -394,12 +434,13 @@ async fn fill_and_activate(
         progress("extracting_features", end as u64, total);
     }
     progress("activating", total, total);
-    let spaces = (!dataset.spaces.is_empty()).then_some(dataset.spaces.as_slice());
     counts.sort_unstable();
-    let summary = ImportSummary {
+    Ok(ImportSummary {
         keyframe_set: set_id.to_string(),
+        mode: "replace",
         keyframes: counts.len() as u64,
-        spaces: spaces.map(|s| s.len()),
+        set_keyframes: counts.len() as u64,
+        spaces: (!dataset.spaces.is_empty()).then_some(dataset.spaces.len()),
         features_total: counts.iter().sum(),
         features_median: counts.get(counts.len() / 2).copied().unwrap_or(0),
         seconds: started.elapsed().as_secs_f64(),
@@ -411,11 +452,56 @@ async fn fill_and_activate(
             depth_agreement: m.agreement,
             pixels_compared: m.compared,
         }),
-    };
+    })
+}
+
+/// Makes the filled staging set the project's active set (with the dataset's spaces) and ends
+/// the job `succeeded`, in one transaction.
+async fn activate(
+    pool: &Pool,
+    job_id: &str,
+    project_id: &str,
+    set_id: &str,
+    dataset: &Dataset,
+    summary: ImportSummary,
+) -> Result<ImportSummary, ImportError> {
+    let spaces = (!dataset.spaces.is_empty()).then_some(dataset.spaces.as_slice());
     let result = serde_json::to_value(&summary).map_err(ImportError::server)?;
     match store::keyframes::activate(pool, project_id, set_id, spaces, job_id, &result).await? {
         Some(_) => Ok(summary),
         None => Err(interrupted()),
+    }
+}
+
+/// Moves the filled staging set's keyframes into the active set `active_id` and ends the job
+/// `succeeded`, in one transaction (`store::keyframes::append`).
+async fn append_to(
+    pool: &Pool,
+    job_id: &str,
+    project_id: &str,
+    active_id: &str,
+    staging_id: &str,
+    mut summary: ImportSummary,
+) -> Result<ImportSummary, ImportError> {
+    summary.keyframe_set = active_id.to_string();
+    summary.mode = "append";
+    summary.spaces = None;
+    summary.mesh = None;
+    let result_of = |summary: &ImportSummary| serde_json::to_value(summary);
+    use store::keyframes::Appended;
+    match store::keyframes::append(pool, project_id, active_id, staging_id, job_id, |total| {
+        summary.set_keyframes = total;
+        result_of(&summary).unwrap_or_default()
+    })
+    .await?
+    {
+        Appended::Done => Ok(summary),
+        Appended::NameTaken(name) => Err(name_taken(&name)),
+        Appended::SetReplaced => Err(ImportError::conflict(
+            "set_replaced",
+            "the project's keyframe set was replaced while appending to it: append again",
+        )),
+        Appended::JobLost => Err(interrupted()),
     }
 }
 
@@ -455,9 +541,19 @@ fn process_frame(
         depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale).map_err(|e| {
             ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path)))
         })?;
+    let quantum_m = match depth_file.encoding {
+        DepthEncoding::Png16 => depth_file.scale,
+        DepthEncoding::Npy => 0.0,
+    };
     let extracted = extract_keyframe_features(
         &rgb,
-        &depth_map,
+        &KeyframeDepth {
+            map: &depth_map,
+            image_width: rgb.width(),
+            image_height: rgb.height(),
+            sigma_m: depth_file.sigma_m,
+            quantum_m,
+        },
         &frame.intrinsics,
         &frame.world_from_camera,
         features,
@@ -491,6 +587,7 @@ pub async fn check(
     project_id: &str,
     dataset: &Dataset,
     force: bool,
+    append: bool,
 ) -> Result<(), ImportError> {
     if dataset.manifest.role != Role::Keyframes {
         return Err(ImportError::client(
@@ -512,7 +609,53 @@ pub async fn check(
             ),
         ));
     }
+    if append {
+        let target = append_target(pool, project_id).await?;
+        let names: Vec<&str> = dataset.frames.iter().map(|f| f.name.as_str()).collect();
+        if let Some(name) = store::keyframes::first_name_taken(pool, &target.set_id, &names).await?
+        {
+            return Err(name_taken(&name));
+        }
+    }
     Ok(())
+}
+
+/// The active set an `append` import adds to.
+pub struct AppendTarget {
+    pub set_id: String,
+    pub features: FeatureConfig,
+}
+
+/// The project's active set and its feature config, for an `append` import: `no_keyframe_set`
+/// without one, `keyframe_set_unreadable` when its stored config does not parse.
+pub async fn append_target(pool: &Pool, project_id: &str) -> Result<AppendTarget, ImportError> {
+    let Some(set_id) = store::keyframes::active_set_id(pool, project_id).await? else {
+        return Err(ImportError::conflict(
+            "no_keyframe_set",
+            "the project has no keyframe set to append to: import one first",
+        ));
+    };
+    match store::keyframes::feature_config(pool, &set_id).await? {
+        Some(Ok(features)) => Ok(AppendTarget { set_id, features }),
+        Some(Err(reason)) => Err(ImportError::conflict(
+            "keyframe_set_unreadable",
+            format!("the project's keyframe set {set_id} cannot be used: {reason}"),
+        )),
+        None => Err(ImportError::conflict(
+            "set_replaced",
+            "the project's keyframe set was replaced while appending to it",
+        )),
+    }
+}
+
+fn name_taken(name: &str) -> ImportError {
+    ImportError::conflict(
+        "keyframe_name_taken",
+        format!(
+            "the project's keyframe set already has a keyframe {name:?}: appended frames need \
+             names of their own"
+        ),
+    )
 }
 
 /// [`prepare`] and [`run`] in one call, without progress reporting: for tools, benchmarks and

@@ -200,22 +200,24 @@ impl KeyframeFeatures {
     }
 }
 
-/// The config's features on the keyframe image, each keypoint lifted with the keyframe's depth;
+/// The config's features on the keyframe image, each keypoint lifted with the keyframe's depth
+/// (the image's size or smaller with its aspect ratio; rendered or sensor depth, `depth.sigma_m`);
 /// keypoints without reliable depth are dropped.
 pub fn extract_keyframe_features(
     rgb: &image::RgbImage,
-    depth: &depth::DepthMap,
+    depth: &lift::KeyframeDepth<'_>,
     intrinsics: &crate::geometry::Intrinsics,
     world_from_camera: &crate::geometry::WorldFromCamera,
     config: &FeatureConfig,
 ) -> Result<KeyframeFeatures, String> {
-    if (depth.width, depth.height) != rgb.dimensions() {
+    let (width, height) = rgb.dimensions();
+    if (depth.image_width, depth.image_height) != (width, height)
+        || !dataset::depth_size_fits(depth.map.width, depth.map.height, width, height)
+    {
         return Err(format!(
-            "depth is {}x{}, image {}x{}",
-            depth.width,
-            depth.height,
-            rgb.width(),
-            rgb.height()
+            "depth is {}x{}, image {width}x{height}: depth must be the image's size, or smaller \
+             with its aspect ratio",
+            depth.map.width, depth.map.height,
         ));
     }
     let gray = vision::to_gray(rgb);

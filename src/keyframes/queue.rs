@@ -34,6 +34,9 @@ use crate::vision::FeatureKind;
 pub struct ImportParams {
     /// Import despite a BIM mismatch.
     pub force: bool,
+    /// Add to the active set instead of replacing it (absent in jobs queued before it existed).
+    #[serde(default)]
+    pub append: bool,
     /// The feature kind, as resolved by the replica that received the upload.
     pub features: FeatureKind,
     /// The archive's size in bytes, and in `job_upload` rows.
@@ -86,6 +89,7 @@ impl ImportQueue {
         archive: &Path,
         prepared: Prepared,
         force: bool,
+        append: bool,
         features: FeatureKind,
         lease: Duration,
     ) -> Result<Option<jobs::Job>, sqlx::Error> {
@@ -96,6 +100,7 @@ impl ImportQueue {
             Ok((upload_bytes, upload_chunks)) => {
                 let params = ImportParams {
                     force,
+                    append,
                     features,
                     upload_bytes,
                     upload_chunks,
@@ -200,7 +205,8 @@ impl ImportQueue {
             serde_json::from_value::<ImportParams>(claimed.params),
         ) {
             (Some(project), Ok(params)) => {
-                let options = options(params.force, params.features);
+                let mut options = options(params.force, params.features);
+                options.append = params.append;
                 let prepared = match kept {
                     Some(prepared) => Ok(prepared),
                     None => fetch(pool, &job_id, &params, work_dir, &options).await,

@@ -221,7 +221,7 @@ pub fn photo_keyframe(
     };
     let features = crate::keyframes::extract_keyframe_features(
         &rgb,
-        &depth,
+        &crate::keyframes::lift::KeyframeDepth::exact(&depth),
         &intrinsics,
         &pose,
         &index.feature_config,

@@ -340,6 +340,106 @@ pub async fn activate(
     Ok(Some(count as u64))
 }
 
+/// The first of `names` that the set `set_id` already has, if any.
+pub async fn first_name_taken(
+    pool: &Pool,
+    set_id: &str,
+    names: &[&str],
+) -> Result<Option<String>, sqlx::Error> {
+    let taken: std::collections::HashSet<String> =
+        sqlx::query_scalar("select name from keyframe where set_id = $1")
+            .bind(set_id)
+            .fetch_all(pool)
+            .await?
+            .into_iter()
+            .collect();
+    Ok(names
+        .iter()
+        .find(|n| taken.contains(**n))
+        .map(|n| n.to_string()))
+}
+
+/// What [`append`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Appended {
+    Done,
+    /// The active set has a keyframe of this name already.
+    NameTaken(String),
+    /// The set is no longer the project's active set (replaced, or the project deleted).
+    SetReplaced,
+    /// The job is no longer this replica's (see [`activate`]).
+    JobLost,
+}
+
+/// Moves every keyframe of the filled staging set `staging_id` into the project's active set
+/// `active_id`, deletes the staging set, bumps the active set's revision and keyframe count, and
+/// marks the import job `job_id` succeeded with `result(keyframes in the set now)`. One
+/// transaction: the keyframes are in the set exactly when the job succeeded; on any other
+/// outcome nothing changes (the caller deletes the staging set).
+pub async fn append(
+    pool: &Pool,
+    project_id: &str,
+    active_id: &str,
+    staging_id: &str,
+    job_id: &str,
+    result: impl FnOnce(u64) -> serde_json::Value,
+) -> Result<Appended, sqlx::Error> {
+    let mut tx = super::begin(pool).await?;
+    let staged: i64 = sqlx::query("select count(*) from keyframe where set_id = $1")
+        .bind(staging_id)
+        .fetch_one(&mut *tx)
+        .await?
+        .get(0);
+    // The job's row first, as in `activate`.
+    let n = staged.max(0) as u64;
+    if !super::jobs::set_progress(&mut *tx, job_id, "activating", n, n).await? {
+        tx.rollback().await?;
+        return Ok(Appended::JobLost);
+    }
+    // Then the set's row: on PostgreSQL it locks the set against a concurrent swap or keep.
+    let total: Option<i64> = sqlx::query_scalar(
+        "update keyframe_set set revision = revision + 1, keyframe_count = keyframe_count + $1
+         where id = $2 and project_id = $3 and state = 'active' returning keyframe_count",
+    )
+    .bind(staged)
+    .bind(active_id)
+    .bind(project_id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(total) = total else {
+        tx.rollback().await?;
+        return Ok(Appended::SetReplaced);
+    };
+    let clash: Option<String> = sqlx::query_scalar(
+        "select s.name from keyframe s join keyframe a on a.name = s.name and a.set_id = $1
+         where s.set_id = $2 limit 1",
+    )
+    .bind(active_id)
+    .bind(staging_id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    if let Some(name) = clash {
+        tx.rollback().await?;
+        return Ok(Appended::NameTaken(name));
+    }
+    sqlx::query("update keyframe set set_id = $1 where set_id = $2")
+        .bind(active_id)
+        .bind(staging_id)
+        .execute(&mut *tx)
+        .await?;
+    sqlx::query("delete from keyframe_set where id = $1")
+        .bind(staging_id)
+        .execute(&mut *tx)
+        .await?;
+    super::projects::touch(&mut *tx, project_id).await?;
+    if !super::jobs::succeed(&mut tx, job_id, &result(total.max(0) as u64)).await? {
+        tx.rollback().await?;
+        return Ok(Appended::JobLost);
+    }
+    tx.commit().await?;
+    Ok(Appended::Done)
+}
+
 /// Deletes a set and everything in it.
 pub async fn delete_set(pool: &Pool, set_id: &str) -> Result<(), sqlx::Error> {
     sqlx::query("delete from keyframe_set where id = $1")

@@ -441,29 +441,88 @@ pub async fn import_box_room_with(
     let frames = bimloc::synthetic::ring_keyframes(room, 8, 6, k);
     bimloc::synthetic::write_dataset(&dir, room, &frames, 320, 240, "keyframes").expect("dataset");
     std::fs::write(dir.join("spaces.json"), spaces.to_string()).expect("spaces.json");
-    let mut form = reqwest::multipart::Form::new().part(
-        "archive",
-        reqwest::multipart::Part::bytes(tar_gz_dir(&dir)).file_name("set.tar.gz"),
-    );
-    if let Some(kind) = features {
-        form = form.text("features", kind.to_string());
-    }
-    let url = server.url(&format!("/v1/projects/{project}/keyframes"));
-    let res = server
-        .admin(server.client.post(url))
-        .multipart(form)
-        .send()
-        .await
-        .expect("POST");
+    let job = import_dir(server, project, &dir, features).await;
+    assert_eq!(job["status"], "succeeded", "import failed: {job}");
+    job
+}
+
+/// Imports the dataset at `dir` into the existing project `project` over HTTP (a .tar.gz, the
+/// `features` field when given) and waits for its job to end; the ended job's JSON.
+pub async fn import_dir(
+    server: &TestServer,
+    project: &str,
+    dir: &Path,
+    features: Option<&str>,
+) -> serde_json::Value {
+    let fields: Vec<(&str, &str)> = features.map(|k| ("features", k)).into_iter().collect();
+    let res = post_dataset(server, project, dir, &fields).await;
     let job = expect_json(res, 202).await;
-    let job = finished_job(
+    finished_job(
         server,
         job["id"].as_str().expect("id"),
         Duration::from_secs(120),
     )
-    .await;
-    assert_eq!(job["status"], "succeeded", "import failed: {job}");
-    job
+    .await
+}
+
+/// `POST /v1/projects/{project}/keyframes` of the dataset at `dir` (a .tar.gz) with the form
+/// fields `fields`, as the admin.
+pub async fn post_dataset(
+    server: &TestServer,
+    project: &str,
+    dir: &Path,
+    fields: &[(&str, &str)],
+) -> reqwest::Response {
+    let mut form = reqwest::multipart::Form::new().part(
+        "archive",
+        reqwest::multipart::Part::bytes(tar_gz_dir(dir)).file_name("set.tar.gz"),
+    );
+    for (name, value) in fields {
+        form = form.text(name.to_string(), value.to_string());
+    }
+    let url = server.url(&format!("/v1/projects/{project}/keyframes"));
+    server
+        .admin(server.client.post(url))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST")
+}
+
+/// `POST /v1/projects/{project}/localize` of a photo with its intrinsics, a prior and `options`,
+/// with the bearer `token`.
+pub async fn localize_photo(
+    server: &TestServer,
+    project: &str,
+    image: Vec<u8>,
+    k: &bimloc::geometry::Intrinsics,
+    prior: &bimloc::geometry::WorldFromCamera,
+    options: serde_json::Value,
+    token: &str,
+) -> reqwest::Response {
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(image).file_name("photo.png"),
+        )
+        .text(
+            "intrinsics",
+            serde_json::json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+        )
+        .text(
+            "prior",
+            serde_json::to_string(&bimloc::store::keyframes::PoseJson::from_pose(prior))
+                .expect("pose JSON"),
+        )
+        .text("options", options.to_string());
+    server
+        .client
+        .post(server.url(&format!("/v1/projects/{project}/localize")))
+        .bearer_auth(token)
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST")
 }
 
 /// The job `id` once it has ended (`succeeded` or `failed`); panics after `within`.
