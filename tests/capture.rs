@@ -8,22 +8,8 @@ mod support;
 use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
 use bimloc::synthetic::{BoxRoom, Rng, ring_keyframes, write_dataset};
 use serde_json::{Value, json};
+use support::{BOX_KEYFRAME_K as KEYFRAME_K, BOX_PHOTO_K as PHOTO_K};
 use support::{TestServer, expect_error, expect_json};
-
-const KEYFRAME_K: Intrinsics = Intrinsics {
-    fx: 260.0,
-    fy: 260.0,
-    cx: 159.5,
-    cy: 119.5,
-};
-
-/// Photos: 640x480 at a focal length of 520 pixels.
-const PHOTO_K: Intrinsics = Intrinsics {
-    fx: 520.0,
-    fy: 520.0,
-    cx: 319.5,
-    cy: 239.5,
-};
 
 /// The capture's depth: 128x96 beside its 320x240 colour (a phone's 2.5x), 1 cm of noise, 5 % of
 /// the pixels lost in 3x3 blobs.
@@ -125,36 +111,14 @@ async fn a_capture_of_the_building_localizes_photos_that_its_renders_cannot() {
         BoxRoom::look(Point3::new(3.6, 2.2, 1.7), 3.6, -0.1, 0.0),
         BoxRoom::look(Point3::new(2.9, 2.0, 1.5), 4.8, 0.0, 0.05),
     ];
-    let admin = "test-admin-token";
     let work = tempfile::tempdir().unwrap();
 
     let renders = work.path().join("renders");
-    write_dataset(
-        &renders,
-        &rendered,
-        &ring_keyframes(&rendered, 8, 6, KEYFRAME_K),
-        320,
-        240,
-        "keyframes",
-    )
-    .unwrap();
+    support::write_box_renders(&renders, &rendered);
     let job = support::import_dir(&server, "box", &renders, None).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     for truth in &photos {
-        let answer = expect_json(
-            support::localize_photo(
-                &server,
-                "box",
-                png(&real, truth),
-                &PHOTO_K,
-                &nudged(truth),
-                json!({}),
-                admin,
-            )
-            .await,
-            200,
-        )
-        .await;
+        let answer = localize(&server, &real, truth).await;
         assert_eq!(
             answer["refined"], false,
             "the building's textures must not match its renders: {answer}"
@@ -180,20 +144,7 @@ async fn a_capture_of_the_building_localizes_photos_that_its_renders_cannot() {
     );
 
     for truth in &photos {
-        let answer = expect_json(
-            support::localize_photo(
-                &server,
-                "box",
-                png(&real, truth),
-                &PHOTO_K,
-                &nudged(truth),
-                json!({}),
-                admin,
-            )
-            .await,
-            200,
-        )
-        .await;
+        let answer = localize(&server, &real, truth).await;
         assert_eq!(answer["refined"], true, "{answer}");
         let (dp, dr) = errors(&answer, truth);
         assert!(dp < 0.05 && dr < 1.0, "{dp} m, {dr} deg: {answer}");
@@ -228,15 +179,7 @@ async fn a_capture_appended_to_the_renders_keeps_both() {
     let real = rendered.with_faces_of(&BoxRoom::standard(977), &[0, 1, 2, 3, 4, 5]);
     let work = tempfile::tempdir().unwrap();
     let renders = work.path().join("renders");
-    write_dataset(
-        &renders,
-        &rendered,
-        &ring_keyframes(&rendered, 8, 6, KEYFRAME_K),
-        320,
-        240,
-        "keyframes",
-    )
-    .unwrap();
+    support::write_box_renders(&renders, &rendered);
     let captured = work.path().join("capture");
     capture(&captured, &real, true);
     // The capture's frames are named cap_* (the renders' are kf_*).

@@ -4,29 +4,16 @@
 
 mod support;
 
-use bimloc::geometry::{Intrinsics, Point3, WorldFromCamera};
+use bimloc::geometry::{Point3, WorldFromCamera};
 use bimloc::keyframes::import::{self, ImportOptions};
 use bimloc::localize::keep::{self, KeepConfig};
 use bimloc::localize::{self, IndexCache, LocalizeConfig, Options, Request};
 use bimloc::store::keyframes::PoseJson;
-use bimloc::synthetic::{BoxRoom, ring_keyframes, write_dataset};
+use bimloc::synthetic::BoxRoom;
 use serde_json::{Value, json};
 use support::{TestServer, expect_error, expect_json};
 
-const KEYFRAME_K: Intrinsics = Intrinsics {
-    fx: 260.0,
-    fy: 260.0,
-    cx: 159.5,
-    cy: 119.5,
-};
-
-/// Photos: 640x480 at a focal length of 520 pixels (resampled to the keyframes' 260).
-const PHOTO_K: Intrinsics = Intrinsics {
-    fx: 520.0,
-    fy: 520.0,
-    cx: 319.5,
-    cy: 239.5,
-};
+use support::BOX_PHOTO_K as PHOTO_K;
 
 fn png(room: &BoxRoom, pose: &WorldFromCamera) -> Vec<u8> {
     let r = room.render(pose, &PHOTO_K, 640, 480, 2);
@@ -50,8 +37,7 @@ fn off_surface(room: &BoxRoom, p: &Point3<f64>) -> f64 {
 
 /// The keyframe set of `room` (48 keyframes, 320x240) with its mesh, written to `dir`.
 fn keyframe_set(dir: &std::path::Path, room: &BoxRoom, with_mesh: bool) {
-    let frames = ring_keyframes(room, 8, 6, KEYFRAME_K);
-    write_dataset(dir, room, &frames, 320, 240, "keyframes").unwrap();
+    support::write_box_renders(dir, room);
     if with_mesh {
         room.write_mesh(dir).unwrap();
     }

@@ -173,11 +173,16 @@ async fn import_archive(
         ApiError::invalid("missing_field", "the multipart form has no `archive` field")
     })?;
     let mut options = state.config.import_options(force, features);
-    if append {
+    let target = match append {
+        true => Some(
+            import::append_target(&state.pool, &project)
+                .await
+                .map_err(import_error)?,
+        ),
+        false => None,
+    };
+    if let Some(target) = &target {
         // Appended frames are described with the set's own feature config.
-        let target = import::append_target(&state.pool, &project)
-            .await
-            .map_err(import_error)?;
         if let Some(kind) = features
             && kind != target.features.kind
         {
@@ -201,9 +206,15 @@ async fn import_archive(
             import::prepare(unpack.path(), &work_dir, &prepare_options).map_err(import_error)
         })
         .await?;
-    import::check(&state.pool, &project, &prepared.dataset, force, append)
-        .await
-        .map_err(import_error)?;
+    import::check(
+        &state.pool,
+        &project,
+        &prepared.dataset,
+        force,
+        target.as_ref(),
+    )
+    .await
+    .map_err(import_error)?;
     let frames = prepared.dataset.frames.len();
     // The archive goes into the database with its job, so that any replica can run the import
     // (this one's import workers use the dataset it just unpacked when they claim it first).

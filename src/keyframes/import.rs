@@ -339,12 +339,12 @@ async fn import(
 ) -> Result<ImportSummary, ImportError> {
     let started = std::time::Instant::now();
     let dataset = Arc::new(prepared.dataset);
-    check(pool, project_id, &dataset, options.force, options.append).await?;
-    // Appended frames are described exactly as the set's own were.
     let target = match options.append {
         true => Some(append_target(pool, project_id).await?),
         false => None,
     };
+    check(pool, project_id, &dataset, options.force, target.as_ref()).await?;
+    // Appended frames are described exactly as the set's own were.
     let mut options = options.clone();
     if let Some(target) = &target {
         options.features = target.features;
@@ -487,11 +487,10 @@ async fn append_to(
     summary.mode = "append";
     summary.spaces = None;
     summary.mesh = None;
-    let result_of = |summary: &ImportSummary| serde_json::to_value(summary);
     use store::keyframes::Appended;
     match store::keyframes::append(pool, project_id, active_id, staging_id, job_id, |total| {
         summary.set_keyframes = total;
-        result_of(&summary).unwrap_or_default()
+        serde_json::to_value(&summary).unwrap_or_default()
     })
     .await?
     {
@@ -580,14 +579,15 @@ fn process_frame(
     })
 }
 
-/// Checks that the prepared dataset may be imported into `project_id`: it is a keyframe set, and
-/// it was rendered from the project's BIM model (unless `force`). Cheap; [`run`] repeats it.
+/// Checks that the prepared dataset may be imported into `project_id`: it is a keyframe set, it
+/// was rendered from the project's BIM model (unless `force`), and, appended to the set
+/// `append_to` ([`append_target`]), none of its names is taken there. Cheap; [`run`] repeats it.
 pub async fn check(
     pool: &Pool,
     project_id: &str,
     dataset: &Dataset,
     force: bool,
-    append: bool,
+    append_to: Option<&AppendTarget>,
 ) -> Result<(), ImportError> {
     if dataset.manifest.role != Role::Keyframes {
         return Err(ImportError::client(
@@ -609,8 +609,7 @@ pub async fn check(
             ),
         ));
     }
-    if append {
-        let target = append_target(pool, project_id).await?;
+    if let Some(target) = append_to {
         let names: Vec<&str> = dataset.frames.iter().map(|f| f.name.as_str()).collect();
         if let Some(name) = store::keyframes::first_name_taken(pool, &target.set_id, &names).await?
         {

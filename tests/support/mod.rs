@@ -432,18 +432,35 @@ pub async fn import_box_room_with(
 ) -> serde_json::Value {
     let work = tempfile::tempdir().expect("temp dir");
     let dir = work.path().join("set");
-    let k = bimloc::geometry::Intrinsics {
-        fx: 260.0,
-        fy: 260.0,
-        cx: 159.5,
-        cy: 119.5,
-    };
-    let frames = bimloc::synthetic::ring_keyframes(room, 8, 6, k);
-    bimloc::synthetic::write_dataset(&dir, room, &frames, 320, 240, "keyframes").expect("dataset");
+    write_box_renders(&dir, room);
     std::fs::write(dir.join("spaces.json"), spaces.to_string()).expect("spaces.json");
     let job = import_dir(server, project, &dir, features).await;
     assert_eq!(job["status"], "succeeded", "import failed: {job}");
     job
+}
+
+/// The box-room keyframes' camera: 320x240 at a focal length of 260 pixels.
+pub const BOX_KEYFRAME_K: bimloc::geometry::Intrinsics = bimloc::geometry::Intrinsics {
+    fx: 260.0,
+    fy: 260.0,
+    cx: 159.5,
+    cy: 119.5,
+};
+
+/// Photos of the box room: 640x480 at a focal length of 520 pixels (resampled to the keyframes'
+/// 260).
+pub const BOX_PHOTO_K: bimloc::geometry::Intrinsics = bimloc::geometry::Intrinsics {
+    fx: 520.0,
+    fy: 520.0,
+    cx: 319.5,
+    cy: 239.5,
+};
+
+/// The renders of `room` as a keyframe dataset at `dir`: a ring of 8 positions x 6 directions,
+/// 320x240 with [`BOX_KEYFRAME_K`].
+pub fn write_box_renders(dir: &Path, room: &bimloc::synthetic::BoxRoom) {
+    let frames = bimloc::synthetic::ring_keyframes(room, 8, 6, BOX_KEYFRAME_K);
+    bimloc::synthetic::write_dataset(dir, room, &frames, 320, 240, "keyframes").expect("dataset");
 }
 
 /// Imports the dataset at `dir` into the existing project `project` over HTTP (a .tar.gz, the
