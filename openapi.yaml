@@ -96,7 +96,8 @@ paths:
         path template, or `unmatched`) and `status`; gauges `bimloc_cpu_workers` and
         `bimloc_cpu_workers_busy`; gauges `bimloc_index_cache_projects` and
         `bimloc_index_cache_bytes` (the keyframe indexes held in memory, at most
-        `--index-cache-bytes`).
+        `--index-cache-bytes`); gauge `bimloc_model_cache_models` (PoseNet sessions held in
+        memory: at most 4, and none of a model that no project uses any more).
       security: []
       responses:
         '200':

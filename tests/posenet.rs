@@ -477,3 +477,75 @@ async fn refused_models_store_nothing() {
         sha
     );
 }
+
+/// `bimloc_model_cache_models` from `/metrics`.
+async fn cached_models(s: &TestServer) -> f64 {
+    let text = s
+        .admin(s.client.get(s.url("/metrics")))
+        .send()
+        .await
+        .expect("GET /metrics")
+        .text()
+        .await
+        .expect("metrics text");
+    text.lines()
+        .find_map(|l| l.strip_prefix("bimloc_model_cache_models "))
+        .expect("bimloc_model_cache_models in /metrics")
+        .parse()
+        .expect("a number")
+}
+
+/// A deleted project's model session stayed in the cache until four others pushed it out. Now
+/// it goes with the last project that uses it, and a replaced model with its replacement; a
+/// model another project still uses stays.
+#[tokio::test]
+async fn the_model_cache_forgets_models_no_project_uses() {
+    let s = TestServer::start().await;
+    for project in ["one", "two", "three"] {
+        s.create_project(project).await;
+    }
+    for project in ["one", "two"] {
+        expect_json(
+            put_model(&s, project, "tiny.onnx", model("good.onnx")).await,
+            200,
+        )
+        .await;
+    }
+    expect_json(
+        put_model(&s, "three", "defaults.onnx", model("defaults.onnx")).await,
+        200,
+    )
+    .await;
+    assert_eq!(cached_models(&s).await, 2.0);
+    let delete = |project: &'static str| {
+        let s = &s;
+        async move {
+            let res = s
+                .admin(s.client.delete(s.url(&format!("/v1/projects/{project}"))))
+                .send()
+                .await
+                .expect("DELETE project");
+            assert_eq!(res.status(), 204, "deleting {project}");
+        }
+    };
+    // "two" still uses good.onnx.
+    delete("one").await;
+    assert_eq!(cached_models(&s).await, 2.0);
+    delete("two").await;
+    assert_eq!(cached_models(&s).await, 1.0);
+    // Replacing three's model drops the old one; the same model again keeps it.
+    expect_json(
+        put_model(&s, "three", "tiny.onnx", model("good.onnx")).await,
+        200,
+    )
+    .await;
+    assert_eq!(cached_models(&s).await, 1.0);
+    expect_json(
+        put_model(&s, "three", "tiny.onnx", model("good.onnx")).await,
+        200,
+    )
+    .await;
+    assert_eq!(cached_models(&s).await, 1.0);
+    delete("three").await;
+    assert_eq!(cached_models(&s).await, 0.0);
+}

@@ -51,6 +51,21 @@ fn refused(file_name: &str, err: ContractError) -> ApiError {
     }
 }
 
+/// Drops the model with this sha256 from the cache when no project uses it any more (its
+/// project was deleted, or given another model), so that its session's memory goes back. A
+/// database error only leaves it cached (least recently used out, as before): it is logged.
+pub(super) async fn forget_unused(state: &AppState, sha256: &str) {
+    match models::in_use(&state.pool, sha256).await {
+        Ok(false) => {
+            state.models.forget(sha256);
+        }
+        Ok(true) => {}
+        Err(e) => {
+            tracing::warn!(%sha256, error = %e, "could not tell whether a model is still used; it stays cached")
+        }
+    }
+}
+
 async fn put(
     State(state): State<AppState>,
     ApiPath(project): ApiPath<String>,
@@ -82,6 +97,7 @@ async fn put(
             Ok((content, model.info().clone()))
         })
         .await?;
+    let replaced = models::sha256(&state.pool, &project).await?;
     models::put(
         &state.pool,
         &project,
@@ -103,6 +119,9 @@ async fn put(
         input = %format!("{}x{}", info.input_width, info.input_height),
         "PoseNet model stored"
     );
+    if let Some(old) = replaced.filter(|old| *old != sha256) {
+        forget_unused(&state, &old).await;
+    }
     let stored = models::get(&state.pool, &project)
         .await?
         .ok_or_else(|| ApiError::project_not_found(&project))?;

@@ -171,8 +171,12 @@ async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult
 }
 
 async fn delete(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    let model = crate::store::models::sha256(&state.pool, &id).await?;
     if projects::delete(&state.pool, &id).await? {
         state.index.forget(&id);
+        if let Some(sha256) = model {
+            super::model::forget_unused(&state, &sha256).await;
+        }
         tracing::info!(project = %id, "project deleted");
         Ok(StatusCode::NO_CONTENT)
     } else {

@@ -61,7 +61,11 @@ async fn metrics(State(state): State<AppState>) -> Response {
          bimloc_index_cache_projects {projects}\n\
          # HELP bimloc_index_cache_bytes About how many bytes the held keyframe indexes take.\n\
          # TYPE bimloc_index_cache_bytes gauge\n\
-         bimloc_index_cache_bytes {bytes}\n"
+         bimloc_index_cache_bytes {bytes}\n\
+         # HELP bimloc_model_cache_models PoseNet models whose session is held in memory.\n\
+         # TYPE bimloc_model_cache_models gauge\n\
+         bimloc_model_cache_models {models}\n",
+        models = state.models.cached().len()
     ));
     (
         [(

@@ -104,6 +104,32 @@ impl ModelCache {
             })
     }
 
+    /// Drops the model with this sha256 from the cache (a project that used it was deleted, or
+    /// its model replaced, and no project uses it any more). Its session is freed once the
+    /// localizations still holding it end; when the cache held the last handle, the freed
+    /// memory goes back to the system now. Whether it was cached.
+    pub fn forget(&self, sha256: &str) -> bool {
+        let removed = {
+            let mut inner = self.lock();
+            let at = inner.entries.iter().position(|e| e.0 == sha256);
+            at.map(|i| inner.entries.swap_remove(i))
+        };
+        match removed {
+            Some((_, model, _)) => {
+                let last = Arc::strong_count(&model) == 1;
+                drop(model);
+                if last {
+                    crate::memory::release_freed_memory();
+                } else {
+                    crate::memory::note_freed();
+                }
+                tracing::debug!(%sha256, "model dropped from the cache: no project uses it");
+                true
+            }
+            None => false,
+        }
+    }
+
     /// The sha256s cached now, most recently used first.
     pub fn cached(&self) -> Vec<String> {
         let inner = self.lock();

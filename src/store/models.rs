@@ -153,6 +153,15 @@ pub async fn sha256(pool: &Pool, project_id: &str) -> Result<Option<String>, sql
     Ok(row.map(|r| r.0))
 }
 
+/// Whether any project's model is the ONNX file with this sha256.
+pub async fn in_use(pool: &Pool, sha256: &str) -> Result<bool, sqlx::Error> {
+    let row: Option<(i32,)> = sqlx::query_as("select 1 from model where sha256 = $1 limit 1")
+        .bind(sha256)
+        .fetch_optional(pool)
+        .await?;
+    Ok(row.is_some())
+}
+
 /// The project's ONNX file and its sha256, if it has one.
 pub async fn get_bytes(pool: &Pool, project_id: &str) -> Result<Option<ModelBytes>, sqlx::Error> {
     sqlx::query_as("select sha256, onnx from model where project_id = $1")
