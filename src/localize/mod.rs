@@ -643,7 +643,7 @@ fn refine_anywhere_features(
     let started = Instant::now();
     let (ranked, shortlisted) = rank_with_candidates(index, resampled, within, config);
     let mut found: Vec<(places::Place, &'static str)> =
-        places::group(index, &ranked, &config.places)
+        places::group(&index.cells, &ranked, &config.places)
             .into_iter()
             .map(|p| (p, "retrieval"))
             .collect();

@@ -6,13 +6,12 @@
 //! Two keyframes see the same place when their 3D points (lifted from depth) fall in the same
 //! cells of a 0.5 m grid: the share of the smaller set's cells that both occupy. Greedily, the
 //! best ranked keyframe not yet placed opens a place, and the ranked keyframes that overlap it
-//! join, up to `max_members`. A place's score is the sum of its members' scores (their
-//! ratio-test matches with the photo, [`super::rank_places`]): many keyframes of one place that
-//! all look like the photo outweigh one keyframe that does alone.
+//! join, up to `max_members`. A place's score is the sum of its best two members' scores (their
+//! ratio-test matches with the photo, [`super::rank_places`]): two keyframes of one place that
+//! both look like the photo outweigh one that does alone, and a place is not favoured for having
+//! more keyframes laid out where it is.
 
 use nalgebra::Point3;
-
-use super::index::ProjectIndex;
 
 /// How places are formed and tried.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -38,6 +37,13 @@ pub struct PlacesConfig {
     /// Two keyframes see the same place when at least this share of the smaller one's grid
     /// cells are the other's too.
     pub min_overlap: f64,
+    /// A place's score is the sum of its best this many members' retrieval scores (0: of all
+    /// its members). Summed over every member, a place scored by how densely keyframes were
+    /// laid out where it is: the Institute rendered with the inner loop (1626 keyframes instead
+    /// of 1416) refined 14 of 20 photos without a prior with the sum, 15 with the best two
+    /// (FZK demo: 11 of 12 either way; docs/benchmarks.md 0c). Two keep a second keyframe's
+    /// agreement in the score.
+    pub members_scored: usize,
 }
 
 impl Default for PlacesConfig {
@@ -50,6 +56,7 @@ impl Default for PlacesConfig {
             neighbours: 6,
             tried: 3,
             min_overlap: 0.2,
+            members_scored: 2,
         }
     }
 }
@@ -98,8 +105,8 @@ pub struct Place {
 }
 
 /// Groups `ranked` (keyframe positions with their retrieval scores, best first) into places,
-/// best scored first.
-pub fn group(index: &ProjectIndex, ranked: &[(usize, f32)], config: &PlacesConfig) -> Vec<Place> {
+/// best scored first; `cells` are each keyframe's grid cells ([`cells`], the index's).
+pub fn group(cells: &[Vec<u64>], ranked: &[(usize, f32)], config: &PlacesConfig) -> Vec<Place> {
     let ranked = &ranked[..ranked.len().min(config.candidates)];
     let mut placed = vec![false; ranked.len()];
     let mut places = Vec::new();
@@ -108,7 +115,7 @@ pub fn group(index: &ProjectIndex, ranked: &[(usize, f32)], config: &PlacesConfi
             continue;
         }
         placed[i] = true;
-        let seed = &index.cells[ranked[i].0];
+        let seed = &cells[ranked[i].0];
         let mut place = Place {
             members: vec![ranked[i].0],
             score: ranked[i].1,
@@ -117,10 +124,13 @@ pub fn group(index: &ProjectIndex, ranked: &[(usize, f32)], config: &PlacesConfi
             if place.members.len() >= config.max_members {
                 break;
             }
-            if !placed[j] && overlap(seed, &index.cells[ranked[j].0]) >= config.min_overlap {
+            if !placed[j] && overlap(seed, &cells[ranked[j].0]) >= config.min_overlap {
                 placed[j] = true;
                 place.members.push(ranked[j].0);
-                place.score += ranked[j].1;
+                // Members join best ranked first: the first `members_scored` are the best.
+                if config.members_scored == 0 || place.members.len() <= config.members_scored {
+                    place.score += ranked[j].1;
+                }
             }
         }
         places.push(place);
@@ -145,5 +155,50 @@ mod tests {
         assert_eq!(overlap(&a, &b), 0.5);
         assert_eq!(overlap(&a, &a), 1.0);
         assert_eq!(overlap(&a, &[]), 0.0);
+    }
+
+    /// Keyframes 0-5 see one wall (the same cells), 6-7 another, 8 a third. Summed over all
+    /// members, the crowded wall's place (ranked 2nd to 7th) outscores the place of the best
+    /// ranked keyframe; scored by its best two members it does not.
+    #[test]
+    fn a_place_is_scored_by_its_best_members_not_by_how_many_it_has() {
+        let wall = |x: f64| cells(&[Point3::new(x, 0.1, 1.0), Point3::new(x, 0.6, 1.0)]);
+        let mut keyframe_cells = vec![wall(5.0); 6];
+        keyframe_cells.extend([wall(0.0), wall(0.0), wall(9.0)]);
+        // Ranked: 6 (10), then 0..=5 (6 each), then 7 (6's wall, 5), then 8.
+        let ranked = [
+            (6, 10.0),
+            (0, 6.0),
+            (1, 6.0),
+            (2, 6.0),
+            (3, 6.0),
+            (4, 6.0),
+            (5, 6.0),
+            (7, 5.0),
+            (8, 1.0),
+        ];
+        let summed = PlacesConfig {
+            members_scored: 0,
+            ..PlacesConfig::default()
+        };
+        let places = group(&keyframe_cells, &ranked, &summed);
+        assert_eq!(places[0].members, vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(places[0].score, 36.0);
+        assert_eq!(places[1].members, vec![6, 7]);
+        let places = group(&keyframe_cells, &ranked, &PlacesConfig::default());
+        assert_eq!(places[0].members, vec![6, 7]);
+        assert_eq!(places[0].score, 15.0);
+        assert_eq!(places[1].members, vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(places[1].score, 12.0);
+        assert_eq!(places[2].members, vec![8]);
+        // Members beyond max_members are not taken.
+        let few = PlacesConfig {
+            max_members: 3,
+            ..PlacesConfig::default()
+        };
+        assert_eq!(
+            group(&keyframe_cells, &ranked, &few)[1].members,
+            vec![0, 1, 2]
+        );
     }
 }
