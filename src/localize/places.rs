@@ -38,10 +38,10 @@ pub struct PlacesConfig {
     /// cells are the other's too.
     pub min_overlap: f64,
     /// A place's score is the sum of its best this many members' retrieval scores (0: of all
-    /// its members). Summed over every member, a place scored by how densely keyframes were
-    /// laid out where it is: the Institute rendered with the inner loop (1626 keyframes instead
-    /// of 1416) refined 14 of 20 photos without a prior with the sum, 15 with the best two
-    /// (FZK demo: 11 of 12 either way; docs/benchmarks.md 0c). Two keep a second keyframe's
+    /// its members). A sum over every member also counts how densely keyframes were laid out
+    /// where the place is: the Institute rendered with the inner loop (1626 keyframes instead
+    /// of 1416) refined 14 of 20 photos without a prior with it, 15 with the best two (FZK
+    /// demo: 11 of 12 either way; docs/benchmarks.md 0c). Two keep a second keyframe's
     /// agreement in the score.
     pub members_scored: usize,
 }
