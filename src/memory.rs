@@ -43,6 +43,17 @@ pub fn release_freed_memory() {
     }
 }
 
+/// Drops `held`, a cache's handle on something large (a keyframe index, a model's session);
+/// when it was the last handle, gives the freed memory back now. Otherwise the request still
+/// holding it frees it when it ends, and its end notes that ([`note_freed`]).
+pub fn drop_and_release<T>(held: std::sync::Arc<T>) {
+    let last = std::sync::Arc::strong_count(&held) == 1;
+    drop(held);
+    if last {
+        release_freed_memory();
+    }
+}
+
 static FREED: AtomicBool = AtomicBool::new(false);
 
 /// Notes that memory worth giving back was freed (a localization's buffers): the next

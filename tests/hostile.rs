@@ -12,7 +12,7 @@ use serde_json::json;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
-use support::{TestServer, expect_error, expect_json};
+use support::{TestServer, expect_error, expect_json, metric};
 
 /// Reads until the server closes the connection (EOF or reset); how long that took, or `None`
 /// when it stayed open for `within`.
@@ -166,22 +166,6 @@ async fn busy_connections_are_not_cut_off() {
 fn spaces() -> serde_json::Value {
     json!({"spaces": [{"number": "R1", "name": "Box room", "storey": "EG", "elevation": 0.0,
         "z_min": 0.0, "z_max": 3.0, "footprint": [[0, 0], [6, 0], [6, 4], [0, 4]]}]})
-}
-
-/// A metric's value from `/metrics`.
-async fn metric(s: &TestServer, name: &str) -> f64 {
-    let text = s
-        .client
-        .get(s.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
-        .unwrap_or_else(|| panic!("no {name} in /metrics"))
 }
 
 /// The metric once it reads `value`, or its last reading after `within` (for effects that

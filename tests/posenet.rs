@@ -480,19 +480,7 @@ async fn refused_models_store_nothing() {
 
 /// `bimloc_model_cache_models` from `/metrics`.
 async fn cached_models(s: &TestServer) -> f64 {
-    let text = s
-        .admin(s.client.get(s.url("/metrics")))
-        .send()
-        .await
-        .expect("GET /metrics")
-        .text()
-        .await
-        .expect("metrics text");
-    text.lines()
-        .find_map(|l| l.strip_prefix("bimloc_model_cache_models "))
-        .expect("bimloc_model_cache_models in /metrics")
-        .parse()
-        .expect("a number")
+    support::metric(s, "bimloc_model_cache_models").await
 }
 
 /// A deleted project's model session stayed in the cache until four others pushed it out. Now

@@ -56,9 +56,7 @@ fn refused(file_name: &str, err: ContractError) -> ApiError {
 /// database error only leaves it cached (least recently used out, as before): it is logged.
 pub(super) async fn forget_unused(state: &AppState, sha256: &str) {
     match models::in_use(&state.pool, sha256).await {
-        Ok(false) => {
-            state.models.forget(sha256);
-        }
+        Ok(false) => state.models.forget(sha256),
         Ok(true) => {}
         Err(e) => {
             tracing::warn!(%sha256, error = %e, "could not tell whether a model is still used; it stays cached")

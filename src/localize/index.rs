@@ -421,11 +421,7 @@ impl IndexCache {
 /// Drops a removed entry; when no request holds its index any more, gives the memory back.
 fn release(removed: Option<Entry>) {
     if let Some(entry) = removed {
-        let last = Arc::strong_count(&entry.index) == 1;
-        drop(entry);
-        if last {
-            crate::memory::release_freed_memory();
-        }
+        crate::memory::drop_and_release(entry.index);
     }
 }
 

@@ -107,26 +107,16 @@ impl ModelCache {
     /// Drops the model with this sha256 from the cache (a project that used it was deleted, or
     /// its model replaced, and no project uses it any more). Its session is freed once the
     /// localizations still holding it end; when the cache held the last handle, the freed
-    /// memory goes back to the system now. Whether it was cached.
-    pub fn forget(&self, sha256: &str) -> bool {
+    /// memory goes back to the system now.
+    pub fn forget(&self, sha256: &str) {
         let removed = {
             let mut inner = self.lock();
             let at = inner.entries.iter().position(|e| e.0 == sha256);
             at.map(|i| inner.entries.swap_remove(i))
         };
-        match removed {
-            Some((_, model, _)) => {
-                let last = Arc::strong_count(&model) == 1;
-                drop(model);
-                if last {
-                    crate::memory::release_freed_memory();
-                } else {
-                    crate::memory::note_freed();
-                }
-                tracing::debug!(%sha256, "model dropped from the cache: no project uses it");
-                true
-            }
-            None => false,
+        if let Some((_, model, _)) = removed {
+            crate::memory::drop_and_release(model);
+            tracing::debug!(%sha256, "model dropped from the cache: no project uses it");
         }
     }
 

@@ -577,3 +577,19 @@ pub async fn database_with_project(dir: &Path, id: &str) -> bimloc::store::Pool 
     .expect("a new project");
     pool
 }
+
+/// A metric's value from `/metrics`.
+pub async fn metric(s: &TestServer, name: &str) -> f64 {
+    let text = s
+        .client
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in /metrics"))
+}
