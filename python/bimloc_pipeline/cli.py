@@ -7,6 +7,7 @@
     bimloc-pipeline dataset    MODEL.ifc [--out DIR]   -> DIR/manifest.json (+ validation, --tar)
     bimloc-pipeline all        MODEL.ifc --preset tiny --out DIR
     bimloc-pipeline mesh       MODEL.ifc --out DIR     -> DIR/mesh.ply (+ manifest.mesh, validation)
+    bimloc-pipeline coverage   MODEL.ifc [--samples N] -> how many photo poses have a keyframe like them
     bimloc-pipeline register   CAPTURE --pairs PAIRS.csv --out DIR  -> DIR: the capture in BIM coordinates
     bimloc-pipeline capture-sim MODEL.ifc --poses POSES.csv --out DIR -> DIR: a simulated phone capture
     bimloc-pipeline train      DATASET --preset cpu --out DIR   -> DIR/<tag>.onnx, model card, report
@@ -35,6 +36,7 @@ log = logging.getLogger("bimloc_pipeline")
 STAGES = ("rooms", "viewpoints", "render", "queries", "dataset", "all")
 POSENET_STAGES = ("train", "evaluate", "export")
 MESH_STAGE = "mesh"
+COVERAGE_STAGE = "coverage"
 REGISTER_STAGE = "register"
 CAPTURE_SIM_STAGE = "capture-sim"
 
@@ -56,7 +58,14 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
         cam = CameraConfig(w, h, cam.hfov_deg)
         changed.update(width=w, height=h)
     vp = preset.viewpoints
-    for key in ("spacing", "orientations", "offset", "max_positions"):
+    for key in (
+        "spacing",
+        "orientations",
+        "offset",
+        "max_positions",
+        "corner_distance",
+        "inner_fallback_share",
+    ):
         value = getattr(args, key)
         if value is not None:
             vp = dataclasses.replace(vp, **{key: value})
@@ -92,8 +101,12 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> tuple[Preset, d
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bimloc-pipeline", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="stage", required=True)
-    for stage in STAGES:
-        p = sub.add_parser(stage, help=f"run the {stage} stage" if stage != "all" else "run every stage")
+    helps = {
+        "all": "run every stage",
+        COVERAGE_STAGE: "measure the viewpoint layout's coverage (no rendering)",
+    }
+    for stage in (*STAGES, COVERAGE_STAGE):
+        p = sub.add_parser(stage, help=helps.get(stage, f"run the {stage} stage"))
         p.add_argument("model", type=Path, help="the IFC file (IFC2X3 or IFC4)")
         p.add_argument("--preset", default="demo", choices=sorted(PRESETS), help="named configuration")
         p.add_argument("--out", type=Path, help="output directory (default out/<model-stem>-<preset>)")
@@ -129,7 +142,27 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--offset", type=float, help="override the inward offset (m)")
         p.add_argument("--orientations", type=int, help="override the orientations per position")
         p.add_argument("--max-positions", type=int, dest="max_positions", help="keep the first N positions")
+        p.add_argument(
+            "--corner-distance",
+            type=float,
+            dest="corner_distance",
+            help="a view into each room corner from this far from both walls (m)",
+        )
+        p.add_argument(
+            "--inner-fallback-share",
+            type=float,
+            dest="inner_fallback_share",
+            help="an inner loop at this share of the inradius in rooms too narrow for the preset's",
+        )
         p.add_argument("--queries", type=int, help="override the number of query views")
+        if stage == COVERAGE_STAGE:
+            p.add_argument(
+                "--samples",
+                type=int,
+                default=300,
+                help="photo poses drawn off the preset's own layout (its viewpoint overrides left out), "
+                "so that layouts are compared on the same photos (default 300)",
+            )
         p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser(MESH_STAGE, help="write DIR/mesh.ply (and manifest.mesh) into an existing dataset")
     p.add_argument("model", type=Path, help="the IFC file the dataset was rendered from")
@@ -445,6 +478,19 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             return 0
         preset, changed = apply_overrides(get_preset(args.preset), args)
+        if args.stage == COVERAGE_STAGE:
+            from . import coverage
+            from .ifcmodel import load_model
+
+            photos_preset = dataclasses.replace(preset, viewpoints=get_preset(args.preset).viewpoints)
+            summary = coverage.run(load_model(args.model), preset, args.samples, photos_preset)
+            print(
+                json.dumps(
+                    {"preset": preset.name, **({"overrides": changed} if changed else {}), **summary},
+                    indent=1,
+                )
+            )
+            return 0
         out = args.out or Path("out") / f"{args.model.stem}-{preset.name}"
         qdir = getattr(args, "queries_dir", "queries")
         summary = run_stage(args.stage, args.model, preset, out, args.overwrite, args.tar, changed, qdir)

@@ -58,6 +58,16 @@ class ViewpointConfig:
     inner_offset: float | None = 2.5
     """A room whose footprint still has area this far in gets a second loop there, its views
     facing the walls; ``None``: the wall loop only (the seed paper's path)."""
+    inner_fallback_share: float | None = None
+    """A room too narrow for ``inner_offset`` gets its inner loop this share of its inradius
+    in (when that is half a metre inside the wall loop; ``None``: no inner loop there)."""
+    corner_distance: float | None = None
+    """Each convex corner of a room gets one more position this far from both its walls, one
+    view looking into the corner (``None``: none). The wall loop looks away from the walls and
+    the inner loop at them from ``inner_offset``; a photo from a metre before a corner had no
+    keyframe within 40 deg of its direction nearer than 1.8 m."""
+    corner_pitch_deg: float = 0.0
+    """The corner view's pitch (positive looks up)."""
     shift_step: float = 0.25
     """A position without clearance steps this far inward at a time (``0``: it is dropped)."""
     max_shift: float = 2.5

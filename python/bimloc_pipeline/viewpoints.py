@@ -13,6 +13,13 @@ The seed paper's Revit algorithm, made explicit:
    the walls: from the wall path a wall is only ever seen from across the room, and a photo
    taken in a large room's middle, facing the near wall, would have no keyframe like it (the
    FZK-Haus attic's two photos had none).
+   A room too narrow for it gets its inner loop ``inner_fallback_share`` of its inradius in
+   instead, when that stands half a metre inside the wall loop (a 4 m wide room: 1.4 m in):
+   otherwise a photo of a wall from a metre or two has only keyframes from across the room.
+   **Corner views** (``corner_distance``): each convex corner of the footprint (interior angle
+   at most 150 deg) gets one position that far from both its walls, with one view looking into
+   the corner along the bisector (pitch ``corner_pitch_deg``); the wall loop looks away from
+   the corners and the inner loop at them from far or askew.
 4. **Clearance.** A position is kept only if the camera has free space around it: a
    :data:`ClearanceTest` tests it against the model's geometry (walls, furniture, headroom, a
    floor under the camera, see :class:`ModelClearance`) or, in tests, against obstacle
@@ -31,7 +38,8 @@ The seed paper's Revit algorithm, made explicit:
    (corridors included) are visited nearest-first: from the storey's south-west corner, the next
    room is the one whose offset outline has the vertex nearest to the current position; the walk
    around it starts at that vertex, goes on to its inner loop (from the vertex nearest to where
-   the wall loop ended) and the path goes on from its last position. Frames are numbered
+   the wall loop ended), then its corner views (in the order of the corners), and the path
+   goes on from its last position. Frames are numbered
    along their path (``index``), orientations of a position consecutively.
 
 Poses are ``world_from_camera`` in OpenCV axes (see :mod:`bimloc_pipeline.frames`).
@@ -87,6 +95,8 @@ class PathPosition:
     inward: np.ndarray  # unit, into the room (left of the tangent on a CCW loop)
     full_circle: bool = False  # fallback position: look all around
     outward: bool = False  # on an inner loop: the views face the walls
+    corner: bool = False  # a corner view: one direction, along ``-inward``, into the corner
+    added: bool = False  # a corner view or a narrow room's inner loop: beside the loops, not among them
 
 
 def inward_loops(footprint: Polygon, offset: float) -> list[np.ndarray]:
@@ -187,11 +197,71 @@ def _walk_loops(
     return positions
 
 
-def inner_loops(footprint: Polygon, inner_offset: float | None) -> list[np.ndarray]:
-    """The footprint offset inward by ``inner_offset`` (no fallback), or ``[]``."""
+def corner_positions(
+    footprint: Polygon, distance: float | None, max_angle_deg: float = 150.0
+) -> list[PathPosition]:
+    """A position ``distance`` from both walls of each convex corner of the footprint, facing it.
+
+    They are the vertices of the footprint offset inward by ``distance`` whose interior angle
+    is at most ``max_angle_deg`` (a wall's slight bend is no corner); each looks along the
+    bisector out of the room, into the corner it stands before (``inward`` points away from it).
+    """
+    if distance is None or distance <= 0:
+        return []
+    out = []
+    for loop in _inset_loops(footprint, distance):
+        n = len(loop)
+        for i in range(n):
+            a, b, c = loop[i - 1], loop[i], loop[(i + 1) % n]
+            t_in = (b - a) / np.linalg.norm(b - a)
+            t_out = (c - b) / np.linalg.norm(c - b)
+            turn = t_in[0] * t_out[1] - t_in[1] * t_out[0]  # > 0: a left turn, convex on a CCW loop
+            interior = 180.0 - math.degrees(math.acos(float(np.clip(t_in @ t_out, -1.0, 1.0))))
+            if turn <= 0 or interior > max_angle_deg:
+                continue
+            n_in = np.array([-t_in[1], t_in[0]])
+            n_out = np.array([-t_out[1], t_out[0]])
+            bisector = (n_in + n_out) / np.linalg.norm(n_in + n_out)
+            out.append(
+                PathPosition(
+                    xy=np.array(b, dtype=float), tangent=t_out, inward=bisector, corner=True, added=True
+                )
+            )
+    return out
+
+
+def inradius(footprint: Polygon, tolerance: float = 0.01) -> float:
+    """How far the footprint can be offset inward before nothing is left (metres)."""
+    lo, hi = (
+        0.0,
+        0.5 * min(footprint.bounds[2] - footprint.bounds[0], footprint.bounds[3] - footprint.bounds[1]),
+    )
+    while hi - lo > tolerance:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _inset_loops(footprint, mid) else (lo, mid)
+    return lo
+
+
+def inner_loops(
+    footprint: Polygon,
+    inner_offset: float | None,
+    fallback_share: float | None = None,
+    wall_offset: float = 0.0,
+) -> list[np.ndarray]:
+    """The footprint offset inward by ``inner_offset``, or ``[]``.
+
+    With ``fallback_share``, a room too narrow for ``inner_offset`` gets its inner loop at that
+    share of its inradius instead, when that is at least half a metre inside the wall loop
+    (``wall_offset``): in a room 4 m wide no view faces a wall from nearer than across the room."""
     if inner_offset is None or inner_offset <= 0:
         return []
-    return _inset_loops(footprint, inner_offset)
+    loops = _inset_loops(footprint, inner_offset)
+    if loops or not fallback_share:
+        return loops
+    depth = fallback_share * inradius(footprint)
+    if depth < wall_offset + 0.5:
+        return []
+    return _inset_loops(footprint, depth)
 
 
 def _place(
@@ -229,6 +299,12 @@ def room_positions(
         inner = inner_loops(room.footprint, cfg.inner_offset)
         if inner:
             candidates += _walk_loops(inner, cfg.spacing, candidates[-1].xy, outward=True)
+        else:
+            narrow = inner_loops(room.footprint, cfg.inner_offset, cfg.inner_fallback_share, cfg.offset)
+            if narrow:
+                walk = _walk_loops(narrow, cfg.spacing, candidates[-1].xy, outward=True)
+                candidates += [dataclasses.replace(p, added=True) for p in walk]
+        candidates += corner_positions(room.footprint, cfg.corner_distance)
     if clearance is None:
         return candidates
     floor = room.z_min
@@ -241,7 +317,7 @@ def room_positions(
     placed: dict[int, PathPosition] = {i: p for i, p in enumerate(candidates) if is_free(p.xy)}
     for i, p in enumerate(candidates):
         if i not in placed:
-            facing_alike = [q.xy for q in placed.values() if q.outward == p.outward]
+            facing_alike = [q.xy for q in placed.values() if (q.outward, q.corner) == (p.outward, p.corner)]
             moved = _place(p, allowed, facing_alike, cfg, is_free)
             if moved is not None:
                 placed[i] = moved
@@ -272,6 +348,9 @@ def generate(
         todo = list(storey_rooms)
         pos_index = 0
         frame_index = 0
+        # the pitch cycle of the loops' positions counts only them, that of the added ones
+        # only those: adding corner views leaves every other view as it was
+        loop_index = added_index = 0
         while todo:
 
             def distance(r: Room, here: np.ndarray = current) -> tuple[float, str]:
@@ -288,9 +367,14 @@ def generate(
             for p in positions:
                 if cfg.max_positions is not None and total_positions >= cfg.max_positions:
                     break
-                facing = -p.inward if p.outward else p.inward
+                facing = -p.inward if (p.outward or p.corner) else p.inward
                 heading = math.degrees(math.atan2(facing[1], facing[0]))
-                for j, (dyaw, pitch) in enumerate(orientation_angles(cfg, pos_index, p.full_circle)):
+                angles = (
+                    [(0.0, cfg.corner_pitch_deg)]
+                    if p.corner
+                    else orientation_angles(cfg, added_index if p.added else loop_index, p.full_circle)
+                )
+                for j, (dyaw, pitch) in enumerate(angles):
                     yaw = heading + dyaw
                     R = rotation_from_yaw_pitch(math.radians(yaw), math.radians(pitch))
                     t = np.array([p.xy[0], p.xy[1], room.z_min + cfg.height])
@@ -309,9 +393,15 @@ def generate(
                         )
                     )
                     frame_index += 1
+                if p.added:
+                    added_index += 1
+                else:
+                    loop_index += 1
                 pos_index += 1
                 total_positions += 1
-            current = positions[-1].xy
+            # corner views and a narrow room's inner loop are a detour: the path goes on from
+            # where the other loops ended, so those do not depend on whether they are walked
+            current = next((p.xy for p in reversed(positions) if not p.added), positions[-1].xy)
     return views
 
 

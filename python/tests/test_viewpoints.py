@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,7 +13,10 @@ from bimloc_pipeline.presets import ViewpointConfig
 from bimloc_pipeline.rooms import Room
 from bimloc_pipeline.viewpoints import (
     PolygonObstacles,
+    corner_positions,
     generate,
+    inner_loops,
+    inradius,
     inward_loops,
     read_poses_csv,
     walk_loop,
@@ -183,6 +187,67 @@ def test_a_large_room_gets_an_inner_loop_facing_the_walls():
     assert len(no_room_for_it) == 16
 
 
+def test_corner_views_look_into_each_convex_corner_from_their_distance():
+    l_shape = Polygon([(0, 0), (6, 0), (6, 3), (3, 3), (3, 6), (0, 6)])  # five convex corners, one reflex
+    corners = corner_positions(l_shape, 1.0)
+    assert len(corners) == 5
+    expected = {
+        (1.0, 1.0): (0, 0),
+        (5.0, 1.0): (6, 0),
+        (5.0, 2.0): (6, 3),
+        (2.0, 5.0): (3, 6),
+        (1.0, 5.0): (0, 6),
+    }
+    for p in corners:
+        xy = tuple(np.round(p.xy, 9))
+        assert xy in expected
+        corner = np.array(expected[xy], dtype=float)
+        to_corner = (corner - p.xy) / np.linalg.norm(corner - p.xy)
+        np.testing.assert_allclose(-p.inward, to_corner, atol=1e-9)  # faces the corner
+        assert p.corner
+    # an obtuse bend (a wall kinked by 20 deg) is no corner
+    kinked = Polygon([(0, 0), (4, 0), (8, 1.4559), (8, 6), (0, 6)])
+    assert len(corner_positions(kinked, 1.0)) == 4
+    assert corner_positions(l_shape, None) == []
+
+
+def test_generate_gives_each_corner_one_view_at_the_corner_pitch():
+    cfg = ViewpointConfig(orientations=3, inner_offset=None, corner_distance=1.0, corner_pitch_deg=5.0)
+    views = generate([room("A", box(0, 0, 4, 4))], cfg)
+    wall = [v for v in views if min(v.pose.t[0], 4 - v.pose.t[0], v.pose.t[1], 4 - v.pose.t[1]) < 0.75]
+    corner = [v for v in views if v not in wall]
+    assert len(wall) == 12 * 3 and len(corner) == 4
+    assert len({v.position for v in corner}) == 4  # one view per position
+    for v in corner:
+        x, y = v.pose.t[:2]
+        assert {round(x, 9), round(y, 9)} <= {1.0, 3.0}
+        forward = v.pose.forward
+        assert math.degrees(math.asin(forward[2])) == pytest.approx(5.0)
+        heading = forward[:2] / np.linalg.norm(forward[:2])
+        nearest = np.array([0.0 if x < 2 else 4.0, 0.0 if y < 2 else 4.0])
+        np.testing.assert_allclose(
+            heading, (nearest - v.pose.t[:2]) / np.linalg.norm(nearest - v.pose.t[:2]), atol=1e-9
+        )
+
+
+def test_a_room_too_narrow_for_the_inner_loop_gets_one_at_a_share_of_its_inradius():
+    narrow = box(0, 0, 4, 7)  # inradius 2: no loop 2.5 m in
+    assert inradius(narrow) == pytest.approx(2.0, abs=0.01)
+    assert inner_loops(narrow, 2.5) == []
+    (loop,) = inner_loops(narrow, 2.5, fallback_share=0.7, wall_offset=0.5)  # 1.4 m in
+    np.testing.assert_allclose(loop.min(axis=0), [1.4, 1.4], atol=0.01)
+    np.testing.assert_allclose(loop.max(axis=0), [2.6, 5.6], atol=0.01)
+    # a room whose fallback loop would stand within half a metre of the wall loop gets none
+    assert inner_loops(box(0, 0, 2.4, 7), 2.5, fallback_share=0.7, wall_offset=0.5) == []
+    views = generate([room("N", narrow)], ViewpointConfig(orientations=1, inner_fallback_share=0.7))
+    outward = [v for v in views if 1.3 < v.pose.t[0] < 2.7 and 1.3 < v.pose.t[1] < 5.7]
+    assert len(outward) == 11  # the 1.2 x 4.2 m loop (10.8 m), every <= 1 m
+    for v in outward:  # facing the walls
+        ahead = v.pose.t[:2] + 0.5 * v.pose.forward[:2] / np.linalg.norm(v.pose.forward[:2])
+        x, y = v.pose.t[:2]
+        assert min(ahead[0], 4 - ahead[0], ahead[1], 7 - ahead[1]) < min(x, 4 - x, y, 7 - y)
+
+
 @pytest.mark.parametrize(("k", "yaws"), [(1, [0.0]), (2, [-90.0, 90.0]), (3, [-90.0, 0.0, 90.0])])
 def test_orientation_counts(k, yaws):
     cfg = ViewpointConfig(orientations=k)
@@ -243,3 +308,25 @@ def test_inward_normal_points_into_the_room_everywhere():
         ahead = v.pose.t[:2] + 0.3 * v.pose.forward[:2] / np.linalg.norm(v.pose.forward[:2])
         assert footprint.contains(Point(ahead)), v.name
     assert math.isclose(views[0].yaw_deg, 90.0)
+
+
+def test_corner_views_and_narrow_inner_loops_leave_every_other_view_as_it_was():
+    rooms = [
+        room("A", box(0, 0, 8, 6)),  # has the inner loop
+        room("B", box(8, 0, 12, 7)),  # too narrow for it: gets the fallback loop
+        room("C", Polygon([(0, 6), (6, 6), (6, 9), (3, 9), (3, 12), (0, 12)])),
+    ]
+    base = ViewpointConfig(orientations=3, yaw_spread_deg=60.0)
+    more = dataclasses.replace(base, corner_distance=1.0, inner_fallback_share=0.7)
+
+    def poses(views):
+        return {
+            (round(v.pose.t[0], 9), round(v.pose.t[1], 9), round(v.yaw_deg, 6), v.pitch_deg) for v in views
+        }
+
+    before, after = generate(rooms, base), generate(rooms, more)
+    assert poses(before) < poses(after)
+    added = len(after) - len(before)
+    # a view per convex corner (4 + 4 + 5); 3 views at each position of the narrow rooms' loops:
+    # B's 1.2 x 4.2 m loop 1.4 m in (11 positions), C's L (3 m arms, inradius 1.5) 1.05 m in (16)
+    assert added == (4 + 4 + 5) + 3 * (11 + 16)

@@ -1,0 +1,94 @@
+"""Viewpoint coverage (``coverage``) on a box room with exact expectations, real BVH ray casts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bimloc_pipeline.coverage import CoverageConfig, measure, share_seen_alike, summarise
+from bimloc_pipeline.frames import Intrinsics, WorldFromCamera, rotation_from_yaw_pitch
+from bimloc_pipeline.ifcmodel import RayCaster
+
+INTR = Intrinsics.from_hfov(320, 240, 60.0)
+
+
+def box_room(x1: float, y1: float, z1: float) -> RayCaster:
+    """The inside of the box [0, x1] x [0, y1] x [0, z1] as a triangle soup."""
+    v = np.array([[x, y, z] for z in (0, z1) for y in (0, y1) for x in (0, x1)], dtype=float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    tris = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+    return RayCaster(v, np.array(tris))
+
+
+def view(x: float, y: float, yaw_deg: float, pitch_deg: float = 0.0) -> WorldFromCamera:
+    return WorldFromCamera(
+        rotation_from_yaw_pitch(math.radians(yaw_deg), math.radians(pitch_deg)), np.array([x, y, 1.5])
+    )
+
+
+@pytest.fixture(scope="module")
+def room() -> RayCaster:
+    return box_room(10.0, 6.0, 3.0)
+
+
+def test_a_photo_is_seen_alike_by_its_own_pose_and_not_from_behind(room):
+    photo = view(5.0, 3.0, 0.0)  # facing the wall x = 10, 5 m away
+    (result,) = measure(
+        [("same", photo), ("behind", view(5.0, 3.0, 180.0))], [("p", "R", photo)], INTR, INTR, room
+    )
+    assert result.best_share == 1.0 and result.best_keyframe == "same" and result.place
+
+
+def test_scale_angle_and_occlusion_limit_what_counts_as_alike(room):
+    cfg = CoverageConfig()
+    photo = view(8.5, 3.0, 0.0)  # 1.5 m before the wall x = 10
+    from bimloc_pipeline.coverage import photo_points
+
+    points = photo_points(photo, INTR, room, cfg)
+    assert len(points) == 24
+    # 3 m back (4.5 m from the wall): 3x farther than the photo, beyond max_scale 2
+    assert share_seen_alike(points, photo.t, view(5.5, 3.0, 0.0), INTR, room, cfg) == 0.0
+    # 1.5 m back (3 m from the wall): 2x, within; it sees every point the photo sees
+    assert share_seen_alike(points, photo.t, view(7.0, 3.0, 0.0), INTR, room, cfg) == 1.0
+    # beside it, turned 45 deg: viewing rays meet at more than 30 deg on most points
+    assert share_seen_alike(points, photo.t, view(8.5, 1.0, 45.0), INTR, room, cfg) < 0.5
+    # a wall between them: the same keyframe behind a partition at x = 9 sees nothing
+    v, t = room.vertices, room.triangles
+    wall = np.array([[9.0, 0.0, 0.0], [9.0, 6.0, 0.0], [9.0, 6.0, 3.0], [9.0, 0.0, 3.0]])
+    walled = RayCaster(np.concatenate([v, wall]), np.concatenate([t, [[8, 9, 10], [8, 10, 11]]]))
+    far_photo = view(9.5, 3.0, 0.0)
+    far_points = photo_points(far_photo, INTR, walled, cfg)
+    assert share_seen_alike(far_points, far_photo.t, view(8.5, 3.0, 0.0), INTR, walled, cfg) == 0.0
+
+
+def test_summary_counts_covered_photos_and_places(room):
+    keyframes = [("k", view(5.0, 3.0, 0.0))]
+    photos = [("ahead", "R", view(5.5, 3.0, 5.0)), ("away", "R", view(5.0, 3.0, 180.0))]
+    results = measure(keyframes, photos, INTR, INTR, room)
+    assert [r.best_share >= 0.5 for r in results] == [True, False]
+    assert [r.place for r in results] == [True, False]
+    s = summarise(results)
+    assert s["photos"] == 2 and s["covered"] == 0.5 and s["place_2m_45deg"] == 0.5
+
+
+def test_on_fzk_haus_corner_views_and_narrow_inner_loops_add_keyframes_and_never_lose_coverage(fzk_model):
+    """The ``coverage`` stage on a real model: the extra views of ``corner_distance`` and
+    ``inner_fallback_share`` are added beside the demo layout's (which stays as it was), so on
+    the same photos (drawn off the demo layout) no photo's best share can drop."""
+    import dataclasses
+
+    from bimloc_pipeline.coverage import run
+    from bimloc_pipeline.presets import get_preset
+
+    demo = get_preset("demo")
+    richer = dataclasses.replace(
+        demo, viewpoints=dataclasses.replace(demo.viewpoints, corner_distance=1.0, inner_fallback_share=0.7)
+    )
+    base = run(fzk_model, demo, 40)
+    more = run(fzk_model, richer, 40, photos_preset=demo)
+    assert base["photos"] == more["photos"] == 40
+    assert more["keyframes"] > base["keyframes"]
+    assert more["covered"] >= base["covered"] and more["place_2m_45deg"] >= base["place_2m_45deg"]
+    assert 0.3 < base["covered"] < 1.0  # a measure that can tell layouts apart
