@@ -4,7 +4,10 @@
 # 1.25 m of the path, 4 orientations; with the attic's inner loop, 404 keyframes) with 12
 # photoreal query renders, keeps it small enough to commit (RGB as JPEG quality 92, depth and
 # semantic images as rendered), and trains the demo's PoseNet model. 97 min on the 2-core
-# machine with other work beside it (load 5-15).
+# machine with other work beside it (load 5-15). The layout is the wall and inner loops only
+# (`--corner-distance 0 --inner-fallback-share 0`), as the committed demo was built: the
+# pipeline's corner views and narrow rooms' inner loops came after it (539 keyframes with
+# them; docs/benchmarks.md 0f measured both layouts on the same photos).
 #   bash scripts/build-demo.sh [IFC]   (default ../shared/data/bim/AC20-FZK-Haus.ifc)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -13,7 +16,8 @@ ifc="${1:-../shared/data/bim/AC20-FZK-Haus.ifc}"
 bash scripts/setup-python.sh
 work="out/demo-build"
 python/.venv/bin/bimloc-pipeline all "$ifc" --preset demo --out "$work" \
-  --width 640 --height 480 --spacing 1.25 --orientations 4 --queries 12
+  --width 640 --height 480 --spacing 1.25 --orientations 4 --queries 12 \
+  --corner-distance 0 --inner-fallback-share 0
 rm -rf demo.new
 python/.venv/bin/python - "$work" demo.new <<'PY'
 import json, shutil, sys

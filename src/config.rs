@@ -389,6 +389,16 @@ pub struct LocalizeArgs {
     /// Guided re-matching: inliers the first pose needs to start it.
     #[arg(long, env = "BIMLOC_GUIDED_MIN_FIRST_INLIERS", default_value_t = 12)]
     pub guided_min_first_inliers: usize,
+
+    /// Guided re-matching: a photo without a first pose at the pixel threshold is tried again
+    /// at this angle when it is wider (degrees; 0: not tried again). The pose must then be
+    /// confirmed by re-matching at the pixel threshold.
+    #[arg(
+        long,
+        env = "BIMLOC_GUIDED_FIRST_THRESHOLD_DEG",
+        default_value_t = LocalizeConfig::default().guided.first_threshold_deg
+    )]
+    pub guided_first_threshold_deg: f64,
 }
 
 impl Default for LocalizeArgs {
@@ -431,6 +441,7 @@ impl Default for LocalizeArgs {
             guided_min_cells: c.guided.min_cells,
             guided_min_inlier_ratio: c.guided.min_inlier_ratio,
             guided_min_first_inliers: c.guided.min_first_inliers,
+            guided_first_threshold_deg: c.guided.first_threshold_deg,
         }
     }
 }
@@ -478,6 +489,7 @@ impl LocalizeArgs {
         c.guided.min_cells = self.guided_min_cells.min(24);
         c.guided.min_inlier_ratio = self.guided_min_inlier_ratio.clamp(0.0, 1.0);
         c.guided.min_first_inliers = self.guided_min_first_inliers.max(6);
+        c.guided.first_threshold_deg = self.guided_first_threshold_deg.clamp(0.0, 5.0);
         c
     }
 }

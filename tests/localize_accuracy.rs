@@ -235,3 +235,60 @@ async fn a_prior_facing_away_refines_through_place_recognition_near_it() {
         "a prior facing away 30 m from every keyframe refined"
     );
 }
+
+/// A photo without a first pose at the pixel threshold is tried again at
+/// `guided.first_threshold_deg`, and such a pose is answered only once guided re-matching
+/// confirmed it. With a threshold of 0.001 px no first pose exists; at 0.4 deg (1.8 px at the
+/// keyframes' 260 px focal length) one does, near the truth. Without re-matching rounds it
+/// stays unconfirmed, so nothing is refined; with the retry off there is no pose at all.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_first_pose_found_at_the_wider_angle_is_answered_only_once_re_matching_confirms_it() {
+    let (_dir, room, index) = box_room_index(FeatureKind::Sift).await;
+    let mut rng = Rng::new(2028);
+    let tight = |first_threshold_deg: f64, rounds: usize| {
+        let mut c = LocalizeConfig {
+            prior_fallback_m: 0.0,
+            ..LocalizeConfig::default()
+        };
+        c.pnp.reprojection_threshold_px = 0.001;
+        c.guided.first_threshold_deg = first_threshold_deg;
+        c.guided.rounds = rounds;
+        c
+    };
+    let queries = 6;
+    let (mut found_wide, mut refined) = (0, 0);
+    for _ in 0..queries {
+        let position = Point3::new(rng.range(1.5, 4.5), rng.range(1.2, 2.8), 1.6);
+        let truth = BoxRoom::look(position, rng.range(0.0, std::f64::consts::TAU), 0.0, 0.0);
+        let png = photo_png(&room, &truth, &PHOTO_K);
+        let photo = localize::photo::decode(&png, Some(PHOTO_K), 50_000_000).unwrap();
+        let prior = perturb(&truth, &mut rng, 0.5, 10.0);
+        let unconfirmed = localize::refine(&index, &photo, &prior, &tight(0.4, 0));
+        assert!(
+            unconfirmed.pose.is_none(),
+            "an unconfirmed wide first pose was answered"
+        );
+        if let Some(solved) = unconfirmed.solved {
+            if solved.distance_to(&truth) < 0.1 && solved.angle_to_deg(&truth) < 1.0 {
+                found_wide += 1;
+            }
+        }
+        let off = localize::refine(&index, &photo, &prior, &tight(0.0, 0));
+        assert!(
+            off.pose.is_none() && off.solved.is_none(),
+            "a first pose at 0.001 px"
+        );
+        // Re-matching at 0.001 px cannot confirm it either: still nothing answered.
+        refined += localize::refine(&index, &photo, &prior, &tight(0.4, 4))
+            .pose
+            .is_some() as usize;
+    }
+    eprintln!(
+        "of {queries}: a wide first pose near the truth {found_wide}, refined at 0.001 px {refined}"
+    );
+    assert!(
+        found_wide >= 5,
+        "only {found_wide} of {queries} found a first pose at 0.4 deg"
+    );
+    assert_eq!(refined, 0);
+}

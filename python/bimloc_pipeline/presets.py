@@ -58,14 +58,16 @@ class ViewpointConfig:
     inner_offset: float | None = 2.5
     """A room whose footprint still has area this far in gets a second loop there, its views
     facing the walls; ``None``: the wall loop only (the seed paper's path)."""
-    inner_fallback_share: float | None = None
+    inner_fallback_share: float | None = 0.7
     """A room too narrow for ``inner_offset`` gets its inner loop this share of its inradius
-    in (when that is half a metre inside the wall loop; ``None``: no inner loop there)."""
-    corner_distance: float | None = None
+    in (when that is half a metre inside the wall loop; ``None`` or 0: no inner loop there)."""
+    corner_distance: float | None = 1.0
     """Each convex corner of a room gets one more position this far from both its walls, one
-    view looking into the corner (``None``: none). The wall loop looks away from the walls and
-    the inner loop at them from ``inner_offset``; a photo from a metre before a corner had no
-    keyframe within 40 deg of its direction nearer than 1.8 m."""
+    view looking into the corner (``None`` or 0: none). The wall loop looks away from the walls
+    and the inner loop at them from ``inner_offset``; a photo from a metre before a corner had
+    no keyframe within 40 deg of its direction nearer than 1.8 m. Both additions cover photos
+    that no keyframe saw alike (``bimloc-pipeline coverage``: 65-83 % -> 75-92 % of photo poses
+    on three buildings, for 33-39 % more keyframes; docs/benchmarks.md 0f)."""
     corner_pitch_deg: float = 0.0
     """The corner view's pitch (positive looks up)."""
     shift_step: float = 0.25

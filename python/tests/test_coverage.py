@@ -75,19 +75,20 @@ def test_summary_counts_covered_photos_and_places(room):
 
 def test_on_fzk_haus_corner_views_and_narrow_inner_loops_add_keyframes_and_never_lose_coverage(fzk_model):
     """The ``coverage`` stage on a real model: the extra views of ``corner_distance`` and
-    ``inner_fallback_share`` are added beside the demo layout's (which stays as it was), so on
-    the same photos (drawn off the demo layout) no photo's best share can drop."""
+    ``inner_fallback_share`` (the defaults) are added beside the loops' (which stay as they
+    were), so on the same photos (drawn off the loops alone) no photo's best share can drop."""
     import dataclasses
 
     from bimloc_pipeline.coverage import run
     from bimloc_pipeline.presets import get_preset
 
-    demo = get_preset("demo")
-    richer = dataclasses.replace(
-        demo, viewpoints=dataclasses.replace(demo.viewpoints, corner_distance=1.0, inner_fallback_share=0.7)
+    richer = get_preset("demo")
+    loops = dataclasses.replace(
+        richer,
+        viewpoints=dataclasses.replace(richer.viewpoints, corner_distance=None, inner_fallback_share=None),
     )
-    base = run(fzk_model, demo, 40)
-    more = run(fzk_model, richer, 40, photos_preset=demo)
+    base = run(fzk_model, loops, 40)
+    more = run(fzk_model, richer, 40, photos_preset=loops)
     assert base["photos"] == more["photos"] == 40
     assert more["keyframes"] > base["keyframes"]
     assert more["covered"] >= base["covered"] and more["place_2m_45deg"] >= base["place_2m_45deg"]

@@ -23,9 +23,14 @@ from bimloc_pipeline.viewpoints import (
     write_poses_csv,
 )
 
-CFG = ViewpointConfig(
-    offset=0.5, spacing=1.0, height=1.6, orientations=5, yaw_spread_deg=90.0, pitch_deg=10.0
-)
+
+def loops_only(**kwargs) -> ViewpointConfig:
+    """The layout of wall and inner loops, without the added corner views and narrow rooms'
+    inner loops (their own tests below)."""
+    return ViewpointConfig(corner_distance=None, inner_fallback_share=None, **kwargs)
+
+
+CFG = loops_only(offset=0.5, spacing=1.0, height=1.6, orientations=5, yaw_spread_deg=90.0, pitch_deg=10.0)
 
 
 def room(
@@ -146,7 +151,7 @@ def test_clearance_removes_positions_that_cannot_step_clear():
     assert np.min(np.abs(pos[:, 0] - 2.5)) >= 1.0
     no_shift = generate(
         [room("A", box(0, 0, 4, 4))],
-        ViewpointConfig(**{**CFG.__dict__, "shift_step": 0.0}),
+        dataclasses.replace(CFG, shift_step=0.0),
         PolygonObstacles([Point(2.5, 0.5).buffer(0.1)], radius=0.3),
     )
     assert len(positions(no_shift)) == 11  # without shifting the blocked position is dropped
@@ -168,7 +173,7 @@ def test_a_shifted_position_never_lands_on_one_already_kept():
 
 
 def test_a_large_room_gets_an_inner_loop_facing_the_walls():
-    views = generate([room("H", box(0, 0, 8, 6))], ViewpointConfig(orientations=1, pitch_deg=0.0))
+    views = generate([room("H", box(0, 0, 8, 6))], loops_only(orientations=1, pitch_deg=0.0))
     outer = [v for v in views if min(v.pose.t[0], 8 - v.pose.t[0], v.pose.t[1], 6 - v.pose.t[1]) < 1.0]
     inner = [v for v in views if v not in outer]
     assert len(outer) == 24  # the 7 x 5 m wall loop, every <= 1 m
@@ -181,9 +186,9 @@ def test_a_large_room_gets_an_inner_loop_facing_the_walls():
         assert min(ahead[0], 8 - ahead[0], ahead[1], 6 - ahead[1]) < min(x, 8 - x, y, 6 - y)
     assert [v.index for v in views] == list(range(len(views)))  # walked after the wall loop
     assert views.index(inner[0]) == len(outer)
-    wall_loop_only = ViewpointConfig(orientations=1, inner_offset=None)
+    wall_loop_only = loops_only(orientations=1, inner_offset=None)
     assert len(generate([room("H", box(0, 0, 8, 6))], wall_loop_only)) == 24
-    no_room_for_it = generate([room("S", box(0, 0, 5, 5))], ViewpointConfig(orientations=1))
+    no_room_for_it = generate([room("S", box(0, 0, 5, 5))], loops_only(orientations=1))
     assert len(no_room_for_it) == 16
 
 
@@ -250,7 +255,7 @@ def test_a_room_too_narrow_for_the_inner_loop_gets_one_at_a_share_of_its_inradiu
 
 @pytest.mark.parametrize(("k", "yaws"), [(1, [0.0]), (2, [-90.0, 90.0]), (3, [-90.0, 0.0, 90.0])])
 def test_orientation_counts(k, yaws):
-    cfg = ViewpointConfig(orientations=k)
+    cfg = loops_only(orientations=k)
     views = generate([room("A", box(0, 0, 4, 4))], cfg)
     assert len(views) == 12 * k
     heading = 90.0  # first position's inward normal
@@ -284,7 +289,7 @@ def test_path_order_room_by_room_and_per_storey():
 
 
 def test_max_positions_truncates_the_path():
-    views = generate([room("A", box(0, 0, 4, 4))], ViewpointConfig(max_positions=4, orientations=3))
+    views = generate([room("A", box(0, 0, 4, 4))], loops_only(max_positions=4, orientations=3))
     assert len(views) == 12
 
 
@@ -303,7 +308,7 @@ def test_poses_csv_round_trip(tmp_path):
 
 def test_inward_normal_points_into_the_room_everywhere():
     footprint = Polygon([(0, 0), (6, 0), (6, 2), (2, 2), (2, 6), (0, 6)])
-    views = generate([room("L", footprint)], ViewpointConfig(orientations=1, pitch_deg=0.0))
+    views = generate([room("L", footprint)], loops_only(orientations=1, pitch_deg=0.0))
     for v in views:
         ahead = v.pose.t[:2] + 0.3 * v.pose.forward[:2] / np.linalg.norm(v.pose.forward[:2])
         assert footprint.contains(Point(ahead)), v.name
@@ -316,7 +321,7 @@ def test_corner_views_and_narrow_inner_loops_leave_every_other_view_as_it_was():
         room("B", box(8, 0, 12, 7)),  # too narrow for it: gets the fallback loop
         room("C", Polygon([(0, 6), (6, 6), (6, 9), (3, 9), (3, 12), (0, 12)])),
     ]
-    base = ViewpointConfig(orientations=3, yaw_spread_deg=60.0)
+    base = loops_only(orientations=3, yaw_spread_deg=60.0)
     more = dataclasses.replace(base, corner_distance=1.0, inner_fallback_share=0.7)
 
     def poses(views):

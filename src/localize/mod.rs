@@ -58,6 +58,14 @@ pub struct GuidedConfig {
     /// The first pose needs this many inliers to start re-matching (the answer still needs
     /// `pnp.min_inliers` after it).
     pub min_first_inliers: usize,
+    /// When no first pose is found at `pnp.reprojection_threshold_px`, it is sought again at
+    /// this angle (degrees; in the resampled photo's pixels, `tan(angle) * fx`) if that is
+    /// wider, and such a pose is answered only when re-matching confirmed it at the pixel
+    /// threshold. A threshold in pixels is an angle that depends on the keyframes' resolution:
+    /// 2 px is 0.41 deg at the Institute's 320x240 keyframes (fx 277) and 0.21 deg at the FZK
+    /// demo's 640x480 ones (fx 554), where a corner photo found no first pose from 100
+    /// matches (docs/benchmarks.md). 0 turns the retry off.
+    pub first_threshold_deg: f64,
     /// ORB: a guided match is at most this many bits apart.
     pub max_distance: f32,
     /// RootSIFT: a guided match is at most this far apart (Euclidean, unit vectors).
@@ -89,6 +97,7 @@ impl Default for GuidedConfig {
             radius_px: 4.0,
             keyframes: 12,
             min_first_inliers: 12,
+            first_threshold_deg: 0.4,
             max_distance: 50.0,
             max_l2: 0.6,
             max_view_angle_deg: 60.0,
