@@ -268,10 +268,11 @@ async fn a_first_pose_found_at_the_wider_angle_is_answered_only_once_re_matching
             unconfirmed.pose.is_none(),
             "an unconfirmed wide first pose was answered"
         );
-        if let Some(solved) = unconfirmed.solved {
-            if solved.distance_to(&truth) < 0.1 && solved.angle_to_deg(&truth) < 1.0 {
-                found_wide += 1;
-            }
+        if unconfirmed
+            .solved
+            .is_some_and(|s| s.distance_to(&truth) < 0.1 && s.angle_to_deg(&truth) < 1.0)
+        {
+            found_wide += 1;
         }
         let off = localize::refine(&index, &photo, &prior, &tight(0.0, 0));
         assert!(

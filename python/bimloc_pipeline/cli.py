@@ -160,8 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
                 "--samples",
                 type=int,
                 default=300,
-                help="photo poses drawn off the preset's own layout (its viewpoint overrides left out), "
-                "so that layouts are compared on the same photos (default 300)",
+                help="photo poses, drawn off the layout's wall and inner loops (the added corner views "
+                "and narrow rooms' loops left out), so that layouts with the same loops are compared "
+                "on the same photos (default 300)",
             )
         p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser(MESH_STAGE, help="write DIR/mesh.ply (and manifest.mesh) into an existing dataset")
@@ -482,7 +483,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import coverage
             from .ifcmodel import load_model
 
-            photos_preset = dataclasses.replace(preset, viewpoints=get_preset(args.preset).viewpoints)
+            # photo poses depend on the keyframe positions of the loops only (not on orientations
+            # or the added views), so every layout with the same loops is judged on the same photos
+            loops = dataclasses.replace(preset.viewpoints, corner_distance=None, inner_fallback_share=None)
+            photos_preset = dataclasses.replace(preset, viewpoints=loops)
             summary = coverage.run(load_model(args.model), preset, args.samples, photos_preset)
             print(
                 json.dumps(
