@@ -669,6 +669,11 @@ fn refine_anywhere_features(
             .sum();
         found.push((places::Place { members, score }, "posenet"));
         found.sort_by(|a, b| b.0.score.total_cmp(&a.0.score));
+        if let Some(&(first, _)) = ranked.first() {
+            places::keep_tried(&mut found, config.places.tried, |(p, source)| {
+                *source == "retrieval" && p.members.contains(&first)
+            });
+        }
     }
     report.ranked = ranked.iter().map(|&(k, _)| index.keyframes[k].id).collect();
     report.ms = ms(started);

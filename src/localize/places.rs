@@ -32,7 +32,8 @@ pub struct PlacesConfig {
     /// Keyframes nearest the place's best ranked one (by the shortlist's score at its pose)
     /// matched against too.
     pub neighbours: usize,
-    /// Places matched and solved at most, best first.
+    /// Places matched and solved at most, best first; the place of the keyframe ranked first
+    /// is always among them ([`keep_tried`]).
     pub tried: usize,
     /// Two keyframes see the same place when at least this share of the smaller one's grid
     /// cells are the other's too.
@@ -136,12 +137,57 @@ pub fn group(cells: &[Vec<u64>], ranked: &[(usize, f32)], config: &PlacesConfig)
         places.push(place);
     }
     places.sort_by(|a, b| b.score.total_cmp(&a.score));
+    if let Some(&(first, _)) = ranked.first() {
+        keep_tried(&mut places, config.tried, |p| p.members.contains(&first));
+    }
     places
+}
+
+/// Moves the first item `is_it` finds to position `tried - 1` when it lies at `tried` or later,
+/// so that it is among the first `tried`; the others keep their order. The place of the
+/// keyframe the vocabulary ranked first is always tried: a place is scored by its best two
+/// members, and the best ranked keyframe's place can score below places of two middling ones
+/// (the Institute's `q00019_209`, its keyframe within 2 m / 45 deg ranked first, its place
+/// fourth; docs/benchmarks.md 0c).
+pub fn keep_tried<T>(items: &mut Vec<T>, tried: usize, is_it: impl Fn(&T) -> bool) {
+    let Some(k) = items.iter().position(is_it) else {
+        return;
+    };
+    if tried > 0 && k >= tried {
+        let item = items.remove(k);
+        items.insert(tried - 1, item);
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_best_ranked_keyframes_place_is_among_those_tried() {
+        let mut items = vec![10, 11, 12, 13, 14];
+        keep_tried(&mut items, 3, |&x| x == 14);
+        assert_eq!(items, vec![10, 11, 14, 12, 13]);
+        keep_tried(&mut items, 3, |&x| x == 11); // already among the first 3
+        assert_eq!(items, vec![10, 11, 14, 12, 13]);
+        keep_tried(&mut items, 3, |&x| x == 99);
+        assert_eq!(items, vec![10, 11, 14, 12, 13]);
+        // group(): keyframe 8 is ranked first and alone on its wall; two walls of two middling
+        // keyframes each outscore it, so it would be third of three, but with one place tried
+        // it is the one.
+        let wall = |x: f64| cells(&[Point3::new(x, 0.1, 1.0), Point3::new(x, 0.6, 1.0)]);
+        let keyframe_cells = vec![wall(5.0), wall(5.0), wall(0.0), wall(0.0), wall(9.0)];
+        let ranked = [(4, 7.0), (0, 6.0), (1, 6.0), (2, 5.0), (3, 5.0)];
+        let all = group(&keyframe_cells, &ranked, &PlacesConfig::default());
+        assert_eq!(all[0].members, vec![0, 1]);
+        assert_eq!(all[1].members, vec![2, 3]);
+        assert_eq!(all[2].members, vec![4]); // within the default 3 tried: stays third
+        let one = PlacesConfig {
+            tried: 1,
+            ..PlacesConfig::default()
+        };
+        assert_eq!(group(&keyframe_cells, &ranked, &one)[0].members, vec![4]);
+    }
 
     #[test]
     fn overlap_counts_shared_cells_of_the_smaller_set() {
