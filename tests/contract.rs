@@ -145,29 +145,13 @@ async fn served_spec_and_offline_swagger_ui() {
     let res = no_redirect.get(s.url("/docs")).send().await.unwrap();
     assert_eq!(res.status(), 308);
     assert_eq!(res.headers()["location"], "/docs/");
-    let html = s
-        .client
-        .get(s.url("/docs/"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let html = s.get_text("/docs/").await;
     assert!(html.contains("swagger-ui"), "{html}");
     assert!(
         !html.contains("https://"),
         "the page loads nothing from the network:\n{html}"
     );
-    let init = s
-        .client
-        .get(s.url("/docs/swagger-initializer.js"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let init = s.get_text("/docs/swagger-initializer.js").await;
     assert!(init.contains("/openapi.yaml"), "{init}");
     let bundle = s
         .client

@@ -669,15 +669,7 @@ async fn docs_have_a_csp_and_do_not_persist_the_token() {
         .unwrap_or_default();
     assert!(csp.contains("script-src 'self'"), "{csp:?}");
     assert!(csp.contains("frame-ancestors 'none'"), "{csp:?}");
-    let init = s
-        .client
-        .get(s.url("/docs/swagger-initializer.js"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let init = s.get_text("/docs/swagger-initializer.js").await;
     assert!(init.contains("\"persistAuthorization\": false"), "{init}");
 }
 

@@ -103,10 +103,6 @@ def share_seen_alike(
     return seen / len(points_in_world)
 
 
-def _axis_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip(a @ b, -1.0, 1.0))))
-
-
 @dataclass
 class PhotoCoverage:
     name: str
@@ -184,7 +180,8 @@ def run(model, preset, samples: int, photos_preset=None) -> dict:
         preset.query_intrinsics,
         raycaster,
     )
-    summary = summarise(results)
+    cfg = CoverageConfig()
+    summary = summarise(results, cfg)
     summary["keyframes"] = len(views)
     summary["positions"] = len({(v.path, v.position) for v in views})
     by_room: dict[str, list[PhotoCoverage]] = {}
@@ -195,7 +192,7 @@ def run(model, preset, samples: int, photos_preset=None) -> dict:
             {
                 "space": s,
                 "photos": len(rs),
-                "covered": round(sum(r.best_share >= 0.5 for r in rs) / len(rs), 2),
+                "covered": round(sum(r.best_share >= cfg.min_share for r in rs) / len(rs), 2),
             }
             for s, rs in by_room.items()
             if len(rs) >= 3

@@ -248,17 +248,21 @@ def inner_loops(
     fallback_share: float | None = None,
     wall_offset: float = 0.0,
 ) -> list[np.ndarray]:
-    """The footprint offset inward by ``inner_offset``, or ``[]``.
-
-    With ``fallback_share``, a room too narrow for ``inner_offset`` gets its inner loop at that
-    share of its inradius instead, when that is at least half a metre inside the wall loop
-    (``wall_offset``): in a room 4 m wide no view faces a wall from nearer than across the room."""
+    """The footprint offset inward by ``inner_offset``, or ``[]``; with ``fallback_share``, a
+    room too narrow for it gets :func:`narrow_room_loops` instead."""
     if inner_offset is None or inner_offset <= 0:
         return []
-    loops = _inset_loops(footprint, inner_offset)
-    if loops or not fallback_share:
-        return loops
-    depth = fallback_share * inradius(footprint)
+    return _inset_loops(footprint, inner_offset) or narrow_room_loops(footprint, fallback_share, wall_offset)
+
+
+def narrow_room_loops(footprint: Polygon, share: float | None, wall_offset: float) -> list[np.ndarray]:
+    """The inner loop of a room too narrow for ``inner_offset``: the footprint offset inward by
+    ``share`` of its inradius when that is at least half a metre inside the wall loop
+    (``wall_offset``), else ``[]``: in a room 4 m wide no view faces a wall from nearer than
+    across the room."""
+    if not share:
+        return []
+    depth = share * inradius(footprint)
     if depth < wall_offset + 0.5:
         return []
     return _inset_loops(footprint, depth)
@@ -299,8 +303,8 @@ def room_positions(
         inner = inner_loops(room.footprint, cfg.inner_offset)
         if inner:
             candidates += _walk_loops(inner, cfg.spacing, candidates[-1].xy, outward=True)
-        else:
-            narrow = inner_loops(room.footprint, cfg.inner_offset, cfg.inner_fallback_share, cfg.offset)
+        elif cfg.inner_offset is not None and cfg.inner_offset > 0:
+            narrow = narrow_room_loops(room.footprint, cfg.inner_fallback_share, cfg.offset)
             if narrow:
                 walk = _walk_loops(narrow, cfg.spacing, candidates[-1].xy, outward=True)
                 candidates += [dataclasses.replace(p, added=True) for p in walk]

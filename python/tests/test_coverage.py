@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bimloc_pipeline.coverage import CoverageConfig, measure, share_seen_alike, summarise
+from bimloc_pipeline.coverage import CoverageConfig, measure, photo_points, share_seen_alike, summarise
 from bimloc_pipeline.frames import Intrinsics, WorldFromCamera, rotation_from_yaw_pitch
 from bimloc_pipeline.ifcmodel import RayCaster
 
@@ -44,8 +44,6 @@ def test_a_photo_is_seen_alike_by_its_own_pose_and_not_from_behind(room):
 def test_scale_angle_and_occlusion_limit_what_counts_as_alike(room):
     cfg = CoverageConfig()
     photo = view(8.5, 3.0, 0.0)  # 1.5 m before the wall x = 10
-    from bimloc_pipeline.coverage import photo_points
-
     points = photo_points(photo, INTR, room, cfg)
     assert len(points) == 24
     # 3 m back (4.5 m from the wall): 3x farther than the photo, beyond max_scale 2

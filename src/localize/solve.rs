@@ -127,16 +127,18 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     let mut solved = pnp(photo, &first, &config.pnp, min_first);
     // No first pose at the pixel threshold: once more at the angular one, when that is wider
     // (keyframes finer than 0.4 deg a pixel); such a pose must be confirmed by re-matching.
-    let wide_px =
-        (config.guided.first_threshold_deg.to_radians().tan() * photo.intrinsics.fx) as f32;
-    let widened =
-        guided && matches!(solved, Ok(None)) && wide_px > config.pnp.reprojection_threshold_px;
-    if widened {
-        let wide = PnpConfig {
-            reprojection_threshold_px: wide_px,
-            ..config.pnp
-        };
-        solved = pnp(photo, &first, &wide, min_first);
+    let mut widened = false;
+    if guided && matches!(solved, Ok(None)) {
+        let wide_px =
+            (config.guided.first_threshold_deg.to_radians().tan() * photo.intrinsics.fx) as f32;
+        if wide_px > config.pnp.reprojection_threshold_px {
+            let wide = PnpConfig {
+                reprojection_threshold_px: wide_px,
+                ..config.pnp
+            };
+            solved = pnp(photo, &first, &wide, min_first);
+            widened = true;
+        }
     }
     result.pnp_ms = ms(started);
     let mut solution = match solved {
@@ -211,14 +213,13 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     }
     result.correspondences = correspondences.len();
     result.keyframes = uses(&candidates, &correspondences, &solution.inliers);
+    result.solved = Some(solution.camera_from_world.inverse());
     if widened && rematched.is_none() {
         // its inliers were counted at the wider threshold, and no re-matching confirmed it
-        result.solved = Some(solution.camera_from_world.inverse());
         result.reason = Some("too_few_inliers");
         return result;
     }
     result.inliers = solution.inliers.len();
-    result.solved = Some(solution.camera_from_world.inverse());
     if solution.inliers.len() < config.pnp.min_inliers {
         result.reason = Some("too_few_inliers");
         return result;

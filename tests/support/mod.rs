@@ -204,6 +204,18 @@ impl TestServer {
         expect_json(res, status).await
     }
 
+    /// GET `path` without credentials; the body as text, whatever the status.
+    pub async fn get_text(&self, path: &str) -> String {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    }
+
     /// POST JSON to `path` as admin, expecting `status`; the JSON body.
     pub async fn post_json(
         &self,
@@ -580,16 +592,9 @@ pub async fn database_with_project(dir: &Path, id: &str) -> bimloc::store::Pool 
 
 /// A metric's value from `/metrics`.
 pub async fn metric(s: &TestServer, name: &str) -> f64 {
-    let text = s
-        .client
-        .get(s.url("/metrics"))
-        .send()
+    s.get_text("/metrics")
         .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
+        .lines()
         .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
         .unwrap_or_else(|| panic!("no {name} in /metrics"))
 }
