@@ -261,6 +261,17 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_MAX_POSITION_STD_M", default_value_t = 0.1)]
     pub max_position_std_m: f64,
 
+    /// Refuse a refined pose when the plane of its inliers admits another pose (25 cm or 5 deg
+    /// away) that explains at least this share of its inlier count (`ambiguous_pose`; 0: off).
+    #[arg(long, env = "BIMLOC_MAX_RIVAL_SHARE", default_value_t = crate::localize::AMBIGUOUS_SHARE)]
+    pub max_rival_share: f64,
+
+    /// Refuse a refined pose when the keyframes that gave at least a tenth of its inliers,
+    /// refitted alone, move its camera centre by more than this many of their fit's standard
+    /// deviations and more than 5 cm (`steered_by_few`; 0: off).
+    #[arg(long, env = "BIMLOC_MAX_SUPPORT_SHIFT_SIGMAS", default_value_t = 3.0)]
+    pub max_support_shift_sigmas: f64,
+
     /// Place recognition (photos without a prior): keyframes ranked and grouped into places.
     #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 100)]
     pub places_candidates: usize,
@@ -412,6 +423,8 @@ impl Default for LocalizeArgs {
             max_view_angle_deg: c.max_view_angle_deg,
             min_matches: c.min_matches,
             max_position_std_m: c.max_position_std_m,
+            max_rival_share: c.max_rival_share,
+            max_support_shift_sigmas: c.max_support_shift_sigmas,
             places_candidates: c.places.candidates,
             places_reranked: c.places.reranked,
             places_rank_features: c.places.rank_features,
@@ -459,6 +472,8 @@ impl LocalizeArgs {
             min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
             max_position_std_m: self.max_position_std_m.max(0.0),
+            max_rival_share: self.max_rival_share.clamp(0.0, 10.0),
+            max_support_shift_sigmas: self.max_support_shift_sigmas.clamp(0.0, 1000.0),
             places_stop_inliers: self.places_stop_inliers,
             prior_fallback_m: self.prior_fallback_m.clamp(0.0, 1000.0),
             ..LocalizeConfig::default()

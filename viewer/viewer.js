@@ -1002,6 +1002,8 @@
     weak_support: 'too few of the re-matched features agree with the pose',
     inliers_clustered: 'the agreeing matches cover too little of the photo',
     ill_conditioned: 'the matches leave the camera position undetermined',
+    ambiguous_pose: 'the matches lie on one plane, and a mirrored pose fits them as well',
+    steered_by_few: 'a few matches from elsewhere, not the main ones, decided the pose',
     ambiguous_place: 'two places fit the photo equally well',
     no_place_found: 'place recognition found no place that fits',
     pnp_failed: 'PnP failed',

@@ -178,6 +178,8 @@ def run(args: argparse.Namespace) -> dict:
     manifest, queries = read_queries(args.queries)
     if args.limit:
         queries = queries[: args.limit]
+    if args.only:
+        queries = [q for q in queries if q["name"] in args.only]
     teach: list[dict] = []
     if args.halves != "off":
         first, second = split_halves(queries)
@@ -246,6 +248,16 @@ def run(args: argparse.Namespace) -> dict:
                     "client_ms": client_ms,
                     "timings_ms": answer["timings_ms"],
                     "position_std_m": answer.get("position_std_m"),
+                    "pose": answer.get("pose"),
+                    # the keyframes that gave inliers, most first
+                    "keyframes": sorted(
+                        (
+                            {k: kf[k] for k in ("name", "source", "matches", "inliers")}
+                            for kf in answer.get("keyframes") or []
+                            if kf.get("inliers")
+                        ),
+                        key=lambda kf: -kf["inliers"],
+                    ),
                     "places_tried": [
                         {k: p[k] for k in ("source", "score", "outcome", "inliers")} for p in retrieval["places"]
                     ]
@@ -259,6 +271,8 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         client.close()
         service.stop()
+        if args.log:
+            shutil.copyfile(service.log, args.log)
         shutil.rmtree(work, ignore_errors=True)
 
     control_rows = [r for r in rows if r["control"]]
@@ -362,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bin", help="the bimloc binary (default: target/release/bimloc)")
     p.add_argument("--out", type=Path, help="JSON result file (default bench/results/accuracy-NAME.json)")
     p.add_argument("--limit", type=int, help="only the first N queries")
+    p.add_argument("--log", type=Path, help="keep the service's log here")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="only the queries of these names")
     p.add_argument(
         "--controls",
         type=int,

@@ -120,6 +120,10 @@ impl GuidedConfig {
     }
 }
 
+/// Another answer with at least this share of an answer's inliers is comparable support: the
+/// answer is ambiguous (two places far apart, or the two poses one plane allows).
+pub const AMBIGUOUS_SHARE: f64 = 0.7;
+
 /// How a photo is localized. `Default` is the documented configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LocalizeConfig {
@@ -150,6 +154,16 @@ pub struct LocalizeConfig {
     /// A refined pose whose camera centre is less determined than this (standard deviation
     /// along its weakest direction, from the final fit) is refused: `ill_conditioned`.
     pub max_position_std_m: f64,
+    /// A refined pose whose inliers' plane also admits another pose (the mirrored minimum of
+    /// points on one plane, [`crate::vision::planar_rival`]) more than 25 cm or 5 deg away that
+    /// explains at least this share of the answer's inlier count is refused: `ambiguous_pose`
+    /// (0 turns the check off). The same share as two places' `ambiguous_place`.
+    pub max_rival_share: f64,
+    /// A refined pose that the keyframes which gave at least a tenth of its inliers, refitted
+    /// alone, put farther away than this many of their fit's position standard deviations (and
+    /// more than 5 cm) is refused: `steered_by_few` ([`crate::vision::minority_shift`]; 0 turns
+    /// the check off).
+    pub max_support_shift_sigmas: f64,
     /// A place refined with at least this many inliers ends the search: the places after it
     /// are not tried.
     pub places_stop_inliers: usize,
@@ -178,6 +192,8 @@ impl Default for LocalizeConfig {
             min_matches: 20,
             places: PlacesConfig::default(),
             max_position_std_m: 0.1,
+            max_rival_share: AMBIGUOUS_SHARE,
+            max_support_shift_sigmas: 3.0,
             places_stop_inliers: 60,
             prior_fallback_m: 5.0,
             keep: keep::KeepConfig::default(),
@@ -778,7 +794,7 @@ fn refine_anywhere_features(
         // Another place fits the photo too, far from this one, with comparable support (even
         // if its own checks refused it).
         let rival = solved.iter().any(|&(p, inliers)| {
-            p.distance_to(&pose) > 1.0 && inliers as f64 >= 0.7 * result.inliers as f64
+            p.distance_to(&pose) > 1.0 && inliers as f64 >= AMBIGUOUS_SHARE * result.inliers as f64
         });
         if rival {
             result.pose = None;

@@ -7,8 +7,11 @@
 //! it can do is confirm it, and only descriptor-verified matches (the guided distance cap)
 //! count. The answer is refined only with `pnp.min_inliers` inliers after re-matching, at
 //! least `guided.min_inlier_ratio` of the re-matched correspondences, spread over at least
-//! `guided.min_cells` cells of a 6 x 4 grid over the photo: a wrong pose answered as refined is
-//! worse than `refined: false`.
+//! `guided.min_cells` cells of a 6 x 4 grid over the photo, with its camera centre determined
+//! (`max_position_std_m`), where the keyframes that gave most of its inliers put it on their own
+//! (`max_support_shift_sigmas`, [`vision::minority_shift`]), and without another minimum of
+//! comparable support that points on one plane allow (`max_rival_share`,
+//! [`vision::planar_rival`]): a wrong pose answered as refined is worse than `refined: false`.
 
 use std::borrow::Borrow;
 use std::time::Instant;
@@ -260,6 +263,65 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         result.reason = Some("ill_conditioned");
         return result;
     }
+    // The pose the keyframes that gave most of the inliers determine alone: a few matches from
+    // elsewhere must not be what decides it.
+    if config.max_support_shift_sigmas > 0.0 {
+        let group_of: Vec<usize> = correspondences.origin.iter().map(|o| o.candidate).collect();
+        if let Some(shift) = vision::minority_shift(
+            &solution.camera_from_world,
+            &current.intrinsics,
+            &correspondences.points_in_world,
+            &correspondences.uv_in_image,
+            &solution.inliers,
+            &group_of,
+            MINORITY_SHARE,
+        ) {
+            tracing::debug!(
+                inliers = solution.inliers.len(),
+                majority = shift.majority,
+                shift_m = shift.shift_m,
+                std_m = shift.std_m,
+                "support shift"
+            );
+            if shift.shift_m > SUPPORT_SHIFT_FLOOR_M
+                && shift.shift_m > config.max_support_shift_sigmas * shift.std_m
+            {
+                result.reason = Some("steered_by_few");
+                return result;
+            }
+        }
+    }
+    // The other minimum of points on one plane: comparable support there is no answer.
+    if config.max_rival_share > 0.0
+        && let Some(rival) = vision::planar_rival(
+            &solution.camera_from_world,
+            &current.intrinsics,
+            &correspondences.points_in_world,
+            &correspondences.uv_in_image,
+            &solution.inliers,
+            config.pnp.reprojection_threshold_px as f64,
+            RIVAL_APART,
+        )
+    {
+        let share = rival.inliers as f64 / solution.inliers.len() as f64;
+        let (a, b) = (
+            rival.camera_from_world.inverse(),
+            solution.camera_from_world.inverse(),
+        );
+        tracing::debug!(
+            rival_inliers = rival.inliers,
+            inliers = solution.inliers.len(),
+            share,
+            apart_m = a.distance_to(&b),
+            apart_deg = a.angle_to_deg(&b),
+            centre = ?b.0.translation.vector.as_slice(),
+            "planar rival"
+        );
+        if share >= config.max_rival_share {
+            result.reason = Some("ambiguous_pose");
+            return result;
+        }
+    }
     let mut matches: Vec<KeyframeMatches> = candidates
         .iter()
         .map(|c| KeyframeMatches {
@@ -285,6 +347,23 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     result.pose = Some(solution.camera_from_world.inverse());
     result
 }
+
+/// A keyframe that gave fewer than this share of a pose's inliers is a minority of its support
+/// (`vision::minority_shift`).
+const MINORITY_SHARE: f64 = 0.1;
+
+/// A refit on the majority that moves the camera less than this does not matter, whatever its
+/// deviation: it is within the recall line of 5 cm.
+const SUPPORT_SHIFT_FLOOR_M: f64 = 0.05;
+
+/// A rival pose counts when answering it instead would be a wrong answer: farther from the
+/// answer than the line the benchmarks count false accepts at (25 cm or 5 deg). A closer one
+/// (the same valley of the cost, measured 10 cm / 2.5 deg on a Duplex photo whose answer was
+/// 3 cm off) leaves the answer good for what it is used for.
+const RIVAL_APART: vision::Distinct = vision::Distinct {
+    distance_m: 0.25,
+    angle_deg: 5.0,
+};
 
 /// The guided search radius of `round` (from 0) as a multiple of `GuidedConfig::radius_px`:
 /// 4, 2, then 1.

@@ -17,8 +17,11 @@ pub use matching::{
 };
 pub use orb::{OrbConfig, extract_orb};
 pub use pnp::{
-    PnpConfig, PnpSolution, PnpSolver, PnpStop, refine::centre_covariance, reprojection_errors,
-    solve_pnp_ranked, solve_pnp_ransac,
+    PnpConfig, PnpSolution, PnpSolver, PnpStop,
+    planar::{Distinct, Rival, planar_rival},
+    refine::centre_covariance,
+    reprojection_errors, solve_pnp_ranked, solve_pnp_ransac,
+    support::{SupportShift, minority_shift},
 };
 pub use sift::{SiftConfig, extract_sift};
 

@@ -24,7 +24,9 @@
 //! OpenCV's minimal solvers remain selectable (`solver`), for comparison.
 
 pub mod p3p;
+pub mod planar;
 pub mod refine;
+pub mod support;
 
 use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use opencv::core::{Mat, Point2d, Point3d, Vector};
