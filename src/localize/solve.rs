@@ -275,6 +275,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             &solution.inliers,
             &group_of,
             MINORITY_SHARE,
+            config.pnp.reprojection_threshold_px as f64,
         ) {
             tracing::debug!(
                 inliers = solution.inliers.len(),

@@ -18,12 +18,14 @@
 use nalgebra::{Point2, Point3, Vector3};
 
 use super::refine::{self, Loss, centre_covariance};
+use super::reprojection_errors;
 use crate::geometry::{CameraFromWorld, Intrinsics};
 
 /// The pose of the main support against the answer.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SupportShift {
-    /// Inliers of the groups that gave at least the share asked for.
+    /// Correspondences of the groups that gave at least the share asked for within the
+    /// threshold of their own fit.
     pub majority: usize,
     /// How far the refit on them moved the camera centre, metres.
     pub shift_m: f64,
@@ -35,6 +37,7 @@ pub struct SupportShift {
 /// holds at least `min_share` of the inliers (see the module docs). `None` when every group
 /// does (nothing to compare), when the majority has fewer than six inliers, or when its fit
 /// leaves the position undetermined.
+#[allow(clippy::too_many_arguments)]
 pub fn minority_shift(
     camera_from_world: &CameraFromWorld,
     intrinsics: &Intrinsics,
@@ -43,6 +46,7 @@ pub fn minority_shift(
     inliers: &[usize],
     group_of: &[usize],
     min_share: f64,
+    threshold_px: f64,
 ) -> Option<SupportShift> {
     let groups = group_of.iter().copied().max()? + 1;
     let mut count = vec![0usize; groups];
@@ -66,30 +70,51 @@ pub fn minority_shift(
     let points: Vec<Point3<f64>> = points_in_world.iter().map(|p| p - centre).collect();
     let r = camera_from_world.rotation_matrix();
     let t = camera_from_world.translation() + r * centre;
-    let (r_major, t_major) = refine::refine_lm(
-        &r,
-        &t,
-        intrinsics,
-        &points,
-        uv_in_image,
-        &majority,
-        50,
-        Loss::Squared,
-    );
+    // The majority's own fit: on its inliers, then rescored over all of its groups'
+    // correspondences until that settles, as the final fit is (the inliers were chosen at the
+    // answer, which would keep the refit near it).
+    let theirs: Vec<usize> = (0..points.len())
+        .filter(|&i| count[group_of[i]] >= enough)
+        .collect();
+    let (mut r_major, mut t_major, mut subset) = (r, t, majority);
+    for _ in 0..10 {
+        let (r_next, t_next) = refine::refine_lm(
+            &r_major,
+            &t_major,
+            intrinsics,
+            &points,
+            uv_in_image,
+            &subset,
+            30,
+            Loss::Squared,
+        );
+        let pose = CameraFromWorld::from_matrix(r_next, t_next);
+        let errors = reprojection_errors(&pose, intrinsics, &points, uv_in_image);
+        let more: Vec<usize> = theirs
+            .iter()
+            .copied()
+            .filter(|&i| errors[i] <= threshold_px)
+            .collect();
+        (r_major, t_major) = (r_next, t_next);
+        if more.len() < subset.len() || more == subset {
+            break;
+        }
+        subset = more;
+    }
     let covariance = centre_covariance(
         &r_major,
         &t_major,
         intrinsics,
         &points,
         uv_in_image,
-        &majority,
+        &subset,
     )?;
     let std_m = covariance.symmetric_eigenvalues().max().max(0.0).sqrt();
     // Camera centres, centred coordinates: C = -Rᵀ t.
     let answer = -(r.transpose() * t);
     let refit = -(r_major.transpose() * t_major);
     Some(SupportShift {
-        majority: majority.len(),
+        majority: subset.len(),
         shift_m: (refit - answer).norm(),
         std_m,
     })
@@ -174,8 +199,8 @@ mod tests {
         let (points, uv, group) = scene(&slid, &truth);
         let answer = fit(&slid, &points, &uv);
         let inliers: Vec<usize> = (0..points.len()).collect();
-        let shift = minority_shift(&answer, &K, &points, &uv, &inliers, &group, 0.1).unwrap();
-        assert_eq!(shift.majority, 110);
+        let shift = minority_shift(&answer, &K, &points, &uv, &inliers, &group, 0.1, 2.0).unwrap();
+        assert!(shift.majority >= 100, "{shift:?}");
         assert!(
             shift.shift_m > 5.0 * shift.std_m && shift.shift_m > 0.05,
             "{shift:?}"
@@ -184,7 +209,7 @@ mod tests {
         // The same minority consistent with the truth: it moves the pose by a fraction.
         let (points, uv, group) = scene(&truth, &truth);
         let answer = fit(&truth, &points, &uv);
-        let shift = minority_shift(&answer, &K, &points, &uv, &inliers, &group, 0.1).unwrap();
+        let shift = minority_shift(&answer, &K, &points, &uv, &inliers, &group, 0.1, 2.0).unwrap();
         assert!(shift.shift_m < 3.0 * shift.std_m, "{shift:?}");
     }
 
@@ -195,7 +220,7 @@ mod tests {
         let group: Vec<usize> = (0..points.len()).map(|i| i % 3).collect();
         let inliers: Vec<usize> = (0..points.len()).collect();
         assert_eq!(
-            minority_shift(&truth, &K, &points, &uv, &inliers, &group, 0.1),
+            minority_shift(&truth, &K, &points, &uv, &inliers, &group, 0.1, 2.0),
             None
         );
     }
