@@ -10,10 +10,12 @@
 //! off at the truth) pulled the answer 25 cm / 5 deg along the valley, where the wall's points
 //! still lie within 2 px, and the fit's position standard deviation was 6 mm.
 //!
-//! [`minority_shift`] refits the pose on the inliers of the groups (keyframes) that each gave a
-//! fair share of them, and reports how far that moves the camera centre against the refit's own
-//! standard deviation. A consistent minority moves it by a fraction of that; one that steers
-//! the answer moves it by many.
+//! [`minority_shift`] refits the pose on the correspondences of the groups (keyframes) that each
+//! gave a fair share of its inliers, starting at the answer and rescored over all of those
+//! groups' correspondences until the set settles (the answer's inliers alone were chosen at the
+//! answer and keep a refit near it: measured 5 cm instead of 25 on that photo), and reports how
+//! far that moves the camera centre against the refit's own standard deviation. A consistent
+//! minority moves it by a fraction of that; one that steers the answer moves it by many.
 
 use nalgebra::{Point2, Point3, Vector3};
 
@@ -34,9 +36,10 @@ pub struct SupportShift {
 }
 
 /// Refits `camera_from_world` on the inliers whose group (`group_of[i]` for correspondence `i`)
-/// holds at least `min_share` of the inliers (see the module docs). `None` when every group
-/// does (nothing to compare), when the majority has fewer than six inliers, or when its fit
-/// leaves the position undetermined.
+/// holds at least `min_share` of the inliers, then on those groups' correspondences within
+/// `threshold_px` of the refit until that set settles (see the module docs). `None` when every
+/// group holds that share (nothing to compare), when the majority has fewer than six inliers,
+/// or when its fit leaves the position undetermined.
 #[allow(clippy::too_many_arguments)]
 pub fn minority_shift(
     camera_from_world: &CameraFromWorld,
