@@ -258,6 +258,29 @@ impl Problem<'_> {
         }
     }
 
+    /// The final fit: LM on `inliers` and rescoring, kept while the inlier set does not shrink,
+    /// until it stops changing (at most ten rounds).
+    fn settle(
+        &self,
+        mut h: Hypothesis,
+        mut inliers: Vec<usize>,
+        loss: refine::Loss,
+    ) -> (Hypothesis, Vec<usize>) {
+        for _ in 0..10 {
+            let refit = self.refine(&h, &inliers, 30, loss);
+            let more = self.inliers(&refit);
+            if more.len() < inliers.len() {
+                break;
+            }
+            let settled = more == inliers;
+            (h, inliers) = (refit, more);
+            if settled {
+                break;
+            }
+        }
+        (h, inliers)
+    }
+
     /// Is the sample usable: non-collinear 3D points, distinct image points?
     fn well_spread(&self, [a, b, c]: [usize; 3]) -> bool {
         let p = &self.points;
@@ -487,6 +510,27 @@ fn stopping_bounds(
     bound
 }
 
+/// A pose as OpenCV's solvers give it: a Rodrigues rotation vector and a translation.
+fn from_opencv(rvec: &Mat, tvec: &Mat) -> Result<Hypothesis, opencv::Error> {
+    let mut r_mat = Mat::default();
+    opencv::calib3d::rodrigues_def(rvec, &mut r_mat)?;
+    let mut rotation = Matrix3::zeros();
+    for r in 0..3 {
+        for c in 0..3 {
+            rotation[(r, c)] = *r_mat.at_2d::<f64>(r as i32, c as i32)?;
+        }
+    }
+    let translation = Vector3::new(
+        *tvec.at::<f64>(0)?,
+        *tvec.at::<f64>(1)?,
+        *tvec.at::<f64>(2)?,
+    );
+    Ok(Hypothesis {
+        rotation,
+        translation,
+    })
+}
+
 /// OpenCV's minimal solvers, for comparison: converts through `Mat`s.
 fn minimal_opencv(problem: &Problem<'_>, sample: [usize; 3], solver: PnpSolver) -> Hypotheses {
     let flag = match solver {
@@ -522,24 +566,7 @@ fn minimal_opencv(problem: &Problem<'_>, sample: [usize; 3], solver: PnpSolver) 
         )?;
         let mut out = Hypotheses::default();
         for i in 0..(n.max(0) as usize).min(rvecs.len()) {
-            let mut r_mat = Mat::default();
-            opencv::calib3d::rodrigues_def(&rvecs.get(i)?, &mut r_mat)?;
-            let tvec = tvecs.get(i)?;
-            let mut rotation = Matrix3::zeros();
-            for r in 0..3 {
-                for c in 0..3 {
-                    rotation[(r, c)] = *r_mat.at_2d::<f64>(r as i32, c as i32)?;
-                }
-            }
-            let translation = Vector3::new(
-                *tvec.at::<f64>(0)?,
-                *tvec.at::<f64>(1)?,
-                *tvec.at::<f64>(2)?,
-            );
-            out.push(Hypothesis {
-                rotation,
-                translation,
-            });
+            out.push(from_opencv(&rvecs.get(i)?, &tvecs.get(i)?)?);
         }
         Ok(out)
     };
@@ -716,22 +743,11 @@ fn search(
         _ => refine::Loss::Squared,
     };
     if config.refine {
-        // The final fit: LM and rescoring until the inlier set stops changing. The local
-        // optimisation above stops at three rounds while the count grows; measured on the
-        // bench's pooled correspondences (bench/pnp), 7 of 120 synthetic photos then stayed
-        // 5-8 cm off with fewer inliers than the truth has, and converging fixed every one.
-        for _ in 0..10 {
-            let refit = problem.refine(&h, &inliers, 30, final_loss);
-            let more = problem.inliers(&refit);
-            if more.len() < inliers.len() {
-                break;
-            }
-            let settled = more == inliers;
-            (h, inliers) = (refit, more);
-            if settled {
-                break;
-            }
-        }
+        // The final fit until the inlier set stops changing. The local optimisation above
+        // stops at three rounds while the count grows; measured on the bench's pooled
+        // correspondences (bench/pnp), 7 of 120 synthetic photos then stayed 5-8 cm off with
+        // fewer inliers than the truth has, and converging fixed every one.
+        (h, inliers) = problem.settle(h, inliers, final_loss);
     }
     if inliers.len() < config.min_inliers {
         return nothing(t, stopped);

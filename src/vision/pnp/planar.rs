@@ -22,10 +22,10 @@
 
 use nalgebra::{Matrix3, Point2, Point3, SymmetricEigen, Vector3};
 use opencv::core::{Mat, Point2d, Point3d, Vector};
-use opencv::prelude::*;
 
-use super::refine::{self, Loss};
-use super::reprojection_errors;
+use super::p3p::Hypothesis;
+use super::refine::Loss;
+use super::{Problem, from_opencv};
 use crate::geometry::{CameraFromWorld, Intrinsics};
 
 /// The other pose the inliers' plane admits, refined on the correspondences it explains.
@@ -51,9 +51,9 @@ impl Distinct {
     }
 }
 
-/// The best-supported pose, distinct from `camera_from_world`, that the plane through the
-/// points of `inliers` admits (see the module docs), or `None` when there is none (fewer than
-/// six inliers, IPPE failed, or every other minimum refines back onto the answer).
+/// The other pose, distinct from `camera_from_world`, that the plane through the points of
+/// `inliers` admits (see the module docs), or `None` when there is none (fewer than six
+/// inliers, IPPE failed or gave one pose, or the mirrored one refines back onto the answer).
 /// `threshold_px` is the inlier threshold of the fit.
 pub fn planar_rival(
     camera_from_world: &CameraFromWorld,
@@ -100,14 +100,6 @@ pub fn planar_rival(
         answer_r,
         camera_from_world.translation() + answer_r * centre,
     );
-    let all: Vec<usize> = (0..points.len()).collect();
-    let within = |pose: &CameraFromWorld| -> Vec<usize> {
-        let errors = reprojection_errors(pose, intrinsics, &points, uv_in_image);
-        all.iter()
-            .copied()
-            .filter(|&i| errors[i] <= threshold_px)
-            .collect()
-    };
     // camera = R_plane (plane_from_centred p) + t. Of IPPE's two, the one nearer the answer is
     // the answer's own (on points off the plane it can be degrees away from it): the other is
     // the mirror.
@@ -122,52 +114,41 @@ pub fn planar_rival(
         a.distance_to(&b) + a.angle_to_deg(&b) / 10.0
     };
     poses.sort_by(|a, b| from_answer(a).total_cmp(&from_answer(b)));
-    let mut best: Option<Rival> = None;
-    for mut pose in poses.into_iter().skip(1) {
-        if !distinct.apart(&pose, &answer_centred) {
-            continue;
-        }
-        // Refined as the final fit is: on what it explains, until that settles. One that slides
-        // back onto the answer was a point of the answer's own valley of the cost (which the
-        // fit's covariance describes, `ill_conditioned`), not another minimum.
-        let mut support = within(&pose);
-        for _ in 0..10 {
-            if support.len() < 4 {
-                break;
-            }
-            let (r, t) = refine::refine_lm(
-                &pose.rotation_matrix(),
-                &pose.translation(),
-                intrinsics,
-                &points,
-                uv_in_image,
-                &support,
-                30,
-                Loss::Squared,
-            );
-            let refit = CameraFromWorld::from_matrix(r, t);
-            let more = within(&refit);
-            if more.len() < support.len() {
-                break;
-            }
-            let settled = more == support;
-            (pose, support) = (refit, more);
-            if settled {
-                break;
-            }
-        }
-        if !distinct.apart(&pose, &answer_centred) {
-            continue;
-        }
-        if best.as_ref().is_none_or(|b| support.len() > b.inliers) {
-            let r = pose.rotation_matrix();
-            best = Some(Rival {
-                camera_from_world: CameraFromWorld::from_matrix(r, pose.translation() - r * centre),
-                inliers: support.len(),
-            });
-        }
+    let mirror = poses.into_iter().nth(1)?;
+    if !distinct.apart(&mirror, &answer_centred) {
+        return None;
     }
-    best
+    // Refined as the final fit is (`Problem::settle`): on what it explains, until that settles.
+    // One that slides back onto the answer was a point of the answer's own valley of the cost
+    // (which the fit's covariance describes, `ill_conditioned`), not another minimum.
+    let problem = Problem {
+        points,
+        bearings: Vec::new(), // only sampling uses them
+        uv: uv_in_image.to_vec(),
+        k: intrinsics,
+        threshold_sq: threshold_px * threshold_px,
+    };
+    let h = Hypothesis {
+        rotation: mirror.rotation_matrix(),
+        translation: mirror.translation(),
+    };
+    let support = problem.inliers(&h);
+    let (h, support) = if support.len() < 4 {
+        (h, support)
+    } else {
+        problem.settle(h, support, Loss::Squared)
+    };
+    let pose = CameraFromWorld::from_matrix(h.rotation, h.translation);
+    if !distinct.apart(&pose, &answer_centred) {
+        return None;
+    }
+    Some(Rival {
+        camera_from_world: CameraFromWorld::from_matrix(
+            h.rotation,
+            h.translation - h.rotation * centre,
+        ),
+        inliers: support.len(),
+    })
 }
 
 /// OpenCV's IPPE on points with z = 0: up to two poses of the camera from the plane's frame.
@@ -199,21 +180,8 @@ fn ippe(
     )?;
     let mut out = Vec::new();
     for i in 0..(n.max(0) as usize).min(rvecs.len()) {
-        let mut r_mat = Mat::default();
-        opencv::calib3d::rodrigues_def(&rvecs.get(i)?, &mut r_mat)?;
-        let tvec = tvecs.get(i)?;
-        let mut rotation = Matrix3::zeros();
-        for r in 0..3 {
-            for c in 0..3 {
-                rotation[(r, c)] = *r_mat.at_2d::<f64>(r as i32, c as i32)?;
-            }
-        }
-        let translation = Vector3::new(
-            *tvec.at::<f64>(0)?,
-            *tvec.at::<f64>(1)?,
-            *tvec.at::<f64>(2)?,
-        );
-        out.push(CameraFromWorld::from_matrix(rotation, translation));
+        let h = from_opencv(&rvecs.get(i)?, &tvecs.get(i)?)?;
+        out.push(CameraFromWorld::from_matrix(h.rotation, h.translation));
     }
     Ok(out)
 }
@@ -222,6 +190,7 @@ fn ippe(
 mod tests {
     use super::*;
     use crate::synthetic::{BoxRoom, Rng};
+    use crate::vision::pnp::refine;
 
     const K: Intrinsics = Intrinsics {
         fx: 277.128,
@@ -325,8 +294,9 @@ mod tests {
             assert!(inliers.len() >= 60, "{} points seen", inliers.len());
             let rival = planar_rival(&answer, &K, &points, &uv, &inliers, 2.0, APART);
             let share = rival.map_or(0.0, |r| r.inliers as f64 / inliers.len() as f64);
-            // Half at most: a pose that fits one of the corner's walls alone can explain most
-            // of that wall (measured 0.4); the service refuses at 0.7.
+            // Half at most, with room below the service's 0.7: measured 0 for both (a version
+            // that counted IPPE's unrefined pose found 0.4 for the corner, a pose fitting one
+            // of its walls alone).
             assert!(share <= 0.5, "a rival with {share} of the inliers");
         }
     }

@@ -6,7 +6,7 @@
 //! along that valley then decide where on it the fit ends, and the covariance of the fit, which
 //! counts them as exact, calls the result well determined. Measured on the FZK-Haus (539
 //! keyframes, no prior): one photo's 113 inliers on one wall, from five keyframes, fit the true
-//! pose with a median of 0.7-1.0 px; eight matches from four keyframes of the next room (31-45 px
+//! pose with a median of 0.7-1.0 px; eight matches from five keyframes of the next room (8-46 px
 //! off at the truth) pulled the answer 25 cm / 5 deg along the valley, where the wall's points
 //! still lie within 2 px, and the fit's position standard deviation was 6 mm.
 //!
@@ -20,7 +20,6 @@
 use nalgebra::{Point2, Point3, Vector3};
 
 use super::refine::{self, Loss, centre_covariance};
-use super::reprojection_errors;
 use crate::geometry::{CameraFromWorld, Intrinsics};
 
 /// The pose of the main support against the answer.
@@ -57,11 +56,8 @@ pub fn minority_shift(
         count[group_of[i]] += 1;
     }
     let enough = (min_share * inliers.len() as f64).ceil() as usize;
-    let majority: Vec<usize> = inliers
-        .iter()
-        .copied()
-        .filter(|&i| count[group_of[i]] >= enough)
-        .collect();
+    let major = |i: usize| count[group_of[i]] >= enough;
+    let majority: Vec<usize> = inliers.iter().copied().filter(|&i| major(i)).collect();
     if majority.len() == inliers.len() || majority.len() < 6 {
         return None;
     }
@@ -76,9 +72,7 @@ pub fn minority_shift(
     // The majority's own fit: on its inliers, then rescored over all of its groups'
     // correspondences until that settles, as the final fit is (the inliers were chosen at the
     // answer, which would keep the refit near it).
-    let theirs: Vec<usize> = (0..points.len())
-        .filter(|&i| count[group_of[i]] >= enough)
-        .collect();
+    let theirs: Vec<usize> = (0..points.len()).filter(|&i| major(i)).collect();
     let (mut r_major, mut t_major, mut subset) = (r, t, majority);
     for _ in 0..10 {
         let (r_next, t_next) = refine::refine_lm(
@@ -92,11 +86,14 @@ pub fn minority_shift(
             Loss::Squared,
         );
         let pose = CameraFromWorld::from_matrix(r_next, t_next);
-        let errors = reprojection_errors(&pose, intrinsics, &points, uv_in_image);
         let more: Vec<usize> = theirs
             .iter()
             .copied()
-            .filter(|&i| errors[i] <= threshold_px)
+            .filter(|&i| {
+                intrinsics
+                    .project(&pose.point_in_camera(&points[i]))
+                    .is_some_and(|uv| (uv - uv_in_image[i]).norm() <= threshold_px)
+            })
             .collect();
         (r_major, t_major) = (r_next, t_next);
         if more.len() < subset.len() || more == subset {
