@@ -272,6 +272,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_MAX_SUPPORT_SHIFT_SIGMAS", default_value_t = 3.0)]
     pub max_support_shift_sigmas: f64,
 
+    /// Leave out of a pose's inliers those that the keyframe set's mesh hides from its camera
+    /// (sets without a mesh are not checked).
+    #[arg(long, env = "BIMLOC_DROP_HIDDEN_INLIERS", default_value_t = true, action = clap::ArgAction::Set)]
+    pub drop_hidden_inliers: bool,
+
     /// Place recognition (photos without a prior): keyframes ranked and grouped into places.
     #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 100)]
     pub places_candidates: usize,
@@ -284,6 +289,11 @@ pub struct LocalizeArgs {
     /// Place recognition: the photo's strongest features that re-rank the candidates.
     #[arg(long, env = "BIMLOC_PLACES_RANK_FEATURES", default_value_t = 500)]
     pub places_rank_features: usize,
+
+    /// Place recognition: samples of the PnP-RANSAC that checks each re-ranked candidate's
+    /// matches; candidates rank by its inliers (0: by their matches, unchecked).
+    #[arg(long, env = "BIMLOC_PLACES_VERIFY_SAMPLES", default_value_t = 200)]
+    pub places_verify_samples: usize,
 
     /// Place recognition: places matched and solved at most, best first.
     #[arg(long, env = "BIMLOC_PLACES_TRIED", default_value_t = 3)]
@@ -425,9 +435,11 @@ impl Default for LocalizeArgs {
             max_position_std_m: c.max_position_std_m,
             max_rival_share: c.max_rival_share,
             max_support_shift_sigmas: c.max_support_shift_sigmas,
+            drop_hidden_inliers: c.drop_hidden_inliers,
             places_candidates: c.places.candidates,
             places_reranked: c.places.reranked,
             places_rank_features: c.places.rank_features,
+            places_verify_samples: c.places.verify_samples,
             places_tried: c.places.tried,
             places_stop_inliers: c.places_stop_inliers,
             vertical_weight: c.vertical_weight,
@@ -474,6 +486,7 @@ impl LocalizeArgs {
             max_position_std_m: self.max_position_std_m.max(0.0),
             max_rival_share: self.max_rival_share.clamp(0.0, 10.0),
             max_support_shift_sigmas: self.max_support_shift_sigmas.clamp(0.0, 1000.0),
+            drop_hidden_inliers: self.drop_hidden_inliers,
             places_stop_inliers: self.places_stop_inliers,
             prior_fallback_m: self.prior_fallback_m.clamp(0.0, 1000.0),
             ..LocalizeConfig::default()
@@ -481,6 +494,7 @@ impl LocalizeArgs {
         c.places.candidates = self.places_candidates.clamp(1, 500);
         c.places.reranked = self.places_reranked.min(c.places.candidates);
         c.places.tried = self.places_tried.clamp(1, 20);
+        c.places.verify_samples = self.places_verify_samples.min(100_000);
         c.places.rank_features = self.places_rank_features.max(50);
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
         c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);

@@ -235,6 +235,7 @@ def run(args: argparse.Namespace) -> dict:
                     "refined": answer["refined"],
                     "reason": answer.get("reason"),
                     "inliers": answer["inliers"],
+                    "hidden_inliers": answer.get("hidden_inliers"),
                     "correspondences": answer["correspondences"],
                     "coarse_source": answer.get("coarse_source"),
                     "coarse_error_m": coarse[0],

@@ -128,9 +128,14 @@ impl ImportQueue {
                 .lock()
                 .expect("kept imports")
                 .insert(job.id.clone(), prepared);
+        }
+        // The job as queued, read before this replica's workers are woken: read after, the 202
+        // answer raced them and could say `running` (tests/keyframe_import.rs failed so once).
+        let queued = jobs::get(pool, &job.id).await?.unwrap_or(job);
+        if self.workers > 0 {
             self.wake.notify_one();
         }
-        Ok(Some(jobs::get(pool, &job.id).await?.unwrap_or(job)))
+        Ok(Some(queued))
     }
 
     /// One import loop of this replica, for ever: claims the oldest queued import (waiting for a

@@ -167,6 +167,9 @@ pub struct LocalizeConfig {
     /// A place refined with at least this many inliers ends the search: the places after it
     /// are not tried.
     pub places_stop_inliers: usize,
+    /// Leave out of a pose's inliers those that the set's mesh hides from its camera (sets
+    /// without a mesh are not checked); see [`solve::hidden_points`].
+    pub drop_hidden_inliers: bool,
     /// With a prior whose keyframes give no pose: place recognition among the keyframes within
     /// this many metres of it, as without a prior (0 turns it off). A tracked pose or an
     /// earlier fix is near the truth but its nearest keyframes need not be the ones that see
@@ -195,6 +198,7 @@ impl Default for LocalizeConfig {
             max_rival_share: AMBIGUOUS_SHARE,
             max_support_shift_sigmas: 3.0,
             places_stop_inliers: 60,
+            drop_hidden_inliers: true,
             prior_fallback_m: 5.0,
             keep: keep::KeepConfig::default(),
         }
@@ -359,6 +363,9 @@ pub struct Answer {
     /// Guided re-matching rounds run (0: none).
     pub guided_rounds: usize,
     pub inliers: usize,
+    /// Inliers of the pose that the keyframe set's mesh hides from its camera, left out of
+    /// `inliers` (0 without a mesh).
+    pub hidden_inliers: usize,
     pub inlier_ratio: f64,
     /// Median reprojection error of the inliers, pixels of the uploaded photo.
     pub reprojection_error_px: Option<f64>,
@@ -588,28 +595,48 @@ fn rank_with_candidates<'a>(
         let response = |i: usize| photo.features.keypoints[i].response;
         rows.sort_by(|&a, &b| response(b).total_cmp(&response(a)).then(a.cmp(&b)));
         rows.truncate(config.places.rank_features);
-        photo.set.subset(&rows)
+        let set = photo.set.subset(&rows);
+        (set, rows)
     });
-    let mut ranked: Vec<(usize, f32, f32)> = {
+    // Ranked by verified inliers, then matches, then the vocabulary's score.
+    let mut ranked: Vec<(usize, f32, f32, f32)> = {
         use rayon::prelude::*;
         shortlisted
             .par_iter()
             .map(|&(k, ref c)| {
-                let matches = match &subset {
-                    Some(s) => vision::match_sets(s, c.train(), &config.matching).len(),
-                    None => c.matches(photo, config).len(),
+                let owned;
+                let matches: &[vision::Match] = match &subset {
+                    Some((s, _)) => {
+                        owned = vision::match_sets(s, c.train(), &config.matching);
+                        &owned
+                    }
+                    None => c.matches(photo, config),
                 };
-                (k, matches as f32, scores[k])
+                let verified = if config.places.verify_samples > 0 {
+                    let query =
+                        |m: &vision::Match| subset.as_ref().map_or(m.query, |(_, r)| r[m.query]);
+                    places::verified_inliers(
+                        photo,
+                        c.keyframe,
+                        matches.iter().map(|m| (query(m), m.train, m.ratio)),
+                        &config.pnp,
+                        config.places.verify_samples,
+                    ) as f32
+                } else {
+                    matches.len() as f32
+                };
+                (k, verified, matches.len() as f32, scores[k])
             })
             .collect()
     };
     ranked.sort_by(|a, b| {
         b.1.total_cmp(&a.1)
             .then(b.2.total_cmp(&a.2))
+            .then(b.3.total_cmp(&a.3))
             .then(a.0.cmp(&b.0))
     });
     (
-        ranked.into_iter().map(|(k, n, _)| (k, n)).collect(),
+        ranked.into_iter().map(|(k, n, _, _)| (k, n)).collect(),
         shortlisted,
     )
 }
@@ -930,6 +957,7 @@ pub fn localize(
         feature_kind: index.map(ProjectIndex::kind),
         guided_rounds: refinement.guided_rounds,
         inliers: refinement.inliers,
+        hidden_inliers: refinement.hidden_inliers,
         inlier_ratio: if refinement.correspondences > 0 {
             refinement.inliers as f64 / refinement.correspondences as f64
         } else {

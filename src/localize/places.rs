@@ -45,6 +45,10 @@ pub struct PlacesConfig {
     /// demo: 11 of 12 either way; docs/benchmarks.md 0c). Two keep a second keyframe's
     /// agreement in the score.
     pub members_scored: usize,
+    /// Each re-ranked candidate's matches are checked by a PnP-RANSAC of at most this many
+    /// samples on their 2D-3D pairs (the keyframe's points), and it is ranked by the inliers
+    /// (0: by the number of matches, unchecked). See [`verified_inliers`].
+    pub verify_samples: usize,
 }
 
 impl Default for PlacesConfig {
@@ -58,8 +62,66 @@ impl Default for PlacesConfig {
             tried: 3,
             min_overlap: 0.2,
             members_scored: 2,
+            verify_samples: 200,
         }
     }
+}
+
+/// Fewer inliers than this in a candidate's check counts as none.
+pub const VERIFY_MIN_INLIERS: usize = 6;
+
+/// A candidate keyframe's check: its `matches` with the photo (photo keypoint, keyframe
+/// feature, Lowe's ratio) as 2D-3D pairs, the keyframe's point of each feature, solved by
+/// PnP-RANSAC with `pnp`'s threshold and solver, at most `samples` samples (by ratio, PROSAC);
+/// the inliers of the pose found, 0 when it has fewer than [`VERIFY_MIN_INLIERS`]. Ratio-test
+/// matches count every repetition of a pattern that another room's render shares with the
+/// photo; the inliers count only those that one camera pose explains.
+pub fn verified_inliers(
+    photo: &crate::localize::correspondences::PhotoFeatures,
+    keyframe: &crate::store::keyframes::IndexedKeyframe,
+    matches: impl Iterator<Item = (usize, usize, f32)>,
+    pnp: &crate::vision::PnpConfig,
+    samples: usize,
+) -> usize {
+    let (mut points, mut uv, mut quality) = (Vec::new(), Vec::new(), Vec::new());
+    for (query, train, ratio) in matches {
+        let [u, v] = photo.features.keypoints[query].uv_in_image;
+        points.push(keyframe.features.points_in_world[train]);
+        uv.push(nalgebra::Point2::new(u as f64, v as f64));
+        quality.push(ratio);
+    }
+    verified_pairs(&points, &uv, &quality, &photo.intrinsics, pnp, samples)
+}
+
+/// [`verified_inliers`] on given pairs: `points_in_world[i] <-> uv_in_image[i]`, `quality[i]`
+/// lower is better.
+pub fn verified_pairs(
+    points_in_world: &[Point3<f64>],
+    uv_in_image: &[nalgebra::Point2<f64>],
+    quality: &[f32],
+    intrinsics: &crate::geometry::Intrinsics,
+    pnp: &crate::vision::PnpConfig,
+    samples: usize,
+) -> usize {
+    if points_in_world.len() < VERIFY_MIN_INLIERS {
+        return 0;
+    }
+    let config = crate::vision::PnpConfig {
+        iterations: samples.max(1) as i32,
+        min_inliers: VERIFY_MIN_INLIERS,
+        give_up_after: 0,
+        ..*pnp
+    };
+    crate::vision::solve_pnp_ranked(
+        points_in_world,
+        uv_in_image,
+        Some(quality),
+        intrinsics,
+        &config,
+    )
+    .ok()
+    .flatten()
+    .map_or(0, |s| s.inliers.len())
 }
 
 /// Edge of the cells that keyframes' points are counted in, metres.
@@ -162,6 +224,61 @@ pub fn keep_tried<T>(items: &mut Vec<T>, tried: usize, is_it: impl Fn(&T) -> boo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A keyframe seen by the photo: 25 of its 60 matches true (0.5 px noise), the others
+    /// pairing the photo's features with points anywhere on the keyframe's walls, as repeated
+    /// texture does. The check counts the true ones (25 and at most a few chance ones); a
+    /// keyframe of another room, all 60 matches by chance, gets fewer than
+    /// `VERIFY_MIN_INLIERS` (0): its 60 ratio-test matches would have ranked it above.
+    #[test]
+    fn a_candidate_is_counted_by_the_matches_one_pose_explains() {
+        use crate::geometry::{Intrinsics, WorldFromCamera};
+        use crate::synthetic::Rng;
+        let k = Intrinsics {
+            fx: 300.0,
+            fy: 300.0,
+            cx: 159.5,
+            cy: 119.5,
+        };
+        // The camera at the origin looking along +y (OpenCV: x right, y down, z forward).
+        let rotation = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0);
+        let pose = WorldFromCamera::new(
+            Point3::new(10.0, 20.0, 1.5),
+            nalgebra::UnitQuaternion::from_matrix(&rotation),
+        );
+        let camera_from_world = pose.inverse();
+        let mut rng = Rng::new(17);
+        let mut wall = || {
+            Point3::new(
+                10.0 + rng.range(-3.0, 3.0),
+                20.0 + rng.range(3.0, 6.0),
+                rng.range(0.0, 3.0),
+            )
+        };
+        let points: Vec<Point3<f64>> = (0..60).map(|_| wall()).collect();
+        let mut rng = Rng::new(18);
+        let uv: Vec<nalgebra::Point2<f64>> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                if i < 25 {
+                    let q = k.project(&camera_from_world.point_in_camera(p)).unwrap();
+                    q + nalgebra::Vector2::new(0.5 * rng.normal(), 0.5 * rng.normal())
+                } else {
+                    nalgebra::Point2::new(rng.range(0.0, 320.0), rng.range(0.0, 240.0))
+                }
+            })
+            .collect();
+        let quality = vec![0.7f32; 60];
+        let pnp = crate::vision::PnpConfig::default();
+        let seen = verified_pairs(&points, &uv, &quality, &k, &pnp, 200);
+        assert!((25..=28).contains(&seen), "{seen}");
+        let mut rng = Rng::new(19);
+        let chance: Vec<nalgebra::Point2<f64>> = (0..60)
+            .map(|_| nalgebra::Point2::new(rng.range(0.0, 320.0), rng.range(0.0, 240.0)))
+            .collect();
+        assert_eq!(verified_pairs(&points, &chance, &quality, &k, &pnp, 200), 0);
+    }
 
     #[test]
     fn the_best_ranked_keyframes_place_is_among_those_tried() {

@@ -28,6 +28,8 @@ use crate::vision::{self, PnpConfig, PnpSolution};
 pub struct Refinement {
     pub pose: Option<WorldFromCamera>,
     pub reason: Option<&'static str>,
+    /// Inliers of the pose that the set's mesh hides from its camera, left out of `inliers`.
+    pub hidden_inliers: usize,
     pub inliers: usize,
     pub correspondences: usize,
     pub reprojection_error_px: Option<f64>,
@@ -215,6 +217,29 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         result.guided_ms = ms(started);
     }
     result.correspondences = correspondences.len();
+    // Inliers that the BIM's surfaces hide from the pose's camera are not support: guided
+    // re-matching pairs the photo's features with every keyframe point that projects near them,
+    // those behind a wall too, and a wrong pose seen through a wall is held up by them.
+    if config.drop_hidden_inliers
+        && let Some(raycaster) = index.raycaster.as_deref()
+    {
+        let centre = solution.camera_from_world.inverse().position();
+        let hidden = hidden_points(
+            raycaster,
+            &centre,
+            &correspondences.points_in_world,
+            &solution.inliers,
+        );
+        tracing::debug!(
+            hidden = hidden.len(),
+            inliers = solution.inliers.len(),
+            "hidden inliers"
+        );
+        solution
+            .inliers
+            .retain(|i| hidden.binary_search(i).is_err());
+        result.hidden_inliers = hidden.len();
+    }
     result.keyframes = uses(&candidates, &correspondences, &solution.inliers);
     result.solved = Some(solution.camera_from_world.inverse());
     if widened && rematched.is_none() {
@@ -353,6 +378,37 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
 /// (`vision::minority_shift`).
 const MINORITY_SHARE: f64 = 0.1;
 
+/// The `inliers` (ascending, as they are given) that the mesh hides from a camera at `centre`:
+/// a surface crosses the segment to the point more than [`HIDDEN_MARGIN_M`] (or
+/// [`HIDDEN_MARGIN_SHARE`] of its distance) before it. A keyframe's point lies on a surface
+/// that its render saw; one that a wall stands in front of is not what the photo shows there.
+pub fn hidden_points(
+    raycaster: &crate::geometry::RayCaster,
+    centre: &nalgebra::Point3<f64>,
+    points_in_world: &[nalgebra::Point3<f64>],
+    inliers: &[usize],
+) -> Vec<usize> {
+    inliers
+        .iter()
+        .copied()
+        .filter(|&i| {
+            let to_point = points_in_world[i] - centre;
+            let distance = to_point.norm();
+            let margin = HIDDEN_MARGIN_M.max(HIDDEN_MARGIN_SHARE * distance);
+            distance > margin
+                && raycaster
+                    .first_hit(centre, &(to_point / distance), distance - margin)
+                    .is_some()
+        })
+        .collect()
+}
+
+/// A surface this much (or [`HIDDEN_MARGIN_SHARE`] of the distance, when more) before an
+/// inlier's point hides it: rendered depth puts points on their surfaces within millimetres,
+/// a point on an edge may sit on the nearer or the farther of its two surfaces.
+const HIDDEN_MARGIN_M: f64 = 0.1;
+const HIDDEN_MARGIN_SHARE: f64 = 0.05;
+
 /// A refit on the majority that moves the camera less than this does not matter, whatever its
 /// deviation: it is within the recall line of 5 cm.
 const SUPPORT_SHIFT_FLOOR_M: f64 = 0.05;
@@ -397,4 +453,39 @@ fn uses(
         out[correspondences.origin[i].candidate].inliers += 1;
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Mesh, RayCaster};
+    use nalgebra::Point3;
+
+    /// A wall 20 cm thick at y = 2 m: of the points seen from the origin, those beyond it are
+    /// hidden, its far face too (20 cm behind the near face, the margin at 2.2 m is 11 cm);
+    /// those on its near face (and within the margin of it), before it and beside it are not.
+    #[test]
+    fn points_behind_a_wall_are_hidden_and_those_on_it_are_not() {
+        let mut mesh = Mesh::default();
+        mesh.push_box(Point3::new(-2.0, 2.0, 0.0), Point3::new(2.0, 2.2, 3.0), 1);
+        let raycaster = RayCaster::new(&mesh);
+        let centre = Point3::new(0.0, 0.0, 1.5);
+        let points = [
+            Point3::new(0.5, 7.0, 1.0),  // behind the wall
+            Point3::new(0.5, 2.0, 1.0),  // on its near face
+            Point3::new(0.5, 2.05, 1.0), // inside the wall, within the margin
+            Point3::new(0.0, 1.0, 1.5),  // before it
+            Point3::new(8.0, 7.0, 1.0),  // beside it
+            Point3::new(0.3, 2.2, 1.4),  // on its far face
+        ];
+        let all: Vec<usize> = (0..points.len()).collect();
+        assert_eq!(
+            hidden_points(&raycaster, &centre, &points, &all),
+            vec![0, 5]
+        );
+        assert_eq!(
+            hidden_points(&raycaster, &centre, &points, &[1, 3, 5]),
+            vec![5]
+        );
+    }
 }
