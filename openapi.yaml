@@ -1123,7 +1123,7 @@ components:
     Localization:
       type: object
       required: [id, created_at, stored, pose, frame, refined, reason, coarse_pose, coarse_source, feature_kind, guided_rounds,
-                 inliers, inlier_ratio, reprojection_error_px, correspondences, keyframes, intrinsics,
+                 inliers, hidden_inliers, inlier_ratio, reprojection_error_px, correspondences, keyframes, intrinsics,
                  image_size, space, timings_ms, model_sha256, retrieval, position_std_m, kept]
       properties:
         id: {type: string, description: 'The localization''s id (a UUID); in the history when `stored`.'}
