@@ -10,7 +10,8 @@
 //! 4. [`correspondences::match_keyframes`]: descriptor matches against them, pooled into 2D-3D
 //!    correspondences (per place without a prior);
 //! 5. [`solve`]: PnP-RANSAC, guided re-matching with the first pose until the inlier set
-//!    settles, and the checks a refined pose must pass;
+//!    settles, the inliers that the set's mesh hides from the pose left out, and the checks a
+//!    refined pose must pass;
 //! 6. the answer ([`answer`]: the room the pose lies in);
 //! 7. on request, the photo kept as a keyframe of its set when its pose is confident and the
 //!    set's mesh agrees with it ([`keep`]).
@@ -518,8 +519,10 @@ pub fn candidates<'a>(
 
 /// Place recognition's ranking for the photo's features: the vocabulary's best
 /// `places.candidates` keyframes (Hamming-embedded inverted file, [`vocabulary`]), re-ranked by
-/// their ratio-test matches with the photo (the vocabulary's score breaks ties), with the match
-/// counts. Measured (docs/benchmarks.md): the vocabulary alone put a keyframe within 2 m /
+/// the inliers of a pose fitted to their ratio-test matches with the photo
+/// ([`places::verified_inliers`]; the matches, then the vocabulary's score break ties), with
+/// those counts (the matches when `places.verify_samples` is 0). Checked, the Institute's 20
+/// photos without a prior refined 18 instead of 16 (docs/benchmarks.md 0h). Measured (docs/benchmarks.md): the vocabulary alone put a keyframe within 2 m /
 /// 45 deg first for 30-31 % of the Institute's and the Duplex's photos (plain TF-IDF: 5 and
 /// 25 %), re-ranked 56-83 % on three buildings. The re-ranking matches the photo's
 /// `places.rank_features` strongest features only (when it has more, their matches are not the

@@ -6,8 +6,9 @@
 //! Two keyframes see the same place when their 3D points (lifted from depth) fall in the same
 //! cells of a 0.5 m grid: the share of the smaller set's cells that both occupy. Greedily, the
 //! best ranked keyframe not yet placed opens a place, and the ranked keyframes that overlap it
-//! join, up to `max_members`. A place's score is the sum of its best two members' scores (their
-//! ratio-test matches with the photo, [`super::rank_places`]): two keyframes of one place that
+//! join, up to `max_members`. A place's score is the sum of its best two members' scores (the
+//! inliers of a pose fitted to their ratio-test matches with the photo, [`verified_inliers`],
+//! [`super::rank_places`]): two keyframes of one place that
 //! both look like the photo outweigh one that does alone, and a place is not favoured for having
 //! more keyframes laid out where it is.
 

@@ -5,8 +5,10 @@
 //! it only seeds the re-matching. Guided matches lie within a few pixels of where the first
 //! pose projects the keyframes' points, so re-matching cannot move a wrong first pose far; what
 //! it can do is confirm it, and only descriptor-verified matches (the guided distance cap)
-//! count. The answer is refined only with `pnp.min_inliers` inliers after re-matching, at
-//! least `guided.min_inlier_ratio` of the re-matched correspondences, spread over at least
+//! count. Inliers that the set's mesh hides from the pose's camera are left out
+//! ([`hidden_points`]). The answer is refined only with `pnp.min_inliers` inliers after
+//! re-matching, at least `guided.min_inlier_ratio` of the re-matched correspondences, spread
+//! over at least
 //! `guided.min_cells` cells of a 6 x 4 grid over the photo, with its camera centre determined
 //! (`max_position_std_m`), where the keyframes that gave most of its inliers put it on their own
 //! (`max_support_shift_sigmas`, [`vision::minority_shift`]), and without another minimum of
@@ -406,8 +408,8 @@ pub fn hidden_points(
 /// A surface this much (or [`HIDDEN_MARGIN_SHARE`] of the distance, when more) before an
 /// inlier's point hides it: rendered depth puts points on their surfaces within millimetres,
 /// a point on an edge may sit on the nearer or the farther of its two surfaces.
-const HIDDEN_MARGIN_M: f64 = 0.1;
-const HIDDEN_MARGIN_SHARE: f64 = 0.05;
+pub const HIDDEN_MARGIN_M: f64 = 0.1;
+pub const HIDDEN_MARGIN_SHARE: f64 = 0.05;
 
 /// A refit on the majority that moves the camera less than this does not matter, whatever its
 /// deviation: it is within the recall line of 5 cm.
