@@ -22,6 +22,6 @@ pub use pose::{
     CameraFromWorld, Quaternion, QuaternionError, WorldFromCamera, angle_between_deg,
     opencv_from_gl_camera,
 };
-pub use raycast::RayCaster;
+pub use raycast::{RayCaster, Sight};
 
 pub use nalgebra::{Point2, Point3, UnitQuaternion, Vector3};

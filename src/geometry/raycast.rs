@@ -83,6 +83,18 @@ pub struct Hit {
     pub triangle: usize,
 }
 
+/// What a camera at some point sees of a surface point ([`RayCaster::sight`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sight {
+    /// The first surface along the ray lies within the tolerance of the point.
+    Seen,
+    /// A surface lies more than the tolerance before the point.
+    Hidden,
+    /// No surface within the tolerance of the point, none before it (or the point is the
+    /// origin).
+    Missed,
+}
+
 /// A mesh ready to ray-cast.
 #[derive(Debug, Clone)]
 pub struct RayCaster {
@@ -224,6 +236,29 @@ impl RayCaster {
             }
         }
         best
+    }
+
+    /// Whether `point` is the first surface seen from `origin`: the first hit along the ray to
+    /// it, up to `tolerance_m` (or `tolerance_share` of the distance, when more) behind it,
+    /// within that tolerance of it, or before it, or none.
+    pub fn sight(
+        &self,
+        origin: &Point3<f64>,
+        point: &Point3<f64>,
+        tolerance_m: f64,
+        tolerance_share: f64,
+    ) -> Sight {
+        let ray = point - origin;
+        let distance = ray.norm();
+        if distance < 1e-6 {
+            return Sight::Missed;
+        }
+        let tolerance = tolerance_m.max(tolerance_share * distance);
+        match self.first_hit(origin, &(ray / distance), distance + tolerance) {
+            Some(hit) if hit.t >= distance - tolerance => Sight::Seen,
+            Some(_) => Sight::Hidden,
+            None => Sight::Missed,
+        }
     }
 
     /// Planar depth (metres along the optical axis; 0 where nothing is hit within `max_depth`)

@@ -28,7 +28,7 @@ use super::correspondences::{resample_scale, rgb_at};
 use super::index::ProjectIndex;
 use super::photo::Photo;
 use super::{Answer, LocalizeConfig};
-use crate::geometry::{Point3, WorldFromCamera};
+use crate::geometry::{Point3, Sight, WorldFromCamera};
 use crate::keyframes::depth::DepthMap;
 use crate::store::keyframes::NewKeyframe;
 
@@ -125,19 +125,7 @@ pub fn visible_share(
     }
     let seen = points_in_world
         .iter()
-        .filter(|point| {
-            let ray = *point - centre;
-            let distance = ray.norm();
-            if distance < 1e-6 {
-                return false;
-            }
-            let tolerance = tolerance_m.max(0.02 * distance);
-            // The first surface along the ray, up to just behind the point.
-            match raycaster.first_hit(centre, &ray, 1.0 + tolerance / distance) {
-                Some(hit) => (1.0 - hit.t) * distance <= tolerance,
-                None => false,
-            }
-        })
+        .filter(|point| raycaster.sight(centre, point, tolerance_m, 0.02) == Sight::Seen)
         .count();
     seen as f64 / points_in_world.len() as f64
 }

@@ -8,11 +8,10 @@
 //! count. Inliers that the set's mesh hides from the pose's camera are left out
 //! ([`hidden_points`]). The answer is refined only with `pnp.min_inliers` inliers after
 //! re-matching, at least `guided.min_inlier_ratio` of the re-matched correspondences, spread
-//! over at least
-//! `guided.min_cells` cells of a 6 x 4 grid over the photo, with its camera centre determined
-//! (`max_position_std_m`), where the keyframes that gave most of its inliers put it on their own
-//! (`max_support_shift_sigmas`, [`vision::minority_shift`]), and without another minimum of
-//! comparable support that points on one plane allow (`max_rival_share`,
+//! over at least `guided.min_cells` cells of a 6 x 4 grid over the photo, with its camera
+//! centre determined (`max_position_std_m`), where the keyframes that gave most of its inliers
+//! put it on their own (`max_support_shift_sigmas`, [`vision::minority_shift`]), and without
+//! another minimum of comparable support that points on one plane allow (`max_rival_share`,
 //! [`vision::planar_rival`]): a wrong pose answered as refined is worse than `refined: false`.
 
 use std::borrow::Borrow;
@@ -394,13 +393,12 @@ pub fn hidden_points(
         .iter()
         .copied()
         .filter(|&i| {
-            let to_point = points_in_world[i] - centre;
-            let distance = to_point.norm();
-            let margin = HIDDEN_MARGIN_M.max(HIDDEN_MARGIN_SHARE * distance);
-            distance > margin
-                && raycaster
-                    .first_hit(centre, &(to_point / distance), distance - margin)
-                    .is_some()
+            raycaster.sight(
+                centre,
+                &points_in_world[i],
+                HIDDEN_MARGIN_M,
+                HIDDEN_MARGIN_SHARE,
+            ) == crate::geometry::Sight::Hidden
         })
         .collect()
 }
