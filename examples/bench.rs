@@ -782,8 +782,8 @@ fn photo_case(
     let chosen = candidates(index, &answer);
     let pooled = first_correspondences(&features, &chosen, config, true)?;
     // The service's own solve stage on the same correspondences must give its answer.
-    let full = PhotoFeatures::extract_full_resolution(index, &photo, features.scale, config)
-        .transpose()?;
+    let full =
+        PhotoFeatures::extract_full_resolution(index, &photo, &features, config).transpose()?;
     let solved = localize::solve::solve(
         index,
         &features,
@@ -1124,7 +1124,7 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let features = PhotoFeatures::extract(&index, &photo, &config)?;
     let (times, full) = timed(repeat, || {
         Ok(
-            PhotoFeatures::extract_full_resolution(&index, &photo, features.scale, &config)
+            PhotoFeatures::extract_full_resolution(&index, &photo, &features, &config)
                 .transpose()?,
         )
     })?;

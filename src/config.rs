@@ -312,6 +312,12 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_RESAMPLE_PHOTO", default_value_t = true, action = clap::ArgAction::Set)]
     pub resample_photo: bool,
 
+    /// SIFT sets: describe a photo with at least 1.8 times the keyframes' focal length once, at
+    /// twice it, from its own pixels, instead of resampled with OpenCV's doubled first octave
+    /// and again at its own resolution (`true` or `false`).
+    #[arg(long, env = "BIMLOC_SIFT_NATIVE_FIRST_OCTAVE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub sift_native_first_octave: bool,
+
     /// Features extracted from a photo, at most.
     #[arg(long, env = "BIMLOC_MAX_FEATURES", default_value_t = 2000)]
     pub max_features: usize,
@@ -444,6 +450,7 @@ impl Default for LocalizeArgs {
             places_stop_inliers: c.places_stop_inliers,
             vertical_weight: c.vertical_weight,
             resample_photo: c.resample_photo,
+            sift_native_first_octave: c.sift_native_first_octave,
             max_features: c.max_features,
             match_ratio: c.matching.ratio,
             pnp_threshold_px: c.pnp.reprojection_threshold_px,
@@ -483,6 +490,7 @@ impl LocalizeArgs {
             max_view_angle_deg: self.max_view_angle_deg.clamp(0.0, 180.0),
             min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
+            sift_native_first_octave: self.sift_native_first_octave,
             max_position_std_m: self.max_position_std_m.max(0.0),
             max_rival_share: self.max_rival_share.clamp(0.0, 10.0),
             max_support_shift_sigmas: self.max_support_shift_sigmas.clamp(0.0, 1000.0),

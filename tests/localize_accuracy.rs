@@ -22,6 +22,25 @@ async fn sift_refined_poses_are_within_5_cm_and_1_degree() {
     refined_poses_are_within_5_cm_and_1_degree(FeatureKind::Sift).await;
 }
 
+/// Photos with twice the keyframes' focal length (640x480, fx 520 against 260): a SIFT set
+/// describes them once from their own pixels (`sift_native_first_octave`, the default), and they
+/// refine as well.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sift_photos_described_from_their_own_pixels_are_within_5_cm_and_1_degree() {
+    let (_dir, room, index) = box_room_index(FeatureKind::Sift).await;
+    let photo_k = Intrinsics {
+        fx: 520.0,
+        fy: 520.0,
+        cx: 319.5,
+        cy: 239.5,
+    };
+    assert_eq!(
+        localize::native_scale_for(&index, photo_k.fx, &LocalizeConfig::default()),
+        Some(1.0)
+    );
+    check_refined_poses(&room, &index, FeatureKind::Sift, photo_k, (640, 480), 20).await;
+}
+
 /// The box room's keyframes imported as project "box" with `kind` features, and their index
 /// (the temporary directory holds the database).
 async fn box_room_index(
@@ -82,9 +101,19 @@ const PHOTO_K: Intrinsics = Intrinsics {
 
 /// A photo of the room at `truth` with `k` (400x300), as PNG bytes.
 fn photo_png(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8> {
-    let rendered = room.render(truth, k, 400, 300, 2);
+    photo_png_sized(room, truth, k, (400, 300))
+}
+
+/// A photo of the room at `truth` with `k`, `width x height`, as PNG bytes.
+fn photo_png_sized(
+    room: &BoxRoom,
+    truth: &WorldFromCamera,
+    k: &Intrinsics,
+    (width, height): (u32, u32),
+) -> Vec<u8> {
+    let rendered = room.render(truth, k, width, height, 2);
     let mut png = Vec::new();
-    image::RgbImage::from_raw(400, 300, rendered.rgb)
+    image::RgbImage::from_raw(width, height, rendered.rgb)
         .unwrap()
         .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .unwrap();
@@ -93,10 +122,20 @@ fn photo_png(room: &BoxRoom, truth: &WorldFromCamera, k: &Intrinsics) -> Vec<u8>
 
 async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
     let (_dir, room, index) = box_room_index(kind).await;
-    // Photos at poses off the keyframe ring.
-    let photo_k = PHOTO_K;
+    check_refined_poses(&room, &index, kind, PHOTO_K, (400, 300), 40).await;
+}
+
+/// `queries` photos with `photo_k` and `size` at poses off the keyframe ring, priors up to 1 m
+/// and 20 degrees off: at least 95 % refine within 5 cm and 1 degree.
+async fn check_refined_poses(
+    room: &BoxRoom,
+    index: &std::sync::Arc<bimloc::localize::ProjectIndex>,
+    kind: FeatureKind,
+    photo_k: Intrinsics,
+    size: (u32, u32),
+    queries: usize,
+) {
     let mut rng = Rng::new(2026);
-    let queries = 40;
     let mut good = 0;
     let mut timings = Vec::new();
     let mut errors = Vec::new();
@@ -112,7 +151,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
             rng.range(-0.25, 0.25),
             rng.range(-0.1, 0.1),
         );
-        let png = photo_png(&room, &truth, &photo_k);
+        let png = photo_png_sized(room, &truth, &photo_k, size);
         let prior = perturb(&truth, &mut rng, 1.0, 20.0);
         let request = Request {
             image: &png,
@@ -123,7 +162,7 @@ async fn refined_poses_are_within_5_cm_and_1_degree(kind: FeatureKind) {
             model_sha256: None,
         };
         let (answer, _) =
-            localize::localize(Some(&index), &request, None, &LocalizeConfig::default()).unwrap();
+            localize::localize(Some(index), &request, None, &LocalizeConfig::default()).unwrap();
         assert_eq!(answer.feature_kind, Some(kind));
         let estimate = answer.pose.to_pose();
         let (dt, dr) = (estimate.distance_to(&truth), estimate.angle_to_deg(&truth));

@@ -97,6 +97,10 @@ pub struct PhotoFeatures {
     pub height: u32,
     /// Resampled image pixels per photo pixel.
     pub scale: f64,
+    /// Described from a scale space starting at the image's own pixels, at about twice the
+    /// keyframes' focal length ([`native_scale`]): fine enough for guided re-matching, so the
+    /// photo is not described again at its own resolution.
+    pub native: bool,
 }
 
 impl PhotoFeatures {
@@ -107,8 +111,46 @@ impl PhotoFeatures {
         photo: &Photo,
         config: &LocalizeConfig,
     ) -> Result<Self, vision::VisionError> {
+        if let Some(scale) = native_scale(index, photo, config) {
+            return Self::extract_native(index, photo, scale, config);
+        }
         let (gray, intrinsics, scale) = resampled_gray(index, photo, config);
         Self::from_gray(index, &gray, intrinsics, scale, config.max_features)
+    }
+
+    /// The photo at `scale` described by [`vision::extract_sift_native`], with as many features
+    /// as guided re-matching at the photo's own resolution takes
+    /// (`guided.full_resolution_scale` squared times `max_features`). Its keypoints are moved a
+    /// quarter of a keyframe pixel right and down, to where OpenCV reports the keyframes'
+    /// (their 3D points were lifted there): OpenCV's SIFT gives positions in its doubled image
+    /// halved, a quarter of a pixel right and down of where the feature lies in the image.
+    fn extract_native(
+        index: &ProjectIndex,
+        photo: &Photo,
+        scale: f64,
+        config: &LocalizeConfig,
+    ) -> Result<Self, vision::VisionError> {
+        let (gray, intrinsics, actual) = gray_at(photo, scale);
+        let mut sift = index.feature_config.sift;
+        sift.max_features = (config.max_features as f64
+            * config.guided.full_resolution_scale.max(1.0).powi(2))
+        .round() as usize;
+        let mut features = vision::extract_sift_native(&gray, &sift)?;
+        let shift = (0.25 * intrinsics.fx / index.median_fx) as f32;
+        for keypoint in &mut features.keypoints {
+            keypoint.uv_in_image[0] += shift;
+            keypoint.uv_in_image[1] += shift;
+        }
+        let set = MatchSet::new(&features.descriptors);
+        Ok(Self {
+            features,
+            set,
+            intrinsics,
+            width: gray.width(),
+            height: gray.height(),
+            scale: actual,
+            native: true,
+        })
     }
 
     /// The photo at its own resolution (at most `guided.full_resolution_scale` times the
@@ -118,11 +160,13 @@ impl PhotoFeatures {
     pub fn extract_full_resolution(
         index: &ProjectIndex,
         photo: &Photo,
-        resampled_scale: f64,
+        resampled: &PhotoFeatures,
         config: &LocalizeConfig,
     ) -> Option<Result<Self, vision::VisionError>> {
+        let resampled_scale = resampled.scale;
         // Scale-invariant descriptors only (SIFT; see `FeatureKind::is_scale_invariant`).
         if !(config.guided.enabled && config.guided.full_resolution)
+            || resampled.native
             || resampled_scale >= 0.9
             || !index.kind().is_scale_invariant()
         {
@@ -154,6 +198,7 @@ impl PhotoFeatures {
             width: gray.width(),
             height: gray.height(),
             scale,
+            native: false,
         })
     }
 
@@ -175,6 +220,44 @@ pub fn resampled_gray(
     config: &LocalizeConfig,
 ) -> (image::GrayImage, Intrinsics, f64) {
     gray_at(photo, resample_scale(index, photo, config))
+}
+
+/// A SIFT photo is described natively ([`native_scale`]) from this many times the keyframes'
+/// focal length: below it, the keyframes' focal length with OpenCV's doubled first octave sees
+/// finer detail than the photo has.
+pub const NATIVE_MIN_RATIO: f64 = 1.8;
+
+/// The scale at which [`PhotoFeatures::extract`] describes the photo natively: SIFT sets with
+/// `sift_native_first_octave`, photos with at least [`NATIVE_MIN_RATIO`] times the keyframes'
+/// median focal length; twice that focal length, or the photo's own pixels if within 10 % of
+/// it. `None`: resampled to the keyframes' focal length ([`resample_scale`]).
+pub fn native_scale(index: &ProjectIndex, photo: &Photo, config: &LocalizeConfig) -> Option<f64> {
+    native_scale_for(index, photo.intrinsics.fx, config)
+}
+
+/// [`native_scale`] for a photo whose focal length is `photo_fx` pixels.
+pub fn native_scale_for(
+    index: &ProjectIndex,
+    photo_fx: f64,
+    config: &LocalizeConfig,
+) -> Option<f64> {
+    if !config.sift_native_first_octave
+        || !config.resample_photo
+        || index.kind() != vision::FeatureKind::Sift
+        || index.median_fx <= 0.0
+    {
+        return None;
+    }
+    let ratio = photo_fx / index.median_fx;
+    if ratio < NATIVE_MIN_RATIO {
+        return None;
+    }
+    let scale = (2.0 / ratio).min(1.0);
+    Some(if (scale - 1.0).abs() <= 0.1 {
+        1.0
+    } else {
+        scale
+    })
 }
 
 /// The scale [`resampled_gray`] resamples the photo by (1: not resampled).

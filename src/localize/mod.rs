@@ -37,7 +37,8 @@ use crate::store::keyframes::PoseJson;
 use crate::vision::{self, FeatureKind, MatchConfig, PnpConfig};
 pub use answer::space_at;
 pub use correspondences::{
-    Candidate, Correspondences, KeyframeSource, PhotoFeatures, resampled_gray,
+    Candidate, Correspondences, KeyframeSource, NATIVE_MIN_RATIO, PhotoFeatures, native_scale,
+    native_scale_for, resampled_gray,
 };
 pub use index::{IndexCache, IndexError, ProjectIndex};
 pub use photo::{IntrinsicsSource, Photo, PhotoError};
@@ -146,6 +147,12 @@ pub struct LocalizeConfig {
     /// Resample the photo so its focal length in pixels matches the keyframes': features are
     /// only partly scale-invariant, and photos come at other resolutions than renders.
     pub resample_photo: bool,
+    /// SIFT sets: a photo with at least [`NATIVE_MIN_RATIO`](correspondences::NATIVE_MIN_RATIO) times the keyframes' focal length
+    /// is described once, at twice it (or its own, if less), from a scale space that starts at
+    /// its own pixels ([`vision::extract_sift_native`]), instead of at the keyframes' focal
+    /// length with OpenCV's interpolated doubled first octave and then again at its own
+    /// resolution for guided re-matching.
+    pub sift_native_first_octave: bool,
     /// Features extracted from the photo, at most.
     pub max_features: usize,
     /// Fewer pooled correspondences than this: `too_few_matches`.
@@ -192,6 +199,7 @@ impl Default for LocalizeConfig {
             pnp: PnpConfig::default(),
             guided: GuidedConfig::default(),
             resample_photo: true,
+            sift_native_first_octave: true,
             max_features: 2000,
             min_matches: 20,
             places: PlacesConfig::default(),
@@ -472,7 +480,7 @@ fn refine_features(
     // is found: a photo that will not localize does not pay for them. OpenCV's SIFT uses both
     // cores, so extracting them beside the matching gained nothing on 2 cores.
     let full = || {
-        PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config)?
+        PhotoFeatures::extract_full_resolution(index, photo, resampled, config)?
             .inspect_err(|e| {
                 tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo")
             })
@@ -732,7 +740,7 @@ fn refine_anywhere_features(
     let full = std::cell::OnceCell::new();
     let full_features = || {
         full.get_or_init(|| {
-            PhotoFeatures::extract_full_resolution(index, photo, resampled.scale, config)?
+            PhotoFeatures::extract_full_resolution(index, photo, resampled, config)?
                 .inspect_err(|e| {
                     tracing::warn!(error = %e, "feature extraction failed on the full-resolution photo")
                 })

@@ -9,6 +9,7 @@ mod matching;
 mod orb;
 mod pnp;
 mod sift;
+mod sift_native;
 
 pub use features::{Descriptor, Descriptors, FeatureKind, Features, Keypoint, SiftDescriptor};
 pub use matching::{
@@ -24,6 +25,7 @@ pub use pnp::{
     support::{SupportShift, minority_shift},
 };
 pub use sift::{SiftConfig, extract_sift};
+pub use sift_native::extract_sift_native;
 
 /// An error from OpenCV, with its message.
 #[derive(Debug, thiserror::Error)]
