@@ -1115,7 +1115,7 @@ components:
         decode: {type: number}
         coarse: {type: number}
         features: {type: number}
-        retrieval: {type: number, description: 'Place recognition (without a prior): the vocabulary''s ranking and its re-ranking by ratio-test matches; 0 with a prior.'}
+        retrieval: {type: number, description: 'Place recognition (without a prior, or near a prior whose nearest keyframes gave no pose): the vocabulary''s ranking and its re-ranking by the candidates'' verified matches; 0 when it did not run.'}
         matching: {type: number}
         pnp: {type: number, description: The first PnP-RANSAC.}
         guided: {type: number, description: Guided re-matching and its re-solves (0 when it did not run).}
@@ -1173,7 +1173,7 @@ components:
           oneOf:
             - $ref: '#/components/schemas/Retrieval'
             - type: 'null'
-          description: What place recognition did (without a prior, or with a prior whose nearest keyframes gave no pose when place recognition within 5 m of it refined); null otherwise.
+          description: What place recognition did (without a prior, or with a prior whose nearest keyframes gave no pose, when place recognition within 5 m of it was tried, whether or not it refined); null otherwise.
         position_std_m:
           type: [number, 'null']
           description: The refined pose's uncertainty from the final fit, the camera centre's standard deviation along its least determined direction, metres (null when no pose was fitted).

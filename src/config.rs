@@ -359,7 +359,7 @@ pub struct LocalizeArgs {
 
     /// PnP-RANSAC gives up after this many samples (0: never) when no hypothesis has reached
     /// `--pnp-give-up-fraction` of the inliers needed.
-    #[arg(long, env = "BIMLOC_PNP_GIVE_UP_AFTER", default_value_t = PnpConfig::default().give_up_after)]
+    #[arg(long, env = "BIMLOC_PNP_GIVE_UP_AFTER", default_value_t = LocalizeConfig::default().pnp.give_up_after)]
     pub pnp_give_up_after: usize,
 
     /// See `--pnp-give-up-after`.

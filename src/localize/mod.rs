@@ -196,7 +196,13 @@ impl Default for LocalizeConfig {
             vertical_weight: 3.0,
             max_view_angle_deg: 100.0,
             matching: MatchConfig::default(),
-            pnp: PnpConfig::default(),
+            // A photo whose matches hold no pose stops after 1000 samples without a hypothesis
+            // of half the inliers needed, instead of drawing all 10000 (docs/benchmarks.md,
+            // section 0i: the same answers on 152 photos of 10 sets).
+            pnp: PnpConfig {
+                give_up_after: 1000,
+                ..PnpConfig::default()
+            },
             guided: GuidedConfig::default(),
             resample_photo: true,
             sift_native_first_octave: true,
@@ -417,7 +423,7 @@ pub fn refine(
 
 /// [`refine`], and when that gives no pose and `fallback_m` is some radius: place recognition
 /// among the keyframes within it of `coarse` ([`refine_anywhere`]) with the same photo
-/// features, whose answer (and report) is taken when it refines.
+/// features, whose answer is taken when it refines; its report (and its time) either way.
 fn refine_near(
     index: &ProjectIndex,
     photo: &Photo,
@@ -442,7 +448,14 @@ fn refine_near(
     if anywhere.pose.is_some() {
         (anywhere, Some(report))
     } else {
-        (near, None)
+        // The answer stays the shortlist's, but the search happened: its time and its report
+        // are part of the answer (an unrefined photo's stages add up to its total).
+        let mut near = near;
+        near.features_ms += (anywhere.features_ms - features_ms).max(0.0);
+        near.matching_ms += anywhere.matching_ms;
+        near.pnp_ms += anywhere.pnp_ms;
+        near.guided_ms += anywhere.guided_ms;
+        (near, Some(report))
     }
 }
 
