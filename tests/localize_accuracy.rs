@@ -332,3 +332,53 @@ async fn a_first_pose_found_at_the_wider_angle_is_answered_only_once_re_matching
     );
     assert_eq!(refined, 0);
 }
+
+/// A photo of another room (other surfaces) with a prior in this one: the prior's keyframes
+/// give no pose, the search near it finds none either. The answer says so: not refined, the
+/// search's report is there (with it off, none), and its stages account for the time it took.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_search_near_the_prior_is_reported_and_timed() {
+    let (_dir, _room, index) = box_room_index(FeatureKind::Sift).await;
+    let elsewhere = BoxRoom::standard(977);
+    let mut rng = Rng::new(2028);
+    for _ in 0..3 {
+        let position = Point3::new(rng.range(1.5, 4.5), rng.range(1.2, 2.8), 1.6);
+        let truth = BoxRoom::look(position, rng.range(0.0, std::f64::consts::TAU), 0.0, 0.0);
+        let png = photo_png(&elsewhere, &truth, &PHOTO_K);
+        let ask = |fallback_m: f64| {
+            let request = Request {
+                image: &png,
+                intrinsics: Some(PHOTO_K),
+                prior: Some(truth),
+                options: Options::default(),
+                max_pixels: 50_000_000,
+                model_sha256: None,
+            };
+            let config = LocalizeConfig {
+                prior_fallback_m: fallback_m,
+                ..LocalizeConfig::default()
+            };
+            localize::localize(Some(&index), &request, None, &config)
+                .unwrap()
+                .0
+        };
+        let answer = ask(5.0);
+        assert!(!answer.refined, "a photo of another room refined");
+        let report = answer
+            .retrieval
+            .as_ref()
+            .expect("the search near the prior ran");
+        assert!(!report.places.is_empty(), "no place was tried");
+        assert!(report.places.iter().all(|p| p.outcome != "refined"));
+        let t = answer.timings_ms;
+        let stages = t.decode + t.coarse + t.features + t.retrieval + t.matching + t.pnp + t.guided;
+        assert!(
+            stages <= t.total + 1e-6 && stages >= 0.7 * t.total,
+            "stages {stages:.2} ms of a total {:.2} ms",
+            t.total
+        );
+        let without = ask(0.0);
+        assert!(!without.refined && without.retrieval.is_none());
+        assert_eq!(without.timings_ms.retrieval, 0.0);
+    }
+}

@@ -324,8 +324,8 @@ pub struct Timings {
     pub decode: f64,
     pub coarse: f64,
     pub features: f64,
-    /// Place recognition: the vocabulary's ranking and its re-ranking by ratio-test matches
-    /// (0 with a prior).
+    /// Place recognition: the vocabulary's ranking and its re-ranking by the candidates'
+    /// verified matches (0 when it did not run: with a prior whose keyframes gave a pose).
     pub retrieval: f64,
     pub matching: f64,
     pub pnp: f64,
