@@ -12,7 +12,7 @@
 //! Detection follows OpenCV's SIFT step for step (Lowe 2004, and OpenCV's `sift.simd.hpp` for
 //! the constants and conventions, so that keypoints and the stored keyframes' ones mean the same
 //! thing): a Gaussian pyramid of `octave_layers + 3` images per octave (grey levels times 256 in
-//! 16 bits, OpenCV's own fixed-point scale), differences of Gaussians, extrema over 26
+//! 16 bits, OpenCV's fixed-point scale since 4.7; see [`FIXPT_SCALE`]), differences of Gaussians, extrema over 26
 //! neighbours, a quadratic fit for the sub-pixel position and scale (at most 5 steps), the
 //! contrast and edge tests, and one keypoint per peak of a 36-bin orientation histogram within
 //! 80 % of its highest. Descriptors are left to OpenCV's `compute`, which builds its pyramid from
@@ -43,7 +43,11 @@ const ORI_HIST_BINS: usize = 36;
 const ORI_SIG_FCTR: f32 = 1.5;
 const ORI_RADIUS: f32 = 3.0 * ORI_SIG_FCTR;
 const ORI_PEAK_RATIO: f32 = 0.8;
-/// Grey levels are kept times this in 16 bits, as OpenCV 4.6's SIFT keeps them.
+/// Grey levels are kept times this in 16 bits (as OpenCV's SIFT keeps them since 4.7). OpenCV
+/// 4.6 keeps 32-bit floats: with them this detection finds exactly its keypoints (225 of 225 on
+/// the test's image, both ways, within 0.01 px); with 16 bits 221 of those, and 6 more extrema on
+/// plateaus the rounding makes. Kept: it refined one Institute photo more without a prior and
+/// cost the same (docs/benchmarks.md, section 0i).
 const FIXPT_SCALE: f64 = 256.0;
 
 /// The Gaussian and difference-of-Gaussians pyramids of one image.
@@ -630,9 +634,9 @@ mod tests {
     }
 
     /// With the doubled first octave, detection here finds OpenCV's own keypoints: the same
-    /// place, size and orientation for nearly all of them, both ways. (The few others differ by
-    /// a tenth of a pixel or a second orientation peak: OpenCV computes in software floats and
-    /// with its own atan2; measured 95 % both ways on this image.)
+    /// place, size and orientation for nearly all of them, both ways. (The few others are the
+    /// 16-bit rounding's: a tenth of a pixel, a second orientation peak, a plateau's extremum;
+    /// measured 221 of OpenCV's 225 and 227 of our 233 on this image, see [`FIXPT_SCALE`].)
     #[test]
     fn upsampled_detection_reproduces_opencv() {
         let gray = textured(240, 180, 7);
