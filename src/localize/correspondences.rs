@@ -1,7 +1,9 @@
 //! Correspondences: the photo's features, matched against keyframes, lifted to 2D-3D pairs.
 //!
 //! - [`PhotoFeatures::extract`]: the photo in grey, resampled to the keyframes' focal length,
-//!   described with the set's feature kind and settings, once per request.
+//!   described with the set's feature kind and settings, once per request (a SIFT set's photo
+//!   with about twice their focal length or more: at twice it, from its own pixels,
+//!   [`native_scale`]; then it is not described again for guided re-matching).
 //! - [`match_keyframes`]: descriptor matching (ratio test, mutual check) against each candidate
 //!   keyframe in parallel; the matches of all candidates are pooled. A photo's view usually
 //!   overlaps several keyframes partly; pooling gives more inliers and a wider spread over the
@@ -223,8 +225,10 @@ pub fn resampled_gray(
 }
 
 /// A SIFT photo is described natively ([`native_scale`]) from this many times the keyframes'
-/// focal length: below it, the keyframes' focal length with OpenCV's doubled first octave sees
-/// finer detail than the photo has.
+/// focal length. Below it its own pixels are coarser than the keyframes' doubled first octave,
+/// and resampled to their focal length with OpenCV's doubling it keeps more of the features
+/// they have (measured at 1x on the FZK demo: one photo's inliers 291 -> 64, docs/benchmarks.md
+/// section 0i).
 pub const NATIVE_MIN_RATIO: f64 = 1.8;
 
 /// The scale at which [`PhotoFeatures::extract`] describes the photo natively: SIFT sets with
