@@ -223,21 +223,7 @@ async fn a_prior_facing_away_refines_through_place_recognition_near_it() {
             0.0,
         );
         let ask = |prior: WorldFromCamera, fallback_m: f64| {
-            let request = Request {
-                image: &png,
-                intrinsics: Some(photo_k),
-                prior: Some(prior),
-                options: Options::default(),
-                max_pixels: 50_000_000,
-                model_sha256: None,
-            };
-            let config = LocalizeConfig {
-                prior_fallback_m: fallback_m,
-                ..LocalizeConfig::default()
-            };
-            localize::localize(Some(&index), &request, None, &config)
-                .unwrap()
-                .0
+            localize_with_fallback(&index, &png, photo_k, prior, fallback_m)
         };
         let answer = ask(facing_away, 5.0);
         let estimate = answer.pose.to_pose();
@@ -345,23 +331,8 @@ async fn a_failed_search_near_the_prior_is_reported_and_timed() {
         let position = Point3::new(rng.range(1.5, 4.5), rng.range(1.2, 2.8), 1.6);
         let truth = BoxRoom::look(position, rng.range(0.0, std::f64::consts::TAU), 0.0, 0.0);
         let png = photo_png(&elsewhere, &truth, &PHOTO_K);
-        let ask = |fallback_m: f64| {
-            let request = Request {
-                image: &png,
-                intrinsics: Some(PHOTO_K),
-                prior: Some(truth),
-                options: Options::default(),
-                max_pixels: 50_000_000,
-                model_sha256: None,
-            };
-            let config = LocalizeConfig {
-                prior_fallback_m: fallback_m,
-                ..LocalizeConfig::default()
-            };
-            localize::localize(Some(&index), &request, None, &config)
-                .unwrap()
-                .0
-        };
+        let ask =
+            |fallback_m: f64| localize_with_fallback(&index, &png, PHOTO_K, truth, fallback_m);
         let answer = ask(5.0);
         assert!(!answer.refined, "a photo of another room refined");
         let report = answer
@@ -381,4 +352,30 @@ async fn a_failed_search_near_the_prior_is_reported_and_timed() {
         assert!(!without.refined && without.retrieval.is_none());
         assert_eq!(without.timings_ms.retrieval, 0.0);
     }
+}
+
+/// `png` (taken with `k`) localized from `prior` with the default config but for the search near
+/// the prior (`prior_fallback_m`, 0: off).
+fn localize_with_fallback(
+    index: &std::sync::Arc<bimloc::localize::ProjectIndex>,
+    png: &[u8],
+    k: Intrinsics,
+    prior: WorldFromCamera,
+    fallback_m: f64,
+) -> bimloc::localize::Answer {
+    let request = Request {
+        image: png,
+        intrinsics: Some(k),
+        prior: Some(prior),
+        options: Options::default(),
+        max_pixels: 50_000_000,
+        model_sha256: None,
+    };
+    let config = LocalizeConfig {
+        prior_fallback_m: fallback_m,
+        ..LocalizeConfig::default()
+    };
+    localize::localize(Some(index), &request, None, &config)
+        .unwrap()
+        .0
 }

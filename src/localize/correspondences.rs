@@ -143,16 +143,7 @@ impl PhotoFeatures {
             keypoint.uv_in_image[0] += shift;
             keypoint.uv_in_image[1] += shift;
         }
-        let set = MatchSet::new(&features.descriptors);
-        Ok(Self {
-            features,
-            set,
-            intrinsics,
-            width: gray.width(),
-            height: gray.height(),
-            scale: actual,
-            native: true,
-        })
+        Ok(Self::of(features, &gray, intrinsics, actual, true))
     }
 
     /// The photo at its own resolution (at most `guided.full_resolution_scale` times the
@@ -192,16 +183,27 @@ impl PhotoFeatures {
         max_features: usize,
     ) -> Result<Self, vision::VisionError> {
         let features = index.feature_config.extract(gray, Some(max_features))?;
+        Ok(Self::of(features, gray, intrinsics, scale, false))
+    }
+
+    /// `features` of `gray` (at `scale` of the photo, with `intrinsics`), prepared for matching.
+    fn of(
+        features: Features,
+        gray: &image::GrayImage,
+        intrinsics: Intrinsics,
+        scale: f64,
+        native: bool,
+    ) -> Self {
         let set = MatchSet::new(&features.descriptors);
-        Ok(Self {
+        Self {
             features,
             set,
             intrinsics,
             width: gray.width(),
             height: gray.height(),
             scale,
-            native: false,
-        })
+            native,
+        }
     }
 
     /// A photo keypoint in the uploaded photo's pixels (OpenCV convention).

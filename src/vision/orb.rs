@@ -120,16 +120,30 @@ pub(super) fn detect_spread_describe<const N: usize>(
     max_features: usize,
     grid: (u32, u32),
 ) -> Result<(Vec<Keypoint>, Vec<[u8; N]>), VisionError> {
-    let (width, height) = (image.cols().max(0) as u32, image.rows().max(0) as u32);
     let mut detected: Vector<KeyPoint> = Vector::new();
     detector.detect_def(image, &mut detected)?;
-    let kept = spread_over_grid(&detected, width, height, max_features, grid);
+    spread_describe(detector, image, &detected, max_features, grid)
+}
+
+/// Keeps at most `max_features` of `detected` spread over a `cols x rows` grid
+/// ([`spread_over_grid`]) and describes those with `describer` on `image`: keypoints and their
+/// `N`-byte descriptors, index for index (the describer may drop some, as ORB does near the
+/// sides).
+pub(super) fn spread_describe<const N: usize>(
+    describer: &mut impl opencv::features2d::Feature2DTrait,
+    image: &Mat,
+    detected: &Vector<KeyPoint>,
+    max_features: usize,
+    grid: (u32, u32),
+) -> Result<(Vec<Keypoint>, Vec<[u8; N]>), VisionError> {
+    let (width, height) = (image.cols().max(0) as u32, image.rows().max(0) as u32);
+    let kept = spread_over_grid(detected, width, height, max_features, grid);
     let mut keypoints: Vector<KeyPoint> = kept
         .iter()
         .map(|&i| detected.get(i))
         .collect::<Result<_, _>>()?;
     let mut descriptors = Mat::default();
-    detector.compute(image, &mut keypoints, &mut descriptors)?;
+    describer.compute(image, &mut keypoints, &mut descriptors)?;
     Ok((
         keypoints.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
         descriptor_rows::<N>(&descriptors, 0..keypoints.len())?,
@@ -180,7 +194,7 @@ fn descriptor_rows<const N: usize>(
 
 /// Keeps at most `max_features` keypoints, an equal share per cell of a `cols x rows` grid by
 /// response, handing the share of sparse cells to the others: their indices in `detected`.
-pub(super) fn spread_over_grid(
+fn spread_over_grid(
     detected: &Vector<KeyPoint>,
     width: u32,
     height: u32,

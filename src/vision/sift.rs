@@ -5,7 +5,7 @@
 //! OpenCV's 0.04): rendered plaster and paint are low-contrast, and at 0.04 a 320x240 render of
 //! a wall gives a few dozen keypoints.
 
-use opencv::core::Mat;
+use opencv::core::{Mat, Ptr};
 use opencv::features2d::SIFT;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -63,6 +63,30 @@ impl SiftConfig {
     }
 }
 
+impl SiftConfig {
+    /// OpenCV's SIFT with these settings, all keypoints kept (the grid chooses), `CV_8U`
+    /// descriptors.
+    pub(super) fn opencv(&self) -> Result<Ptr<SIFT>, VisionError> {
+        Ok(SIFT::create_with_descriptor_type(
+            0,
+            self.octave_layers,
+            self.contrast_threshold,
+            self.edge_threshold,
+            self.sigma,
+            opencv::core::CV_8U,
+        )?)
+    }
+}
+
+/// A grey image as an OpenCV matrix (a copy).
+pub(super) fn gray_mat(gray: &image::GrayImage) -> Result<Mat, VisionError> {
+    let (width, height) = gray.dimensions();
+    Ok(
+        Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?
+            .try_clone()?,
+    )
+}
+
 /// Extracts SIFT features from a grey image.
 pub fn extract_sift(gray: &image::GrayImage, config: &SiftConfig) -> Result<Features, VisionError> {
     let (width, height) = gray.dimensions();
@@ -70,17 +94,8 @@ pub fn extract_sift(gray: &image::GrayImage, config: &SiftConfig) -> Result<Feat
     if width < 32 || height < 32 {
         return Ok(Features::empty(FeatureKind::Sift));
     }
-    let image =
-        Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?
-            .try_clone()?;
-    let mut sift = SIFT::create_with_descriptor_type(
-        0,
-        config.octave_layers,
-        config.contrast_threshold,
-        config.edge_threshold,
-        config.sigma,
-        opencv::core::CV_8U,
-    )?;
+    let image = gray_mat(gray)?;
+    let mut sift = config.opencv()?;
     let grid = (config.grid_cols, config.grid_rows);
     // One pass: SIFT's `compute` on given keypoints builds the whole scale space again, which
     // costs more than describing the detected keypoints that the grid then drops (measured on

@@ -23,15 +23,15 @@
 use image::GrayImage;
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{self, KeyPoint, Mat, Size, Vector};
-use opencv::features2d::{KeyPointsFilter, SIFT};
+use opencv::features2d::KeyPointsFilter;
 use opencv::imgproc;
 use opencv::prelude::*;
 use rayon::prelude::*;
 
 use super::VisionError;
-use super::features::{Descriptors, FeatureKind, Features, Keypoint};
-use super::orb::spread_over_grid;
-use super::sift::SiftConfig;
+use super::features::{Descriptors, FeatureKind, Features};
+use super::orb::spread_describe;
+use super::sift::{SiftConfig, gray_mat};
 
 /// Blur the input image is assumed to have (pixels).
 const INIT_SIGMA: f64 = 0.5;
@@ -61,8 +61,7 @@ struct ScaleSpace {
 }
 
 impl ScaleSpace {
-    fn build(gray: &GrayImage, config: &SiftConfig, upsample: bool) -> Result<Self, VisionError> {
-        let image = gray_mat(gray)?;
+    fn build(image: &Mat, config: &SiftConfig, upsample: bool) -> Result<Self, VisionError> {
         let mut fixed = Mat::default();
         image.convert_to(&mut fixed, core::CV_16U, FIXPT_SCALE, 0.0)?;
         let sigma = config.sigma;
@@ -172,14 +171,6 @@ fn blur(src: &Mat, dst: &mut Mat, sigma: f64) -> Result<(), opencv::Error> {
     )
 }
 
-fn gray_mat(gray: &GrayImage) -> Result<Mat, VisionError> {
-    let (width, height) = gray.dimensions();
-    Ok(
-        Mat::new_rows_cols_with_data(height as i32, width as i32, gray.as_raw().as_slice())?
-            .try_clone()?,
-    )
-}
-
 /// A continuous single-channel image as a slice.
 #[derive(Clone, Copy)]
 struct Plane<'a, T> {
@@ -215,15 +206,11 @@ struct Detected {
     octave: i32,
 }
 
-/// SIFT keypoints of `gray` as OpenCV's `SIFT::detect` finds them with `upsample` (its only
-/// mode), or from a scale space whose first octave is the image itself without it; in `gray`'s
-/// pixels either way, unsorted, with duplicates.
-fn detect(
-    gray: &GrayImage,
-    config: &SiftConfig,
-    upsample: bool,
-) -> Result<Vec<Detected>, VisionError> {
-    let space = ScaleSpace::build(gray, config, upsample)?;
+/// SIFT keypoints of the grey `image` as OpenCV's `SIFT::detect` finds them with `upsample`
+/// (its only mode), or from a scale space whose first octave is the image itself without it; in
+/// the image's pixels either way, unsorted, with duplicates.
+fn detect(image: &Mat, config: &SiftConfig, upsample: bool) -> Result<Vec<Detected>, VisionError> {
+    let space = ScaleSpace::build(image, config, upsample)?;
     let layers = space.layers;
     let threshold =
         (0.5 * config.contrast_threshold / layers as f64 * 255.0 * FIXPT_SCALE).floor() as f32;
@@ -554,47 +541,19 @@ pub fn extract_sift_native(gray: &GrayImage, config: &SiftConfig) -> Result<Feat
     if width < 32 || height < 32 {
         return Ok(Features::empty(FeatureKind::Sift));
     }
-    let mut detected = to_cv(&detect(gray, config, false)?)?;
+    let image = gray_mat(gray)?;
+    let mut detected = to_cv(&detect(&image, config, false)?)?;
     KeyPointsFilter::remove_duplicated_sorted(&mut detected)?;
-    let kept = spread_over_grid(
+    let (keypoints, descriptors) = spread_describe::<128>(
+        &mut config.opencv()?,
+        &image,
         &detected,
-        width,
-        height,
         config.max_features,
         (config.grid_cols, config.grid_rows),
-    );
-    let mut chosen: Vector<KeyPoint> = kept
-        .iter()
-        .map(|&i| detected.get(i))
-        .collect::<Result<_, _>>()?;
-    let mut sift = SIFT::create_with_descriptor_type(
-        0,
-        config.octave_layers,
-        config.contrast_threshold,
-        config.edge_threshold,
-        config.sigma,
-        opencv::core::CV_8U,
     )?;
-    let image = gray_mat(gray)?;
-    let mut descriptors = Mat::default();
-    sift.compute(&image, &mut chosen, &mut descriptors)?;
-    if descriptors.rows().max(0) as usize != chosen.len() {
-        return Err(VisionError(format!(
-            "SIFT described {} of {} keypoints",
-            descriptors.rows(),
-            chosen.len()
-        )));
-    }
-    let mut rows = Vec::with_capacity(chosen.len());
-    for i in 0..chosen.len() {
-        let row = descriptors.at_row::<u8>(i as i32)?;
-        let mut d = [0u8; 128];
-        d.copy_from_slice(&row[..128]);
-        rows.push(d);
-    }
     Ok(Features {
-        keypoints: chosen.iter().map(|kp| Keypoint::from_cv(&kp)).collect(),
-        descriptors: Descriptors::Sift(rows),
+        keypoints,
+        descriptors: Descriptors::Sift(descriptors),
     })
 }
 
@@ -641,17 +600,9 @@ mod tests {
     fn upsampled_detection_reproduces_opencv() {
         let gray = textured(240, 180, 7);
         let config = SiftConfig::default();
-        let ours = detect(&gray, &config, true).unwrap();
         let image = gray_mat(&gray).unwrap();
-        let mut sift = SIFT::create_with_descriptor_type(
-            0,
-            config.octave_layers,
-            config.contrast_threshold,
-            config.edge_threshold,
-            config.sigma,
-            opencv::core::CV_8U,
-        )
-        .unwrap();
+        let ours = detect(&image, &config, true).unwrap();
+        let mut sift = config.opencv().unwrap();
         let mut theirs: Vector<KeyPoint> = Vector::new();
         sift.detect(&image, &mut theirs, &core::no_array()).unwrap();
         assert!(theirs.len() > 100, "{} OpenCV keypoints", theirs.len());
