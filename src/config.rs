@@ -295,6 +295,16 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PLACES_VERIFY_SAMPLES", default_value_t = 200)]
     pub places_verify_samples: usize,
 
+    /// Place recognition, with `--places-reranked` N > 0: the N are those whose distinct
+    /// signature agreements one pose explains best, instead of those with the most agreements.
+    #[arg(long, env = "BIMLOC_PLACES_VERIFY_SIGNATURES", default_value_t = false, action = clap::ArgAction::Set)]
+    pub places_verify_signatures: bool,
+
+    /// Place recognition: candidates are re-ranked 20 at a time, in the vocabulary's order,
+    /// until one has this many verified inliers (0: all are re-ranked).
+    #[arg(long, env = "BIMLOC_PLACES_RERANK_STOP_INLIERS", default_value_t = 25)]
+    pub places_rerank_stop_inliers: usize,
+
     /// Place recognition: places matched and solved at most, best first.
     #[arg(long, env = "BIMLOC_PLACES_TRIED", default_value_t = 3)]
     pub places_tried: usize,
@@ -446,6 +456,8 @@ impl Default for LocalizeArgs {
             places_reranked: c.places.reranked,
             places_rank_features: c.places.rank_features,
             places_verify_samples: c.places.verify_samples,
+            places_verify_signatures: c.places.verify_signatures,
+            places_rerank_stop_inliers: c.places.rerank_stop_inliers,
             places_tried: c.places.tried,
             places_stop_inliers: c.places_stop_inliers,
             vertical_weight: c.vertical_weight,
@@ -503,6 +515,8 @@ impl LocalizeArgs {
         c.places.reranked = self.places_reranked.min(c.places.candidates);
         c.places.tried = self.places_tried.clamp(1, 20);
         c.places.verify_samples = self.places_verify_samples.min(100_000);
+        c.places.verify_signatures = self.places_verify_signatures;
+        c.places.rerank_stop_inliers = self.places_rerank_stop_inliers;
         c.places.rank_features = self.places_rank_features.max(50);
         c.matching.ratio = self.match_ratio.clamp(0.1, 1.0);
         c.pnp.reprojection_threshold_px = self.pnp_threshold_px.clamp(0.1, 50.0);

@@ -587,6 +587,39 @@ async fn without_a_prior_or_a_model_place_recognition_finds_the_photo() {
     assert!(pose_of(&answer["coarse_pose"]).distance_to(&pose_of(&first["pose"])) < 1e-9);
 }
 
+/// Re-ranking stops at the first batch of candidates in which one has enough verified
+/// inliers: the box room's 48 keyframes are re-ranked in batches of 20, so with the stop the
+/// ranking holds the first 20 only, without it all 48; the photo refines to the same pose
+/// either way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn re_ranking_stops_once_a_candidate_is_confirmed() {
+    let truth = BoxRoom::look(Point3::new(3.1, 2.2, 1.5), -2.0, 0.0, 0.0);
+    let k = PHOTO_K;
+    let intrinsics = [(
+        "intrinsics",
+        json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}).to_string(),
+    )];
+    let mut poses = Vec::new();
+    for stop in [0usize, 20] {
+        let server = TestServer::start_with(|c| c.localize.places_rerank_stop_inliers = stop).await;
+        let room = BoxRoom::standard(24);
+        project_with_keyframes(&server, &room).await;
+        let admin = server.admin_token.clone();
+        let bytes = photo(&room, &truth, &k);
+        let answer = expect_json(
+            localize(&server, bytes, &intrinsics, Some(&admin)).await,
+            200,
+        )
+        .await;
+        assert_eq!(answer["refined"], true, "{answer}");
+        let ranked = answer["retrieval"]["ranked"].as_array().unwrap().len();
+        let expected = if stop == 0 { 48 } else { 20 };
+        assert_eq!(ranked, expected, "stop {stop}: {}", answer["retrieval"]);
+        poses.push(pose_of(&answer["pose"]));
+    }
+    assert!(poses[0].distance_to(&truth) < 0.05 && poses[1].distance_to(&truth) < 0.05);
+}
+
 /// A phone photo: stored sideways with EXIF orientation 6 and its 35 mm equivalent focal length
 /// in EXIF, sent without intrinsics. The answer is the pose of the upright camera.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -579,19 +579,24 @@ fn rank_with_candidates<'a>(
         }
     }
     let mut first = vocabulary::ranked(&scores, config.places.candidates);
-    // Only the best by distinct signature agreements are matched (0: all of them).
+    // Only the best by distinct signature agreements (counted, or checked by a pose) are
+    // matched (0: all of them).
     let reranked = config.places.reranked;
     if reranked > 0
         && first.len() > reranked
         && let Some((p, words)) = embedded.as_ref()
     {
         let keys: Vec<usize> = first.iter().map(|&(k, _)| k).collect();
-        let counts = p.distinct_agreements(
-            words,
-            &keys,
-            vocabulary::DISTINCT_BITS,
-            vocabulary::DISTINCT_MARGIN,
-        );
+        let counts = if config.places.verify_signatures {
+            signature_inliers(index, photo, p, words, &keys, config)
+        } else {
+            p.distinct_agreements(
+                words,
+                &keys,
+                vocabulary::DISTINCT_BITS,
+                vocabulary::DISTINCT_MARGIN,
+            )
+        };
         let mut order: Vec<(usize, f32, u32)> = first
             .iter()
             .zip(&counts)
@@ -622,10 +627,18 @@ fn rank_with_candidates<'a>(
         let set = photo.set.subset(&rows);
         (set, rows)
     });
-    // Ranked by verified inliers, then matches, then the vocabulary's score.
-    let mut ranked: Vec<(usize, f32, f32, f32)> = {
+    // Ranked by verified inliers, then matches, then the vocabulary's score. In the
+    // vocabulary's order, `places::RERANK_BATCH` at a time, until one has
+    // `places.rerank_stop_inliers` (0: all).
+    let mut ranked: Vec<(usize, f32, f32, f32)> = Vec::with_capacity(shortlisted.len());
+    let batch = if config.places.rerank_stop_inliers > 0 {
+        places::RERANK_BATCH
+    } else {
+        shortlisted.len().max(1)
+    };
+    for chunk in shortlisted.chunks(batch) {
         use rayon::prelude::*;
-        shortlisted
+        let checked: Vec<(usize, f32, f32, f32)> = chunk
             .par_iter()
             .map(|&(k, ref c)| {
                 let owned;
@@ -651,8 +664,13 @@ fn rank_with_candidates<'a>(
                 };
                 (k, verified, matches.len() as f32, scores[k])
             })
-            .collect()
-    };
+            .collect();
+        ranked.extend(checked);
+        let stop = config.places.rerank_stop_inliers;
+        if stop > 0 && ranked.iter().any(|r| r.1 >= stop as f32) {
+            break;
+        }
+    }
     ranked.sort_by(|a, b| {
         b.1.total_cmp(&a.1)
             .then(b.2.total_cmp(&a.2))
@@ -663,6 +681,42 @@ fn rank_with_candidates<'a>(
         ranked.into_iter().map(|(k, n, _, _)| (k, n)).collect(),
         shortlisted,
     )
+}
+
+/// Per candidate of `keys` (keyframe positions): the inliers of a pose fitted to its distinct
+/// signature agreements with the photo taken as matches
+/// ([`vocabulary::InvertedFile::signature_matches`]; PnP-RANSAC of `places.verify_samples`
+/// samples, [`places::verified_inliers`]). One pass over the photo's postings matches every
+/// candidate: no descriptor is compared.
+fn signature_inliers(
+    index: &ProjectIndex,
+    photo: &PhotoFeatures,
+    places: &vocabulary::PlaceIndex,
+    words: &vocabulary::PhotoWords,
+    keys: &[usize],
+    config: &LocalizeConfig,
+) -> Vec<u32> {
+    use rayon::prelude::*;
+    let found = places.signature_matches(
+        words,
+        keys,
+        vocabulary::DISTINCT_BITS,
+        vocabulary::DISTINCT_MARGIN,
+    );
+    keys.par_iter()
+        .zip(found)
+        .map(|(&k, matches)| {
+            places::verified_inliers(
+                photo,
+                &index.keyframes[k],
+                matches
+                    .iter()
+                    .map(|&(q, f, bits)| (q as usize, f as usize, bits as f32)),
+                &config.pnp,
+                config.places.verify_samples.max(1),
+            ) as u32
+        })
+        .collect()
 }
 
 /// Refines `photo` without a usable prior: the places that place recognition finds ([`places`]),

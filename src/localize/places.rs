@@ -50,7 +50,19 @@ pub struct PlacesConfig {
     /// samples on their 2D-3D pairs (the keyframe's points), and it is ranked by the inliers
     /// (0: by the number of matches, unchecked). See [`verified_inliers`].
     pub verify_samples: usize,
+    /// With `reranked` N > 0: the N are the candidates whose distinct signature agreements,
+    /// taken as matches ([`super::vocabulary::InvertedFile::signature_matches`]), one pose
+    /// explains best (a PnP-RANSAC of `verify_samples` samples), instead of those with the
+    /// most agreements, unchecked.
+    pub verify_signatures: bool,
+    /// The candidates are re-ranked in the vocabulary's order, [`RERANK_BATCH`] at a time,
+    /// until one has this many verified inliers; those not reached are left out of the
+    /// ranking (0: every candidate is re-ranked).
+    pub rerank_stop_inliers: usize,
 }
+
+/// Candidates re-ranked at a time when `rerank_stop_inliers` is set.
+pub const RERANK_BATCH: usize = 20;
 
 impl Default for PlacesConfig {
     fn default() -> Self {
@@ -64,6 +76,8 @@ impl Default for PlacesConfig {
             min_overlap: 0.2,
             members_scored: 2,
             verify_samples: 200,
+            verify_signatures: false,
+            rerank_stop_inliers: 25,
         }
     }
 }

@@ -434,20 +434,26 @@ impl Vocabulary {
     /// words among its last level's siblings whose centroid is within `ratio` times the nearest
     /// one's distance, `assign` words at most (multiple assignment, Jégou et al. 2010: a match
     /// that the tree puts one leaf over still counts).
-    pub fn embed_query(&self, set: &MatchSet, assign: usize, ratio: f32) -> (Vec<u32>, Vec<u64>) {
+    pub fn embed_query(&self, set: &MatchSet, assign: usize, ratio: f32) -> PhotoWords {
+        let single = |(words, signatures): (Vec<u32>, Vec<u64>)| PhotoWords {
+            owners: (0..words.len() as u32).collect(),
+            words,
+            signatures,
+        };
         let (MatchSet::Sift(v), Centroids::Sift(points, norms)) = (set, &self.centroids) else {
-            return self.embed(set);
+            return single(self.embed(set));
         };
         if assign <= 1 {
-            return self.embed(set);
+            return single(self.embed(set));
         }
-        let (mut words, mut signatures) = (Vec::new(), Vec::new());
+        let (mut words, mut signatures, mut owners) = (Vec::new(), Vec::new(), Vec::new());
         for i in 0..v.len() {
             let x = v.row(i);
             let (parent, nearest) = self.descend_sift(x, points, norms);
             let Some(parent) = parent else {
                 words.push(self.word_of[nearest]);
                 signatures.push(self.signature_sift(x, self.word_of[nearest]));
+                owners.push(i as u32);
                 continue;
             };
             // Squared distances to the parent's leaves, nearest (`nearest` itself) first.
@@ -465,9 +471,14 @@ impl Vocabulary {
                 }
                 words.push(self.word_of[c]);
                 signatures.push(self.signature_sift(x, self.word_of[c]));
+                owners.push(i as u32);
             }
         }
-        (words, signatures)
+        PhotoWords {
+            words,
+            signatures,
+            owners,
+        }
     }
 
     /// The signature of RootSIFT descriptor `x` in `word` (see [`Self::embed`]).
@@ -602,6 +613,8 @@ pub struct InvertedFile {
     starts: Vec<u32>,
     /// Per posting (a keyframe descriptor), grouped by word, by keyframe within a word.
     keyframe_of: Vec<u32>,
+    /// Per posting, the descriptor's position among its keyframe's.
+    feature_of: Vec<u32>,
     signature: Vec<u64>,
     /// Per keyframe, 1 / the length of its TF-IDF vector (0 for a keyframe without words).
     inverse_length: Vec<f32>,
@@ -656,11 +669,13 @@ impl InvertedFile {
         let total = starts[words] as usize;
         let mut fill = starts.clone();
         let (mut keyframe_of, mut signature) = (vec![0u32; total], vec![0u64; total]);
+        let mut feature_of = vec![0u32; total];
         // Keyframes in order, so that each word's postings are by keyframe.
         for (k, (w, s)) in keyframes.iter().enumerate() {
-            for (&word, &sig) in w.iter().zip(s) {
+            for (f, (&word, &sig)) in w.iter().zip(s).enumerate() {
                 let slot = &mut fill[word as usize];
                 keyframe_of[*slot as usize] = k as u32;
+                feature_of[*slot as usize] = f as u32;
                 signature[*slot as usize] = sig;
                 *slot += 1;
             }
@@ -676,43 +691,51 @@ impl InvertedFile {
             idf,
             starts,
             keyframe_of,
+            feature_of,
             signature,
             inverse_length,
         }
     }
 
-    /// For each of the photo's descriptors (`words`, `signatures`) and each keyframe that has
-    /// its word: `visit(word, keyframe, nearest, second)`, the Hamming distances from its
-    /// signature to the nearest and second nearest of the keyframe's descriptors of that word
-    /// (65 when there is none).
-    fn walk(&self, words: &[u32], signatures: &[u64], mut visit: impl FnMut(usize, u32, u32, u32)) {
-        for (&w, &sig) in words.iter().zip(signatures) {
+    /// For each of the photo's descriptors (`words`, `signatures`; the `i`-th entry) and each
+    /// keyframe that has its word: `visit(i, word, keyframe, nearest, second, feature)`, the
+    /// Hamming distances from its signature to the nearest and second nearest of the
+    /// keyframe's descriptors of that word (65 when there is none) and the nearest one's
+    /// position among the keyframe's descriptors.
+    fn walk(
+        &self,
+        words: &[u32],
+        signatures: &[u64],
+        mut visit: impl FnMut(usize, usize, u32, u32, u32, u32),
+    ) {
+        for (i, (&w, &sig)) in words.iter().zip(signatures).enumerate() {
             let w = w as usize;
             if w + 1 >= self.starts.len() {
                 continue;
             }
             let range = self.starts[w] as usize..self.starts[w + 1] as usize;
             // Postings are by keyframe: one visit per keyframe's run.
-            let (mut current, mut best, mut second) = (u32::MAX, 65u32, 65u32);
-            for (&k, &s) in self.keyframe_of[range.clone()]
+            let (mut current, mut best, mut second, mut feature) = (u32::MAX, 65u32, 65u32, 0u32);
+            for ((&k, &s), &f) in self.keyframe_of[range.clone()]
                 .iter()
-                .zip(&self.signature[range])
+                .zip(&self.signature[range.clone()])
+                .zip(&self.feature_of[range])
             {
                 if k != current {
                     if current != u32::MAX {
-                        visit(w, current, best, second);
+                        visit(i, w, current, best, second, feature);
                     }
                     (current, best, second) = (k, 65, 65);
                 }
                 let h = (sig ^ s).count_ones();
                 if h < best {
-                    (best, second) = (h, best);
+                    (best, second, feature) = (h, best, f);
                 } else if h < second {
                     second = h;
                 }
             }
             if current != u32::MAX {
-                visit(w, current, best, second);
+                visit(i, w, current, best, second, feature);
             }
         }
     }
@@ -735,7 +758,7 @@ impl InvertedFile {
                 }
             })
             .collect();
-        self.walk(words, signatures, |w, k, nearest, _| {
+        self.walk(words, signatures, |_, w, k, nearest, _, _| {
             scores[k as usize] += self.idf[w] * self.idf[w] * weights[nearest as usize];
         });
         for (s, inv) in scores.iter_mut().zip(&self.inverse_length) {
@@ -762,7 +785,7 @@ impl InvertedFile {
             slot[k] = i as u32;
         }
         let mut counts = vec![0u32; keyframes.len()];
-        self.walk(words, signatures, |_, k, nearest, second| {
+        self.walk(words, signatures, |_, _, k, nearest, second, _| {
             let at = slot[k as usize];
             if at != u32::MAX && nearest <= bits && second >= nearest + margin {
                 counts[at as usize] += 1;
@@ -771,10 +794,49 @@ impl InvertedFile {
         counts
     }
 
+    /// Per keyframe of `keyframes` (positions, any order): the agreements that
+    /// [`Self::distinct_agreements`] counts, as matches `(photo descriptor, keyframe
+    /// descriptor, bits)`: `owners[i]` is the photo descriptor of entry `i` of `words` and
+    /// `signatures`. One per photo descriptor (its nearest in bits, over its words) and one per
+    /// keyframe descriptor (its nearest photo descriptor), by photo descriptor. Matching a
+    /// photo with a keyframe through the inverted file costs one pass over the postings of the
+    /// photo's words for all candidates at once, against a descriptor matching per candidate.
+    pub fn signature_matches(
+        &self,
+        photo: &PhotoWords,
+        keyframes: &[usize],
+        bits: u32,
+        margin: u32,
+    ) -> Vec<Vec<(u32, u32, u32)>> {
+        let mut slot = vec![u32::MAX; self.inverse_length.len()];
+        for (i, &k) in keyframes.iter().enumerate() {
+            slot[k] = i as u32;
+        }
+        let mut found: Vec<Vec<(u32, u32, u32)>> = vec![Vec::new(); keyframes.len()];
+        self.walk(
+            &photo.words,
+            &photo.signatures,
+            |i, _, k, nearest, second, feature| {
+                let at = slot[k as usize];
+                if at != u32::MAX && nearest <= bits && second >= nearest + margin {
+                    found[at as usize].push((photo.owners[i], feature, nearest));
+                }
+            },
+        );
+        for matches in &mut found {
+            // The nearest per keyframe descriptor, then per photo descriptor.
+            matches.sort_unstable_by_key(|&(q, f, h)| (f, h, q));
+            matches.dedup_by_key(|m| m.1);
+            matches.sort_unstable_by_key(|&(q, f, h)| (q, h, f));
+            matches.dedup_by_key(|m| m.0);
+        }
+        found
+    }
+
     /// About how many bytes it holds.
     pub fn approx_bytes(&self) -> usize {
         (self.idf.len() + self.starts.len() + self.inverse_length.len()) * 4
-            + self.keyframe_of.len() * 12
+            + self.keyframe_of.len() * 16
     }
 }
 
@@ -783,6 +845,8 @@ impl InvertedFile {
 pub struct PhotoWords {
     pub words: Vec<u32>,
     pub signatures: Vec<u64>,
+    /// Per entry, the photo descriptor it is of (a descriptor can have several words).
+    pub owners: Vec<u32>,
 }
 
 /// A vocabulary and the inverted file of a keyframe set.
@@ -806,10 +870,8 @@ impl PlaceIndex {
     /// The photo's descriptors as the inverted file reads them: their words (up to
     /// [`QUERY_ASSIGNMENTS`] each) and signatures ([`Vocabulary::embed_query`]).
     pub fn embed(&self, photo: &MatchSet) -> PhotoWords {
-        let (words, signatures) =
-            self.vocabulary
-                .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO);
-        PhotoWords { words, signatures }
+        self.vocabulary
+            .embed_query(photo, QUERY_ASSIGNMENTS, QUERY_ASSIGNMENT_RATIO)
     }
 
     /// Every keyframe's score for the photo (see [`InvertedFile::scores`]).
@@ -832,6 +894,18 @@ impl PlaceIndex {
     ) -> Vec<u32> {
         self.inverted
             .distinct_agreements(&photo.words, &photo.signatures, keyframes, bits, margin)
+    }
+
+    /// [`InvertedFile::signature_matches`] of the photo with `keyframes`.
+    pub fn signature_matches(
+        &self,
+        photo: &PhotoWords,
+        keyframes: &[usize],
+        bits: u32,
+        margin: u32,
+    ) -> Vec<Vec<(u32, u32, u32)>> {
+        self.inverted
+            .signature_matches(photo, keyframes, bits, margin)
     }
 
     pub fn approx_bytes(&self) -> usize {
@@ -985,6 +1059,32 @@ mod tests {
         );
         assert!(counts[2] > 200 && counts[2] > counts[0], "{counts:?}");
         assert!(counts[1] * 10 < counts[2], "{counts:?}");
+        // The same agreements as matches: one per photo descriptor and per keyframe
+        // descriptor, and with the seen keyframe nearly all of them its own descriptor (the
+        // photo's i-th descriptor is keyframe a's i-th, varied).
+        let matches = index.signature_matches(
+            &index.embed(&photo),
+            &[b, 3, a],
+            DISTINCT_BITS,
+            DISTINCT_MARGIN,
+        );
+        for (m, &c) in matches.iter().zip(&counts) {
+            assert!(m.len() <= c as usize, "{} {c}", m.len());
+            let mut photo_side: Vec<u32> = m.iter().map(|x| x.0).collect();
+            let mut keyframe_side: Vec<u32> = m.iter().map(|x| x.1).collect();
+            photo_side.dedup();
+            keyframe_side.sort_unstable();
+            keyframe_side.dedup();
+            assert_eq!((photo_side.len(), keyframe_side.len()), (m.len(), m.len()));
+            assert!(m.iter().all(|&(_, _, bits)| bits <= DISTINCT_BITS));
+        }
+        let own = matches[2].iter().filter(|&&(q, f, _)| q == f).count();
+        assert!(
+            matches[2].len() > 200 && own * 100 >= 98 * matches[2].len(),
+            "{own} of {}",
+            matches[2].len()
+        );
+        assert!(matches[1].len() * 10 < matches[2].len());
     }
 
     /// One assignment is the keyframes' own ([`Vocabulary::embed`]); three give more words (at
@@ -995,11 +1095,18 @@ mod tests {
         let raw = sift_keyframes(&mut rng, 20, 300);
         let (sets, vocabulary) = sift_sets_and_vocabulary(&raw);
         let (single, single_signatures) = vocabulary.embed(&sets[2]);
-        assert_eq!(
-            vocabulary.embed_query(&sets[2], 1, 1.2),
-            (single.clone(), single_signatures)
+        let one = vocabulary.embed_query(&sets[2], 1, 1.2);
+        assert_eq!((&one.words, &one.signatures), (&single, &single_signatures));
+        assert_eq!(one.owners, (0..single.len() as u32).collect::<Vec<_>>());
+        let query = vocabulary.embed_query(&sets[2], 3, 1.2);
+        // Each descriptor's words follow one another, the nearest first.
+        assert!(
+            query
+                .owners
+                .windows(2)
+                .all(|w| w[1] == w[0] || w[1] == w[0] + 1)
         );
-        let (multi, _) = vocabulary.embed_query(&sets[2], 3, 1.2);
+        let multi = query.words;
         assert!(multi.len() > single.len() && multi.len() <= 3 * single.len());
         // The single assignment's words are a subsequence of the multiple one's.
         let mut own = single.iter().peekable();
