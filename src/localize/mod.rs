@@ -547,7 +547,10 @@ pub fn candidates<'a>(
 /// 45 deg first for 30-31 % of the Institute's and the Duplex's photos (plain TF-IDF: 5 and
 /// 25 %), re-ranked 56-83 % on three buildings. The re-ranking matches the photo's
 /// `places.rank_features` strongest features only (when it has more, their matches are not the
-/// place's: those use every feature).
+/// place's: those use every feature), in the vocabulary's order, 20 candidates at a time, until
+/// one has `places.rerank_stop_inliers` verified inliers; the candidates not reached are left
+/// out (25: the same answers on four buildings' photos at about half the stage's time,
+/// docs/benchmarks.md 0j).
 pub fn rank_places(
     index: &ProjectIndex,
     photo: &PhotoFeatures,
