@@ -302,7 +302,7 @@ pub struct LocalizeArgs {
 
     /// Place recognition: candidates are re-ranked 20 at a time, in the vocabulary's order,
     /// until one has this many verified inliers (0: all are re-ranked).
-    #[arg(long, env = "BIMLOC_PLACES_RERANK_STOP_INLIERS", default_value_t = 25)]
+    #[arg(long, env = "BIMLOC_PLACES_RERANK_STOP_INLIERS", default_value_t = 15)]
     pub places_rerank_stop_inliers: usize,
 
     /// Place recognition: places matched and solved at most, best first.

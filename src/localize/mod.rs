@@ -549,8 +549,8 @@ pub fn candidates<'a>(
 /// `places.rank_features` strongest features only (when it has more, their matches are not the
 /// place's: those use every feature), in the vocabulary's order, 20 candidates at a time, until
 /// one has `places.rerank_stop_inliers` verified inliers; the candidates not reached are left
-/// out (25: the same answers on four buildings' photos at about half the stage's time,
-/// docs/benchmarks.md 0j).
+/// out (15: the same answers on four buildings' photos, one more on one, at a third of the
+/// stage's time; docs/benchmarks.md 0j).
 pub fn rank_places(
     index: &ProjectIndex,
     photo: &PhotoFeatures,

@@ -77,7 +77,7 @@ impl Default for PlacesConfig {
             members_scored: 2,
             verify_samples: 200,
             verify_signatures: false,
-            rerank_stop_inliers: 25,
+            rerank_stop_inliers: 15,
         }
     }
 }
