@@ -634,7 +634,8 @@ fn rank_with_candidates<'a>(
     // vocabulary's order, `places::RERANK_BATCH` at a time, until one has
     // `places.rerank_stop_inliers` (0: all).
     let mut ranked: Vec<(usize, f32, f32, f32)> = Vec::with_capacity(shortlisted.len());
-    let batch = if config.places.rerank_stop_inliers > 0 {
+    let stop = config.places.rerank_stop_inliers;
+    let batch = if stop > 0 {
         places::RERANK_BATCH
     } else {
         shortlisted.len().max(1)
@@ -668,9 +669,10 @@ fn rank_with_candidates<'a>(
                 (k, verified, matches.len() as f32, scores[k])
             })
             .collect();
+        // Earlier batches had none at the stop: only this one's need looking at.
+        let confirmed = stop > 0 && checked.iter().any(|r| r.1 >= stop as f32);
         ranked.extend(checked);
-        let stop = config.places.rerank_stop_inliers;
-        if stop > 0 && ranked.iter().any(|r| r.1 >= stop as f32) {
+        if confirmed {
             break;
         }
     }

@@ -780,18 +780,39 @@ impl InvertedFile {
         bits: u32,
         margin: u32,
     ) -> Vec<u32> {
+        let mut counts = vec![0u32; keyframes.len()];
+        self.walk_distinct(words, signatures, keyframes, bits, margin, |at, _, _, _| {
+            counts[at] += 1;
+        });
+        counts
+    }
+
+    /// [`Self::walk`] over the keyframes of `keyframes` only, for the agreements that
+    /// [`Self::distinct_agreements`] counts: `visit(at, entry, feature, nearest)`, `at` the
+    /// keyframe's position in `keyframes`, `entry` the photo descriptor's in `words`.
+    fn walk_distinct(
+        &self,
+        words: &[u32],
+        signatures: &[u64],
+        keyframes: &[usize],
+        bits: u32,
+        margin: u32,
+        mut visit: impl FnMut(usize, usize, u32, u32),
+    ) {
         let mut slot = vec![u32::MAX; self.inverse_length.len()];
         for (i, &k) in keyframes.iter().enumerate() {
             slot[k] = i as u32;
         }
-        let mut counts = vec![0u32; keyframes.len()];
-        self.walk(words, signatures, |_, _, k, nearest, second, _| {
-            let at = slot[k as usize];
-            if at != u32::MAX && nearest <= bits && second >= nearest + margin {
-                counts[at as usize] += 1;
-            }
-        });
-        counts
+        self.walk(
+            words,
+            signatures,
+            |entry, _, k, nearest, second, feature| {
+                let at = slot[k as usize];
+                if at != u32::MAX && nearest <= bits && second >= nearest + margin {
+                    visit(at as usize, entry, feature, nearest);
+                }
+            },
+        );
     }
 
     /// Per keyframe of `keyframes` (positions, any order): the agreements that
@@ -808,19 +829,15 @@ impl InvertedFile {
         bits: u32,
         margin: u32,
     ) -> Vec<Vec<(u32, u32, u32)>> {
-        let mut slot = vec![u32::MAX; self.inverse_length.len()];
-        for (i, &k) in keyframes.iter().enumerate() {
-            slot[k] = i as u32;
-        }
         let mut found: Vec<Vec<(u32, u32, u32)>> = vec![Vec::new(); keyframes.len()];
-        self.walk(
+        self.walk_distinct(
             &photo.words,
             &photo.signatures,
-            |i, _, k, nearest, second, feature| {
-                let at = slot[k as usize];
-                if at != u32::MAX && nearest <= bits && second >= nearest + margin {
-                    found[at as usize].push((photo.owners[i], feature, nearest));
-                }
+            keyframes,
+            bits,
+            margin,
+            |at, entry, feature, nearest| {
+                found[at].push((photo.owners[entry], feature, nearest));
             },
         );
         for matches in &mut found {
