@@ -1121,7 +1121,12 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     })?;
     stages.insert(index.kind().as_str().into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
-    let features = PhotoFeatures::extract(&index, &photo, &config)?;
+    // The photo's description as the service makes it (natively at twice the keyframes'
+    // focal length where the photo has those pixels, else the resampled image's above).
+    let (times, features) = timed(repeat, || {
+        Ok(PhotoFeatures::extract(&index, &photo, &config)?)
+    })?;
+    stages.insert("photo_features".into(), stats(&times));
     let (times, full) = timed(repeat, || {
         Ok(
             PhotoFeatures::extract_full_resolution(&index, &photo, &features, &config)
@@ -1186,6 +1191,45 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     Ok(report)
 }
 
+/// The photo's SIFT description alone, repeated: natively at the photo's own pixels (what the
+/// service does for a photo with twice the keyframes' focal length) and by OpenCV on the photo
+/// halved (what the peer does), with as many features as each keeps. For profiling the stage
+/// (`perf record ... bench features PHOTO`) without an import in the samples.
+fn features(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let started_on = machine();
+    let path = args
+        .get(1)
+        .ok_or_else(|| anyhow::anyhow!("features PHOTO [--repeat N] [--only native|opencv]"))?;
+    let repeat = arg(args, "--repeat", 50).max(1);
+    let only = arg_str(args, "--only");
+    let gray = vision::to_gray(&image::open(path)?.to_rgb8());
+    let (w, h) = gray.dimensions();
+    let half = image::imageops::resize(&gray, w / 2, h / 2, image::imageops::FilterType::Triangle);
+    let mut config = vision::SiftConfig::default();
+    let mut stages = serde_json::Map::new();
+    if only != Some("opencv") {
+        config.max_features = arg(args, "--native-features", 1125);
+        let (times, f) = timed(repeat, || Ok(vision::extract_sift_native(&gray, &config)?))?;
+        stages.insert(
+            "native".into(),
+            json!({"ms": stats(&times), "features": f.len(), "image": [w, h]}),
+        );
+    }
+    if only != Some("native") {
+        config.max_features = arg(args, "--opencv-features", 2000);
+        let (times, f) = timed(repeat, || Ok(vision::extract_sift(&half, &config)?))?;
+        stages.insert(
+            "opencv_halved".into(),
+            json!({"ms": stats(&times), "features": f.len(), "image": [w / 2, h / 2]}),
+        );
+    }
+    Ok(
+        json!({"benchmark": "features", "photo": path, "repeat": repeat,
+              "rayon_threads": rayon::current_num_threads(),
+              "machine_at_start": started_on, "machine_at_end": machine(), "stages": stages}),
+    )
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -1196,6 +1240,7 @@ async fn main() -> anyhow::Result<()> {
         Some("correspondences") => correspondences(&args).await?,
         Some("floor") => floor(&args).await?,
         Some("places") => places(&args).await?,
+        Some("features") => features(&args)?,
         Some("import") => {
             let dataset = PathBuf::from(
                 args.get(1)
@@ -1208,7 +1253,7 @@ async fn main() -> anyhow::Result<()> {
                    "threads": threads, "import_keyframes_per_s": {"median": percentile(&mut rates, 0.5), "runs": rates}})
         }
         _ => anyhow::bail!(
-            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D] | bench correspondences (KEYFRAMES QUERIES | --synthetic) --out FILE | bench floor (KEYFRAMES QUERIES | --synthetic) [--model FILE] [--out FILE] | bench places KEYFRAMES QUERIES"
+            "usage: bench synthetic [--frames N] [--queries N] [--threads N] | bench import DIR [--threads N] [--repeat N] | bench queries KEYFRAMES QUERIES [--prior-m M] [--prior-deg D] | bench correspondences (KEYFRAMES QUERIES | --synthetic) --out FILE | bench floor (KEYFRAMES QUERIES | --synthetic) [--model FILE] [--out FILE] | bench places KEYFRAMES QUERIES | bench features PHOTO [--repeat N] [--only native|opencv]"
         ),
     };
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -194,7 +194,7 @@ fn descriptor_rows<const N: usize>(
 
 /// Keeps at most `max_features` keypoints, an equal share per cell of a `cols x rows` grid by
 /// response, handing the share of sparse cells to the others: their indices in `detected`.
-fn spread_over_grid(
+pub(super) fn spread_over_grid(
     detected: &Vector<KeyPoint>,
     width: u32,
     height: u32,

@@ -15,10 +15,13 @@
 //! 16 bits, OpenCV's fixed-point scale since 4.7; see [`FIXPT_SCALE`]), differences of Gaussians, extrema over 26
 //! neighbours, a quadratic fit for the sub-pixel position and scale (at most 5 steps), the
 //! contrast and edge tests, and one keypoint per peak of a 36-bin orientation histogram within
-//! 80 % of its highest. Descriptors are left to OpenCV's `compute`, which builds its pyramid from
-//! the keypoints' octaves (0 and up here: no doubling), so they are computed exactly as the
-//! keyframes' are. [`detect`] with `upsample` reproduces OpenCV's own detection (tested against
-//! it), which is what makes the native mode trustworthy.
+//! 80 % of its highest. Descriptors are computed here too, from the same scale space, as
+//! OpenCV 4.6's `compute` computes them for keypoints of those octaves and layers (the keyframes'
+//! descriptors are OpenCV's: tested equal but for the 16-bit rounding). OpenCV's `compute` would
+//! build the whole pyramid again (it was half of this stage's time). [`detect`] with `upsample`
+//! reproduces OpenCV's own detection (tested against it), which is what makes the native mode
+//! trustworthy. Both sample precomputed gradient maps, with the polynomial atan2 that OpenCV's
+//! SIFT uses ([`fast_atan2_deg`]).
 
 use image::GrayImage;
 use nalgebra::{Matrix3, Vector3};
@@ -29,8 +32,8 @@ use opencv::prelude::*;
 use rayon::prelude::*;
 
 use super::VisionError;
-use super::features::{Descriptors, FeatureKind, Features};
-use super::orb::spread_describe;
+use super::features::{Descriptors, FeatureKind, Features, Keypoint};
+use super::orb::spread_over_grid;
 use super::sift::{SiftConfig, gray_mat};
 
 /// Blur the input image is assumed to have (pixels).
@@ -50,14 +53,56 @@ const ORI_PEAK_RATIO: f32 = 0.8;
 /// cost the same (docs/benchmarks.md, section 0i).
 const FIXPT_SCALE: f64 = 256.0;
 
-/// The Gaussian and difference-of-Gaussians pyramids of one image.
+/// The difference-of-Gaussians pyramid of one image, and the gradients of the Gaussian
+/// pyramid's layers that keypoints are found in (`octaves * (layers + 3)` Gaussian images are
+/// made, in 16 bits, and dropped once those are taken).
 struct ScaleSpace {
-    /// `octaves * (layers + 3)` images, `CV_16U`.
-    gauss: Vec<Mat>,
     /// `octaves * (layers + 2)` images, `CV_32F` (in [`FIXPT_SCALE`] units).
     dog: Vec<Mat>,
+    /// `octaves * layers`: the gradients of Gaussian layers 1 to `layers` of each octave, the
+    /// layers keypoints are found in (orientation histograms and descriptors sample them).
+    gradients: Vec<Gradients>,
     layers: usize,
     octaves: usize,
+}
+
+/// The gradient of a Gaussian image at each pixel inside its one-pixel border, by central
+/// differences as SIFT takes it (dx to the right, dy upwards): magnitude and angle in degrees
+/// in [0, 360) ([`fast_atan2_deg`]). Zero on the border, which no window samples.
+struct Gradients {
+    magnitude: Vec<f32>,
+    degrees: Vec<f32>,
+    cols: usize,
+    rows: usize,
+}
+
+impl Gradients {
+    fn of(img: &Plane<'_, u16>) -> Self {
+        let (cols, rows) = (img.cols, img.rows);
+        let mut magnitude = vec![0f32; cols * rows];
+        let mut degrees = vec![0f32; cols * rows];
+        if cols >= 3 && rows >= 3 {
+            for r in 1..rows - 1 {
+                let row = &img.data[r * cols..(r + 1) * cols];
+                let above = &img.data[(r - 1) * cols..r * cols];
+                let below = &img.data[(r + 1) * cols..(r + 2) * cols];
+                let mag = &mut magnitude[r * cols + 1..(r + 1) * cols - 1];
+                let deg = &mut degrees[r * cols + 1..(r + 1) * cols - 1];
+                for (k, (m, d)) in mag.iter_mut().zip(deg.iter_mut()).enumerate() {
+                    let dx = row[k + 2] as f32 - row[k] as f32;
+                    let dy = above[k + 1] as f32 - below[k + 1] as f32;
+                    *m = (dx * dx + dy * dy).sqrt();
+                    *d = fast_atan2_deg(dy, dx);
+                }
+            }
+        }
+        Self {
+            magnitude,
+            degrees,
+            cols,
+            rows,
+        }
+    }
 }
 
 impl ScaleSpace {
@@ -141,9 +186,17 @@ impl ScaleSpace {
                 Ok(dst)
             })
             .collect::<Result<Vec<Mat>, opencv::Error>>()?;
+        let gradients = (0..octaves * layers)
+            .into_par_iter()
+            .map(|a| {
+                Ok(Gradients::of(&Plane::of(
+                    &gauss[(a / layers) * per + a % layers + 1],
+                )?))
+            })
+            .collect::<Result<Vec<Gradients>, VisionError>>()?;
         Ok(Self {
-            gauss,
             dog,
+            gradients,
             layers,
             octaves,
         })
@@ -153,8 +206,14 @@ impl ScaleSpace {
         Plane::of(&self.dog[octave * (self.layers + 2) + layer])
     }
 
-    fn gauss_at(&self, octave: usize, layer: usize) -> Result<Plane<'_, u16>, VisionError> {
-        Plane::of(&self.gauss[octave * (self.layers + 3) + layer])
+    /// The gradients of Gaussian `layer` (1 to `layers`) of `octave`.
+    fn gradients_at(&self, octave: usize, layer: usize) -> Result<&Gradients, VisionError> {
+        if layer == 0 || layer > self.layers || octave >= self.octaves {
+            return Err(VisionError(format!(
+                "no gradients for octave {octave} layer {layer}"
+            )));
+        }
+        Ok(&self.gradients[octave * self.layers + layer - 1])
     }
 }
 
@@ -209,8 +268,21 @@ struct Detected {
 /// SIFT keypoints of the grey `image` as OpenCV's `SIFT::detect` finds them with `upsample`
 /// (its only mode), or from a scale space whose first octave is the image itself without it; in
 /// the image's pixels either way, unsorted, with duplicates.
+#[cfg(test)]
 fn detect(image: &Mat, config: &SiftConfig, upsample: bool) -> Result<Vec<Detected>, VisionError> {
-    let space = ScaleSpace::build(image, config, upsample)?;
+    detect_in(
+        &ScaleSpace::build(image, config, upsample)?,
+        config,
+        upsample,
+    )
+}
+
+/// [`detect`] in a scale space already built (with `upsample` as it was built).
+fn detect_in(
+    space: &ScaleSpace,
+    config: &SiftConfig,
+    upsample: bool,
+) -> Result<Vec<Detected>, VisionError> {
     let layers = space.layers;
     let threshold =
         (0.5 * config.contrast_threshold / layers as f64 * 255.0 * FIXPT_SCALE).floor() as f32;
@@ -240,11 +312,21 @@ fn detect(image: &Mat, config: &SiftConfig, upsample: bool) -> Result<Vec<Detect
             if curr.cols <= 2 * IMG_BORDER {
                 return Ok(out);
             }
+            let cols = curr.cols;
+            let (mut highest, mut lowest) = (vec![0f32; cols], vec![0f32; cols]);
             for r in start..end {
-                for c in IMG_BORDER..curr.cols - IMG_BORDER {
-                    let val = curr.at(r, c);
-                    if val.abs() > threshold && is_extremum(val, [&prev, &curr, &next], r, c) {
-                        refine_and_orient(&space, config, o, i, r, c, &mut out)?;
+                // The 3 x 3 x 3 neighbourhood's extremes: per column over the three rows of
+                // the three planes, then over three columns (branch-free, so vectorised). A
+                // pixel is an extremum when it is its neighbourhood's extreme (it is in it).
+                column_extremes([&prev, &curr, &next], r, &mut highest, &mut lowest);
+                let row = &curr.data[r * cols..(r + 1) * cols];
+                for c in IMG_BORDER..cols - IMG_BORDER {
+                    let val = row[c];
+                    let hi = highest[c - 1].max(highest[c]).max(highest[c + 1]);
+                    let lo = lowest[c - 1].min(lowest[c]).min(lowest[c + 1]);
+                    if (val > threshold && val >= hi) || (val < -threshold && val <= lo) {
+                        debug_assert!(is_extremum(val, [&prev, &curr, &next], r, c));
+                        refine_and_orient(space, config, o, i, r, c, &mut out)?;
                     }
                 }
             }
@@ -262,6 +344,32 @@ fn detect(image: &Mat, config: &SiftConfig, upsample: bool) -> Result<Vec<Detect
         }
     }
     Ok(keypoints)
+}
+
+/// The highest and lowest value of each column over rows r - 1 to r + 1 of the three
+/// `planes`.
+fn column_extremes(
+    planes: [&Plane<'_, f32>; 3],
+    r: usize,
+    highest: &mut [f32],
+    lowest: &mut [f32],
+) {
+    let cols = planes[1].cols;
+    let first = &planes[0].data[(r - 1) * cols..r * cols];
+    highest.copy_from_slice(first);
+    lowest.copy_from_slice(first);
+    for (k, plane) in planes.iter().enumerate() {
+        for rr in r - 1..=r + 1 {
+            if k == 0 && rr == r - 1 {
+                continue;
+            }
+            let row = &plane.data[rr * cols..(rr + 1) * cols];
+            for ((h, l), &v) in highest.iter_mut().zip(lowest.iter_mut()).zip(row) {
+                *h = if v > *h { v } else { *h };
+                *l = if v < *l { v } else { *l };
+            }
+        }
+    }
 }
 
 /// Whether `val` at (r, c) of the middle plane is at least (or, negative, at most) all of its
@@ -299,10 +407,10 @@ fn refine_and_orient(
         return Ok(());
     };
     let scale_in_octave = fit.size * 0.5 / (1 << octave) as f32;
-    let gauss = space.gauss_at(octave, fit.layer)?;
+    let gradients = space.gradients_at(octave, fit.layer)?;
     let radius = (ORI_RADIUS * scale_in_octave).round_ties_even() as i64;
     let hist = orientation_histogram(
-        &gauss,
+        gradients,
         fit.r as i64,
         fit.c as i64,
         radius,
@@ -472,9 +580,11 @@ fn fit_extremum(
 }
 
 /// The gradient orientation histogram (36 bins of 10 degrees, weighted by magnitude and a
-/// Gaussian of `sigma`) within `radius` of (r, c), smoothed with [1 4 6 4 1] / 16.
+/// Gaussian of `sigma`) within `radius` of (r, c), smoothed with [1 4 6 4 1] / 16. The
+/// Gaussian is separable (a row's weight times a column's), and the angle is [`fast_atan2_deg`],
+/// the polynomial OpenCV's SIFT uses here too.
 fn orientation_histogram(
-    img: &Plane<'_, u16>,
+    gradients: &Gradients,
     r: i64,
     c: i64,
     radius: i64,
@@ -483,33 +593,34 @@ fn orientation_histogram(
     let n = ORI_HIST_BINS;
     let mut raw = [0f32; ORI_HIST_BINS];
     let exp_scale = -1.0 / (2.0 * sigma * sigma);
-    let (rows, cols) = (img.rows as i64, img.cols as i64);
+    let (rows, cols) = (gradients.rows as i64, gradients.cols as i64);
+    let weights: Vec<f32> = (-radius..=radius)
+        .map(|d| ((d * d) as f32 * exp_scale).exp())
+        .collect();
+    // Columns inside the image's inner part (x in 1..cols-1), as one run per row.
+    let (x0, x1) = ((c - radius).max(1), (c + radius).min(cols - 2));
+    if x0 > x1 {
+        return raw;
+    }
+    let bins_per_degree = n as f32 / 360.0;
+    let wx = &weights[(x0 - c + radius) as usize..=(x1 - c + radius) as usize];
     for i in -radius..=radius {
         let y = r + i;
         if y <= 0 || y >= rows - 1 {
             continue;
         }
-        for j in -radius..=radius {
-            let x = c + j;
-            if x <= 0 || x >= cols - 1 {
-                continue;
+        let wy = weights[(i + radius) as usize];
+        let at = y as usize * gradients.cols;
+        let span = at + x0 as usize..=at + x1 as usize;
+        let (mag, deg) = (&gradients.magnitude[span.clone()], &gradients.degrees[span]);
+        for ((&m, &d), &w) in mag.iter().zip(deg).zip(wx) {
+            // Non-negative: rounding by truncation (a tie is the only difference from
+            // round-half-even, and the baseline x86-64 target has no rounding instruction).
+            let mut bin = (bins_per_degree * d + 0.5) as usize;
+            if bin >= n {
+                bin -= n;
             }
-            let (yu, xu) = (y as usize, x as usize);
-            let dx = img.at(yu, xu + 1) as f32 - img.at(yu, xu - 1) as f32;
-            let dy = img.at(yu - 1, xu) as f32 - img.at(yu + 1, xu) as f32;
-            let weight = (((i * i + j * j) as f32) * exp_scale).exp();
-            let mut degrees = dy.atan2(dx).to_degrees();
-            if degrees < 0.0 {
-                degrees += 360.0;
-            }
-            let mut bin = ((n as f32 / 360.0) * degrees).round_ties_even() as i64;
-            if bin >= n as i64 {
-                bin -= n as i64;
-            }
-            if bin < 0 {
-                bin += n as i64;
-            }
-            raw[bin as usize] += weight * (dx * dx + dy * dy).sqrt();
+            raw[bin] += wy * w * m;
         }
     }
     let mut hist = [0f32; ORI_HIST_BINS];
@@ -520,6 +631,207 @@ fn orientation_histogram(
             + at(0) * (6.0 / 16.0);
     }
     hist
+}
+
+/// atan2(y, x) in degrees, in [0, 360), within about 0.01 degrees: the odd minimax polynomial
+/// of degree 7 for atan on [0, 1] (the coefficients OpenCV's `fastAtan2` uses, so orientations
+/// here and in the keyframes' OpenCV descriptions agree), folded to the other octants.
+#[inline]
+fn fast_atan2_deg(y: f32, x: f32) -> f32 {
+    const P1: f32 = 0.999_787_84 * (180.0 / std::f32::consts::PI);
+    const P3: f32 = -0.325_808_4 * (180.0 / std::f32::consts::PI);
+    const P5: f32 = 0.155_578_65 * (180.0 / std::f32::consts::PI);
+    const P7: f32 = -0.044_326_556 * (180.0 / std::f32::consts::PI);
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den) = if ax >= ay { (ay, ax) } else { (ax, ay) };
+    let t = num / (den + f64::EPSILON as f32);
+    let t2 = t * t;
+    let mut a = (((P7 * t2 + P5) * t2 + P3) * t2 + P1) * t;
+    if ax < ay {
+        a = 90.0 - a;
+    }
+    if x < 0.0 {
+        a = 180.0 - a;
+    }
+    if y < 0.0 {
+        a = 360.0 - a;
+    }
+    a
+}
+
+/// Descriptor layout (Lowe 2004, as OpenCV lays it out): a 4 x 4 grid of 8-bin orientation
+/// histograms over a window of 3 keypoint scales per cell, entries clipped at 0.2 of the
+/// norm, scaled by 512 to bytes.
+const DESCR_WIDTH: usize = 4;
+const DESCR_BINS: usize = 8;
+const DESCR_SCL_FCTR: f32 = 3.0;
+const DESCR_MAG_THR: f32 = 0.2;
+const INT_DESCR_FCTR: f32 = 512.0;
+
+/// The SIFT descriptor of `kp` from the Gaussian image of its octave and layer in `space`,
+/// computed as OpenCV 4.6's `SIFT::compute` computes it for a keypoint of that octave and layer
+/// (same window, rotation, Gaussian weight, trilinear interpolation into the 4 x 4 x 8 bins,
+/// clipping and scaling), so that it matches the keyframes' descriptors, which OpenCV made.
+/// The only difference is the pyramid's 16-bit fixed point (see [`FIXPT_SCALE`]).
+fn describe(space: &ScaleSpace, kp: &Detected) -> Result<[u8; 128], VisionError> {
+    let (d, n) = (DESCR_WIDTH, DESCR_BINS);
+    let octave = (kp.octave & 255) as i8;
+    let layer = ((kp.octave >> 8) & 255) as usize;
+    if octave < 0 || octave as usize >= space.octaves || layer > space.layers + 2 {
+        return Err(VisionError(format!(
+            "keypoint octave {octave} layer {layer} outside the scale space"
+        )));
+    }
+    let img = space.gradients_at(octave as usize, layer)?;
+    let scale = 1.0 / (1u32 << octave) as f32;
+    let (ptx, pty) = (kp.x * scale, kp.y * scale);
+    let scl = kp.size * scale * 0.5;
+    let mut ori = 360.0 - kp.angle;
+    if (ori - 360.0).abs() < f32::EPSILON {
+        ori = 0.0;
+    }
+    let (px, py) = (ptx.round_ties_even() as i64, pty.round_ties_even() as i64);
+    let (sin_t, cos_t) = ori.to_radians().sin_cos();
+    let bins_per_degree = n as f32 / 360.0;
+    let exp_scale = -1.0 / (d as f32 * d as f32 * 0.5);
+    let hist_width = DESCR_SCL_FCTR * scl;
+    let (rows, cols) = (img.rows as i64, img.cols as i64);
+    let diagonal = ((cols * cols + rows * rows) as f64).sqrt() as i64;
+    let radius =
+        ((hist_width * std::f32::consts::SQRT_2 * (d as f32 + 1.0) * 0.5).round_ties_even() as i64)
+            .min(diagonal);
+    let (cos_t, sin_t) = (cos_t / hist_width, sin_t / hist_width);
+    let half = (d / 2) as f32 - 0.5;
+    // The Gaussian of the rotated offset is that of the offset (a rotation keeps its length),
+    // and separable: exp(a (i^2 + j^2)) = exp(a i^2) exp(a j^2).
+    let a = exp_scale / (hist_width * hist_width);
+    let weights: Vec<f32> = (-radius..=radius)
+        .map(|t| ((t * t) as f32 * a).exp())
+        .collect();
+    // (d + 2) x (d + 2) cells of n + 2 bins: room for the interpolation's spill on every side.
+    let mut hist = [0f32; (DESCR_WIDTH + 2) * (DESCR_WIDTH + 2) * (DESCR_BINS + 2)];
+    let (row_stride, cell) = ((d + 2) * (n + 2), n + 2);
+    for i in -radius..=radius {
+        let r = py + i;
+        if r <= 0 || r >= rows - 1 {
+            continue;
+        }
+        let fi = i as f32;
+        // The columns whose rotated offset falls in the grid: both bins are linear in the
+        // column offset, so the row's samples form one run (one sample of slack each side;
+        // the test below decides).
+        let (lo_r, hi_r) = linear_run(sin_t, fi * cos_t + half, d as f32);
+        let (lo_c, hi_c) = linear_run(cos_t, -fi * sin_t + half, d as f32);
+        let (lo, hi) = (lo_r.max(lo_c), hi_r.min(hi_c));
+        if lo > hi {
+            continue;
+        }
+        let x0 = (px - radius).max(1).max(px + lo.ceil() as i64 - 1);
+        let x1 = (px + radius).min(cols - 2).min(px + hi.floor() as i64 + 1);
+        if x0 > x1 {
+            continue;
+        }
+        let wi = weights[(i + radius) as usize];
+        let at = r as usize * img.cols;
+        let span = at + x0 as usize..=at + x1 as usize;
+        let (mags, degs) = (&img.magnitude[span.clone()], &img.degrees[span]);
+        let wj = &weights[(x0 - px + radius) as usize..=(x1 - px + radius) as usize];
+        for (k, ((&m, &deg), &w)) in mags.iter().zip(degs).zip(wj).enumerate() {
+            let fj = (x0 - px) as f32 + k as f32;
+            let c_rot = fj * cos_t - fi * sin_t;
+            let r_rot = fj * sin_t + fi * cos_t;
+            let rbin = r_rot + half;
+            let cbin = c_rot + half;
+            if !(rbin > -1.0 && rbin < d as f32 && cbin > -1.0 && cbin < d as f32) {
+                continue;
+            }
+            let mag = m * wi * w;
+            let obin = (deg - ori) * bins_per_degree;
+            let (r0, c0, mut o0) = (floor(rbin), floor(cbin), floor(obin));
+            let (rf, cf, of) = (rbin - r0 as f32, cbin - c0 as f32, obin - o0 as f32);
+            if o0 < 0 {
+                o0 += n as i64;
+            }
+            if o0 >= n as i64 {
+                o0 -= n as i64;
+            }
+            let v_r1 = mag * rf;
+            let v_r0 = mag - v_r1;
+            let v_rc11 = v_r1 * cf;
+            let v_rc10 = v_r1 - v_rc11;
+            let v_rc01 = v_r0 * cf;
+            let v_rc00 = v_r0 - v_rc01;
+            let idx = ((r0 + 1) as usize * (d + 2) + (c0 + 1) as usize) * cell + o0 as usize;
+            for (base, v) in [
+                (idx, v_rc00),
+                (idx + cell, v_rc01),
+                (idx + row_stride, v_rc10),
+                (idx + row_stride + cell, v_rc11),
+            ] {
+                let v1 = v * of;
+                hist[base] += v - v1;
+                hist[base + 1] += v1;
+            }
+        }
+    }
+    // The orientation bins are circular: bins n and n + 1 are 0 and 1.
+    let mut raw = [0f32; 128];
+    for i in 0..d {
+        for j in 0..d {
+            let idx = ((i + 1) * (d + 2) + (j + 1)) * cell;
+            hist[idx] += hist[idx + n];
+            hist[idx + 1] += hist[idx + n + 1];
+            raw[(i * d + j) * n..(i * d + j + 1) * n].copy_from_slice(&hist[idx..idx + n]);
+        }
+    }
+    let norm = raw.iter().map(|v| v * v).sum::<f32>().sqrt();
+    let threshold = norm * DESCR_MAG_THR;
+    let mut clipped_sq = 0.0;
+    for v in &mut raw {
+        *v = v.min(threshold);
+        clipped_sq += *v * *v;
+    }
+    let factor = INT_DESCR_FCTR / clipped_sq.sqrt().max(f32::EPSILON);
+    let mut out = [0u8; 128];
+    for (o, v) in out.iter_mut().zip(&raw) {
+        *o = (v * factor).round_ties_even().clamp(0.0, 255.0) as u8;
+    }
+    Ok(out)
+}
+
+/// The floor of `x` (|x| < 2^23), without the libm call that `f32::floor` is on the baseline
+/// x86-64 target. (Truncating `x + 1` and subtracting 1 is not it: the sum rounds up to the
+/// next integer for `x` just below one.)
+#[inline]
+fn floor(x: f32) -> i64 {
+    let t = x as i64;
+    t - ((t as f32) > x) as i64
+}
+
+/// The interval of t with -1 < slope * t + offset < width (t in -1e6..1e6 when `slope` is 0
+/// and the offset inside; empty, low above high, when it is outside).
+fn linear_run(slope: f32, offset: f32, width: f32) -> (f32, f32) {
+    if slope.abs() < 1e-12 {
+        return if offset > -1.0 && offset < width {
+            (-1e6, 1e6)
+        } else {
+            (1.0, -1.0)
+        };
+    }
+    let (a, b) = ((-1.0 - offset) / slope, (width - offset) / slope);
+    (a.min(b), a.max(b))
+}
+
+fn from_cv(kp: &KeyPoint) -> Detected {
+    let pt = kp.pt();
+    Detected {
+        x: pt.x,
+        y: pt.y,
+        size: kp.size(),
+        angle: kp.angle(),
+        response: kp.response(),
+        octave: kp.octave(),
+    }
 }
 
 fn to_cv(keypoints: &[Detected]) -> Result<Vector<KeyPoint>, VisionError> {
@@ -542,17 +854,27 @@ pub fn extract_sift_native(gray: &GrayImage, config: &SiftConfig) -> Result<Feat
         return Ok(Features::empty(FeatureKind::Sift));
     }
     let image = gray_mat(gray)?;
-    let mut detected = to_cv(&detect(&image, config, false)?)?;
+    let space = ScaleSpace::build(&image, config, false)?;
+    let mut detected = to_cv(&detect_in(&space, config, false)?)?;
     KeyPointsFilter::remove_duplicated_sorted(&mut detected)?;
-    let (keypoints, descriptors) = spread_describe::<128>(
-        &mut config.opencv()?,
-        &image,
+    let kept = spread_over_grid(
         &detected,
+        width,
+        height,
         config.max_features,
         (config.grid_cols, config.grid_rows),
-    )?;
+    );
+    let kept: Vec<KeyPoint> = kept
+        .iter()
+        .map(|&i| detected.get(i))
+        .collect::<Result<_, _>>()?;
+    let described: Vec<Detected> = kept.iter().map(from_cv).collect();
+    let descriptors = described
+        .par_iter()
+        .map(|kp| describe(&space, kp))
+        .collect::<Result<Vec<_>, VisionError>>()?;
     Ok(Features {
-        keypoints,
+        keypoints: kept.iter().map(Keypoint::from_cv).collect(),
         descriptors: Descriptors::Sift(descriptors),
     })
 }
@@ -629,6 +951,133 @@ mod tests {
             "{found} of OpenCV's {} found, {ours_found} of ours {} in OpenCV's",
             theirs.len(),
             ours.len()
+        );
+    }
+
+    #[test]
+    fn floor_is_the_floor_next_to_integers() {
+        for x in [
+            3.999_999_8f32,
+            -0.999_999_94,
+            -1e-8,
+            0.0,
+            -0.0,
+            7.999_999_5,
+            -7.999_999_5,
+            2.5,
+            -2.5,
+        ] {
+            assert_eq!(floor(x), x.floor() as i64, "{x}");
+        }
+    }
+
+    /// The row scan's extremes find the pixels the direct 26-neighbour test finds, plateaus
+    /// (ties) included, on seeded planes quantised to a few levels.
+    #[test]
+    fn extrema_scan_agrees_with_the_direct_test() {
+        let (cols, rows) = (37, 23);
+        let mut state = 99u64;
+        let mut planes_data: Vec<Vec<f32>> = Vec::new();
+        for _ in 0..3 {
+            planes_data.push(
+                (0..cols * rows)
+                    .map(|_| {
+                        state = state
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        ((state >> 60) as f32) - 7.5
+                    })
+                    .collect(),
+            );
+        }
+        let planes: Vec<Plane<'_, f32>> = planes_data
+            .iter()
+            .map(|data| Plane { data, cols, rows })
+            .collect();
+        let (mut highest, mut lowest) = (vec![0f32; cols], vec![0f32; cols]);
+        let (mut direct, mut scanned) = (0, 0);
+        for r in 1..rows - 1 {
+            column_extremes(
+                [&planes[0], &planes[1], &planes[2]],
+                r,
+                &mut highest,
+                &mut lowest,
+            );
+            for c in 1..cols - 1 {
+                let val = planes[1].at(r, c);
+                let hi = highest[c - 1].max(highest[c]).max(highest[c + 1]);
+                let lo = lowest[c - 1].min(lowest[c]).min(lowest[c + 1]);
+                let scan = (val > 0.4 && val >= hi) || (val < -0.4 && val <= lo);
+                let test =
+                    val.abs() > 0.4 && is_extremum(val, [&planes[0], &planes[1], &planes[2]], r, c);
+                assert_eq!(scan, test, "at ({r}, {c})");
+                direct += test as usize;
+                scanned += scan as usize;
+            }
+        }
+        assert!(direct > 5 && direct == scanned, "{direct} extrema");
+    }
+
+    /// The descriptors computed here from the detection's scale space are OpenCV's `compute`
+    /// on the same keypoints (the keyframes' descriptors are OpenCV's): each one's nearest
+    /// OpenCV descriptor is its own, and they differ by the 16-bit pyramid's rounding only.
+    #[test]
+    fn descriptors_are_opencvs_on_the_same_keypoints() {
+        let gray = textured(480, 360, 5);
+        let config = SiftConfig::default();
+        let image = gray_mat(&gray).unwrap();
+        let space = ScaleSpace::build(&image, &config, false).unwrap();
+        let mut keypoints = to_cv(&detect_in(&space, &config, false).unwrap()).unwrap();
+        KeyPointsFilter::remove_duplicated_sorted(&mut keypoints).unwrap();
+        assert!(keypoints.len() > 200, "{} keypoints", keypoints.len());
+        let ours: Vec<[u8; 128]> = keypoints
+            .iter()
+            .map(|kp| describe(&space, &from_cv(&kp)).unwrap())
+            .collect();
+        let mut given = keypoints.clone();
+        let mut descriptors = Mat::default();
+        config
+            .opencv()
+            .unwrap()
+            .compute(&image, &mut given, &mut descriptors)
+            .unwrap();
+        assert_eq!(given.len(), keypoints.len());
+        let theirs: Vec<&[u8]> = (0..given.len())
+            .map(|i| &descriptors.at_row::<u8>(i as i32).unwrap()[..128])
+            .collect();
+        let distance = |a: &[u8], b: &[u8]| {
+            a.iter()
+                .zip(b)
+                .map(|(&x, &y)| (x as f32 - y as f32).powi(2))
+                .sum::<f32>()
+                .sqrt()
+        };
+        let mut relative: Vec<f32> = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| distance(a, b) / distance(b, &[0u8; 128]))
+            .collect();
+        let own_nearest = ours
+            .iter()
+            .enumerate()
+            .filter(|(i, a)| {
+                let own = distance(&a[..], theirs[*i]);
+                theirs.iter().all(|b| distance(&a[..], b) >= own)
+            })
+            .count();
+        relative.sort_by(f32::total_cmp);
+        let (median, p95) = (
+            relative[relative.len() / 2],
+            relative[relative.len() * 95 / 100],
+        );
+        eprintln!(
+            "{} keypoints: relative difference median {median:.4}, 95th {p95:.4}, own nearest {own_nearest}",
+            ours.len()
+        );
+        assert!(median < 0.005 && p95 < 0.02, "median {median}, 95th {p95}");
+        assert!(
+            own_nearest as f64 >= 0.99 * ours.len() as f64,
+            "{own_nearest}"
         );
     }
 
