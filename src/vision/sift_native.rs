@@ -746,15 +746,18 @@ fn describe(space: &ScaleSpace, kp: &Detected) -> Result<[u8; 128], VisionError>
                 continue;
             }
             let mag = m * wi * w;
-            let obin = (deg - ori) * bins_per_degree;
-            let (r0, c0, mut o0) = (floor(rbin), floor(cbin), floor(obin));
+            // The angle relative to the keypoint's, in [0, 360] (a select, not a branch: the
+            // sign is a coin toss from sample to sample); bin n, at 360, is bin 0 once the
+            // histogram is folded below.
+            let relative = deg - ori;
+            let relative = relative + if relative < 0.0 { 360.0 } else { 0.0 };
+            let obin = relative * bins_per_degree;
+            let (r0, c0, o0) = (
+                floor_above_minus_one(rbin),
+                floor_above_minus_one(cbin),
+                obin as i32,
+            );
             let (rf, cf, of) = (rbin - r0 as f32, cbin - c0 as f32, obin - o0 as f32);
-            if o0 < 0 {
-                o0 += n as i64;
-            }
-            if o0 >= n as i64 {
-                o0 -= n as i64;
-            }
             let v_r1 = mag * rf;
             let v_r0 = mag - v_r1;
             let v_rc11 = v_r1 * cf;
@@ -799,13 +802,12 @@ fn describe(space: &ScaleSpace, kp: &Detected) -> Result<[u8; 128], VisionError>
     Ok(out)
 }
 
-/// The floor of `x` (|x| < 2^23), without the libm call that `f32::floor` is on the baseline
-/// x86-64 target. (Truncating `x + 1` and subtracting 1 is not it: the sum rounds up to the
-/// next integer for `x` just below one.)
+/// The floor of `x` for -1 < x < 2^31, without the libm call that `f32::floor` is on the
+/// baseline x86-64 target: truncation, less one in (-1, 0). (Truncating `x + 1` and subtracting
+/// 1 is not it: the sum rounds up to the next integer for `x` just below one.)
 #[inline]
-fn floor(x: f32) -> i64 {
-    let t = x as i64;
-    t - ((t as f32) > x) as i64
+fn floor_above_minus_one(x: f32) -> i32 {
+    x as i32 - (x < 0.0) as i32
 }
 
 /// The interval of t with -1 < slope * t + offset < width (t in -1e6..1e6 when `slope` is 0
@@ -963,11 +965,11 @@ mod tests {
             0.0,
             -0.0,
             7.999_999_5,
-            -7.999_999_5,
+            0.999_999_94,
             2.5,
-            -2.5,
+            -0.5,
         ] {
-            assert_eq!(floor(x), x.floor() as i64, "{x}");
+            assert_eq!(floor_above_minus_one(x), x.floor() as i32, "{x}");
         }
     }
 
