@@ -1208,7 +1208,8 @@ fn features(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let mut config = vision::SiftConfig::default();
     let mut stages = serde_json::Map::new();
     if only != Some("opencv") {
-        config.max_features = arg(args, "--native-features", 1125);
+        // As many as the service keeps (BIMLOC_* settings apply, as for the other benchmarks).
+        config.max_features = correspondences::native_max_features(&localize_config());
         let (times, f) = timed(repeat, || Ok(vision::extract_sift_native(&gray, &config)?))?;
         stages.insert(
             "native".into(),
@@ -1216,6 +1217,7 @@ fn features(args: &[String]) -> anyhow::Result<serde_json::Value> {
         );
     }
     if only != Some("native") {
+        // The peer's 2000.
         config.max_features = arg(args, "--opencv-features", 2000);
         let (times, f) = timed(repeat, || Ok(vision::extract_sift(&half, &config)?))?;
         stages.insert(

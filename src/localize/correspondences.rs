@@ -134,9 +134,7 @@ impl PhotoFeatures {
     ) -> Result<Self, vision::VisionError> {
         let (gray, intrinsics, actual) = gray_at(photo, scale);
         let mut sift = index.feature_config.sift;
-        sift.max_features = (config.max_features as f64
-            * config.guided.full_resolution_scale.max(1.0).powi(2))
-        .round() as usize;
+        sift.max_features = native_max_features(config);
         let mut features = vision::extract_sift_native(&gray, &sift)?;
         let shift = (0.25 * intrinsics.fx / index.median_fx) as f32;
         for keypoint in &mut features.keypoints {
@@ -224,6 +222,13 @@ pub fn resampled_gray(
     config: &LocalizeConfig,
 ) -> (image::GrayImage, Intrinsics, f64) {
     gray_at(photo, resample_scale(index, photo, config))
+}
+
+/// The features a natively described photo keeps: as many as guided re-matching at the photo's
+/// own resolution takes (`guided.full_resolution_scale` squared times `max_features`).
+pub fn native_max_features(config: &LocalizeConfig) -> usize {
+    (config.max_features as f64 * config.guided.full_resolution_scale.max(1.0).powi(2)).round()
+        as usize
 }
 
 /// A SIFT photo is described natively ([`native_scale`]) from this many times the keyframes'

@@ -20,8 +20,8 @@
 //! descriptors are OpenCV's: tested equal but for the 16-bit rounding). OpenCV's `compute` would
 //! build the whole pyramid again (it was half of this stage's time). [`detect`] with `upsample`
 //! reproduces OpenCV's own detection (tested against it), which is what makes the native mode
-//! trustworthy. Both sample precomputed gradient maps, with the polynomial atan2 that OpenCV's
-//! SIFT uses ([`fast_atan2_deg`]).
+//! trustworthy. Orientation histograms and descriptors sample gradient maps computed once per
+//! layer, with the polynomial atan2 that OpenCV's SIFT uses ([`fast_atan2_deg`]).
 
 use image::GrayImage;
 use nalgebra::{Matrix3, Vector3};
@@ -320,11 +320,13 @@ fn detect_in(
                 // pixel is an extremum when it is its neighbourhood's extreme (it is in it).
                 column_extremes([&prev, &curr, &next], r, &mut highest, &mut lowest);
                 let row = &curr.data[r * cols..(r + 1) * cols];
-                for c in IMG_BORDER..cols - IMG_BORDER {
-                    let val = row[c];
-                    let hi = highest[c - 1].max(highest[c]).max(highest[c + 1]);
-                    let lo = lowest[c - 1].min(lowest[c]).min(lowest[c + 1]);
-                    if (val > threshold && val >= hi) || (val < -threshold && val <= lo) {
+                for (c, &val) in row
+                    .iter()
+                    .enumerate()
+                    .take(cols - IMG_BORDER)
+                    .skip(IMG_BORDER)
+                {
+                    if is_neighbourhood_extreme(val, &highest, &lowest, c, threshold) {
                         debug_assert!(is_extremum(val, [&prev, &curr, &next], r, c));
                         refine_and_orient(space, config, o, i, r, c, &mut out)?;
                     }
@@ -370,6 +372,23 @@ fn column_extremes(
             }
         }
     }
+}
+
+/// Whether `val`, at column `c` of the row whose [`column_extremes`] are `highest` and
+/// `lowest`, is beyond `threshold` in magnitude and the highest (positive) or lowest (negative)
+/// value of its 3 x 3 x 3 neighbourhood, itself included: [`is_extremum`] from the row's
+/// extremes.
+#[inline]
+fn is_neighbourhood_extreme(
+    val: f32,
+    highest: &[f32],
+    lowest: &[f32],
+    c: usize,
+    threshold: f32,
+) -> bool {
+    let hi = highest[c - 1].max(highest[c]).max(highest[c + 1]);
+    let lo = lowest[c - 1].min(lowest[c]).min(lowest[c + 1]);
+    (val > threshold && val >= hi) || (val < -threshold && val <= lo)
 }
 
 /// Whether `val` at (r, c) of the middle plane is at least (or, negative, at most) all of its
@@ -677,9 +696,9 @@ fn describe(space: &ScaleSpace, kp: &Detected) -> Result<[u8; 128], VisionError>
     let (d, n) = (DESCR_WIDTH, DESCR_BINS);
     let octave = (kp.octave & 255) as i8;
     let layer = ((kp.octave >> 8) & 255) as usize;
-    if octave < 0 || octave as usize >= space.octaves || layer > space.layers + 2 {
+    if octave < 0 {
         return Err(VisionError(format!(
-            "keypoint octave {octave} layer {layer} outside the scale space"
+            "keypoint octave {octave} below the scale space's first"
         )));
     }
     let img = space.gradients_at(octave as usize, layer)?;
@@ -1007,9 +1026,7 @@ mod tests {
             );
             for c in 1..cols - 1 {
                 let val = planes[1].at(r, c);
-                let hi = highest[c - 1].max(highest[c]).max(highest[c + 1]);
-                let lo = lowest[c - 1].min(lowest[c]).min(lowest[c + 1]);
-                let scan = (val > 0.4 && val >= hi) || (val < -0.4 && val <= lo);
+                let scan = is_neighbourhood_extreme(val, &highest, &lowest, c, 0.4);
                 let test =
                     val.abs() > 0.4 && is_extremum(val, [&planes[0], &planes[1], &planes[2]], r, c);
                 assert_eq!(scan, test, "at ({r}, {c})");
