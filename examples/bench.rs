@@ -194,7 +194,7 @@ fn synthetic_queries(room: &BoxRoom, n: usize) -> anyhow::Result<Vec<SyntheticQu
             .write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(
                 &mut jpeg, 90,
             ))?;
-        let prior = bimloc::geometry::WorldFromCamera::new(
+        let prior = WorldFromCamera::new(
             truth.position() + nalgebra::Vector3::new(0.3, -0.3, 0.2),
             nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.05, -0.12) * truth.orientation(),
         );
@@ -394,8 +394,29 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
                                      "distance_m": kf.world_from_camera.distance_to(&frame.world_from_camera),
                                      "angle_deg": kf.world_from_camera.angle_to_deg(&frame.world_from_camera)}));
         }
+        // Guided matching at the true pose (what a perfect first pose would start from), and at
+        // the truth moved 1 m sideways (a control: matches a wrong pose gets by chance).
+        let candidates = localize::candidates(&index, &photo, &frame.world_from_camera, &config);
+        let guided_at = |pose: &WorldFromCamera| {
+            let c = localize::correspondences::guided(
+                &photo,
+                &candidates,
+                &pose.inverse(),
+                config.guided.radius_px,
+                &config,
+            );
+            c.len()
+        };
+        let moved = WorldFromCamera::new(
+            frame.world_from_camera.position()
+                + frame.world_from_camera.orientation()
+                    * bimloc::geometry::Vector3::new(1.0, 0.0, 0.0),
+            frame.world_from_camera.orientation(),
+        );
         rows.push(
-            json!({"query": frame.name, "features": features.len(), "keyframes": per_keyframe}),
+            json!({"query": frame.name, "features": features.len(), "keyframes": per_keyframe,
+                         "guided_at_truth": guided_at(&frame.world_from_camera),
+                         "guided_at_1m_off": guided_at(&moved)}),
         );
     }
     Ok(json!({"benchmark": "diagnose", "queries": rows}))
@@ -647,6 +668,16 @@ fn first_correspondences(
     }
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     Ok(one.install(|| correspondences::match_keyframes(photo, candidates, config)))
+}
+
+/// `candidates` as a new request sees them: a candidate keeps its prepared descriptors and its
+/// matches once computed (and clones share them), so a stage timed more than once on the same
+/// candidates times the cache after its first run.
+fn fresh<'a>(candidates: &[Candidate<'a>]) -> Vec<Candidate<'a>> {
+    candidates
+        .iter()
+        .map(|c| Candidate::new(c.keyframe, c.source))
+        .collect()
 }
 
 /// A pose as a row-major 4x4 matrix.
@@ -1134,16 +1165,19 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
         )
     })?;
     stages.insert("features_full_resolution".into(), stats(&times));
+    // Fresh candidates each run: the service prepares and matches them once per request.
     let (times, pooled) = timed(repeat, || {
-        first_correspondences(&features, &chosen, &config, true)
+        first_correspondences(&features, &fresh(&chosen), &config, true)
     })?;
     stages.insert("matching".into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
     let (times, _) = timed(repeat, || {
-        first_correspondences(&features, &chosen, &config, false)
+        first_correspondences(&features, &fresh(&chosen), &config, false)
     })?;
     stages.insert("matching_one_thread".into(), stats(&times));
-    // The solve stage: PnP, guided re-matching and the checks, as the service runs them.
+    // The solve stage: PnP, guided re-matching and the checks, as the service runs them (the
+    // first matching's candidates, whose descriptors it has prepared, as in the service; the
+    // keyframes guided re-matching adds are prepared in the first run only).
     let (times, solved) = timed(repeat, || {
         Ok(localize::solve::solve(
             &index,
@@ -1191,6 +1225,27 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     Ok(report)
 }
 
+/// FNV-1a over the keypoints' positions, sizes and angles and the descriptors' bytes: equal
+/// digests before and after a change to the description mean the same features, to the bit.
+fn features_digest(f: &vision::Features) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+        }
+    };
+    for k in &f.keypoints {
+        for v in [k.uv_in_image[0], k.uv_in_image[1], k.size, k.angle] {
+            eat(&v.to_le_bytes());
+        }
+    }
+    match &f.descriptors {
+        vision::Descriptors::Sift(d) => d.iter().for_each(|d| eat(d)),
+        vision::Descriptors::Orb(d) => d.iter().for_each(|d| eat(d)),
+    }
+    format!("{h:016x}")
+}
+
 /// The photo's SIFT description alone, repeated: natively at the photo's own pixels (what the
 /// service does for a photo with twice the keyframes' focal length) and by OpenCV on the photo
 /// halved (what the peer does), with as many features as each keeps. For profiling the stage
@@ -1213,7 +1268,8 @@ fn features(args: &[String]) -> anyhow::Result<serde_json::Value> {
         let (times, f) = timed(repeat, || Ok(vision::extract_sift_native(&gray, &config)?))?;
         stages.insert(
             "native".into(),
-            json!({"ms": stats(&times), "features": f.len(), "image": [w, h]}),
+            json!({"ms": stats(&times), "features": f.len(), "image": [w, h],
+                   "digest": features_digest(&f)}),
         );
     }
     if only != Some("native") {
