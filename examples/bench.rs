@@ -398,14 +398,14 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
         // the truth moved 1 m sideways (a control: matches a wrong pose gets by chance).
         let candidates = localize::candidates(&index, &photo, &frame.world_from_camera, &config);
         let guided_at = |pose: &WorldFromCamera| {
-            let c = localize::correspondences::guided(
+            localize::correspondences::guided(
                 &photo,
                 &candidates,
                 &pose.inverse(),
                 config.guided.radius_px,
                 &config,
-            );
-            c.len()
+            )
+            .len()
         };
         let moved = WorldFromCamera::new(
             frame.world_from_camera.position()
