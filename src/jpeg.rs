@@ -1,6 +1,6 @@
 //! JPEG completeness: the `image` crate decodes truncated or corrupt JPEGs leniently (the missing
 //! part filled grey, like a browser), which would localize, store and import broken photos.
-//! [`check_complete`] refuses them.
+//! [`decode_strict`] decodes them once, strictly, and refuses them.
 
 use zune_core::bytestream::ZCursor;
 use zune_core::colorspace::ColorSpace;
@@ -11,29 +11,80 @@ pub fn is_jpeg(bytes: &[u8]) -> bool {
     bytes.starts_with(&[0xFF, 0xD8, 0xFF])
 }
 
+/// A JPEG decoded strictly: its pixels and its EXIF block.
+pub struct Strict {
+    pub image: image::DynamicImage,
+    pub exif: Option<Vec<u8>>,
+}
+
+/// Why [`decode_strict`] refused a JPEG.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StrictError {
+    /// More than the pixel limit (not decoded).
+    TooLarge { width: u32, height: u32 },
+    /// Unreadable, truncated or corrupt: why, in words.
+    Invalid(String),
+}
+
 /// Decodes `bytes` strictly (premature end of data, bad Huffman codes and markers where none
-/// belong are errors, not grey) and drops the pixels: `Ok` for a complete JPEG, else why not.
-/// A JPEG of more than `max_pixels` is not decoded (`Ok`: the caller's own decode refuses it
-/// by its size). Costs about one decode of the luma plane; call it off the async threads.
-pub fn check_complete(bytes: &[u8], max_pixels: u64) -> Result<(), String> {
-    let options = DecoderOptions::default()
-        .set_strict_mode(true)
-        .jpeg_set_out_colorspace(ColorSpace::Luma)
-        .set_max_width(1 << 16)
-        .set_max_height(1 << 16);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
-    decoder
-        .decode_headers()
-        .map_err(|e| format!("the JPEG's header cannot be read: {e:?}"))?;
-    if let Some((w, h)) = decoder.dimensions()
-        && w as u64 * h as u64 > max_pixels
-    {
-        return Ok(());
+/// belong are errors, not grey), in the colours `image` would give (grey, grey with alpha,
+/// RGB or RGBA; other colour spaces as RGB). A JPEG of more than `max_pixels` is not decoded.
+/// CPU-heavy: call it off the async threads.
+pub fn decode_strict(bytes: &[u8], max_pixels: u64) -> Result<Strict, StrictError> {
+    let headers = |out: ColorSpace| {
+        let options = DecoderOptions::default()
+            .set_strict_mode(true)
+            .jpeg_set_out_colorspace(out)
+            .set_max_width(1 << 16)
+            .set_max_height(1 << 16);
+        let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+        decoder.decode_headers().map_err(|e| {
+            StrictError::Invalid(format!("the JPEG's header cannot be read: {e:?}"))
+        })?;
+        Ok::<_, StrictError>(decoder)
+    };
+    let probe = headers(ColorSpace::RGB)?;
+    let (width, height) = probe
+        .dimensions()
+        .map(|(w, h)| (w as u32, h as u32))
+        .ok_or_else(|| StrictError::Invalid("the JPEG has no frame header".into()))?;
+    if width == 0 || height == 0 {
+        return Err(StrictError::Invalid("the image has no pixels".into()));
     }
-    decoder
+    if width as u64 * height as u64 > max_pixels {
+        return Err(StrictError::TooLarge { width, height });
+    }
+    let out = match probe.input_colorspace() {
+        Some(c @ (ColorSpace::RGB | ColorSpace::RGBA | ColorSpace::Luma | ColorSpace::LumaA)) => c,
+        _ => ColorSpace::RGB,
+    };
+    let exif = probe.exif().cloned();
+    let mut decoder = if out == ColorSpace::RGB {
+        probe
+    } else {
+        headers(out)?
+    };
+    let pixels = decoder
         .decode()
-        .map(drop)
-        .map_err(|e| format!("the JPEG is truncated or corrupt: {e:?}"))
+        .map_err(|e| StrictError::Invalid(format!("the JPEG is truncated or corrupt: {e:?}")))?;
+    let short = || StrictError::Invalid("the JPEG decoded to fewer pixels than its size".into());
+    let image = match out {
+        ColorSpace::Luma => image::GrayImage::from_raw(width, height, pixels).map(Into::into),
+        ColorSpace::LumaA => image::GrayAlphaImage::from_raw(width, height, pixels).map(Into::into),
+        ColorSpace::RGBA => image::RgbaImage::from_raw(width, height, pixels).map(Into::into),
+        _ => image::RgbImage::from_raw(width, height, pixels).map(Into::into),
+    }
+    .ok_or_else(short)?;
+    Ok(Strict { image, exif })
+}
+
+/// [`decode_strict`]'s verdict in words, the pixels dropped (`Ok` for a JPEG over `max_pixels`,
+/// which the caller refuses by its size).
+pub fn check_complete(bytes: &[u8], max_pixels: u64) -> Result<(), String> {
+    match decode_strict(bytes, max_pixels) {
+        Ok(_) | Err(StrictError::TooLarge { .. }) => Ok(()),
+        Err(StrictError::Invalid(why)) => Err(why),
+    }
 }
 
 #[cfg(test)]

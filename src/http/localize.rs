@@ -231,11 +231,7 @@ pub async fn localize_and_store(
                         .map_err(|e| e.to_string())
                 }
             });
-            // `image` would decode a truncated JPEG with its missing part grey.
-            if crate::jpeg::is_jpeg(&image) {
-                crate::jpeg::check_complete(&image, max_pixels)
-                    .map_err(|m| ApiError::unprocessable("image_invalid", m))?;
-            }
+            // A truncated or corrupt JPEG is refused by the decode (`photo::decode`, strict).
             let request = Request {
                 image: &image,
                 intrinsics,

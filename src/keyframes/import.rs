@@ -521,14 +521,21 @@ fn process_frame(
             ));
         }
     };
-    if image_format == "jpeg" {
-        crate::jpeg::check_complete(&image, u64::MAX).map_err(|e| {
-            ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb)))
-        })?;
+    let invalid =
+        |e: String| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb)));
+    // A JPEG once and strictly: `image` alone would fill a truncated one with grey.
+    let rgb = if image_format == "jpeg" {
+        match crate::jpeg::decode_strict(&image, u64::MAX) {
+            Ok(strict) => strict.image,
+            Err(crate::jpeg::StrictError::Invalid(why)) => return Err(invalid(why)),
+            Err(crate::jpeg::StrictError::TooLarge { width, height }) => {
+                return Err(invalid(format!("{width}x{height} pixels, too many")));
+            }
+        }
+    } else {
+        image::load_from_memory(&image).map_err(|e| invalid(e.to_string()))?
     }
-    let rgb = image::load_from_memory(&image)
-        .map_err(|e| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb))))?
-        .into_rgb8();
+    .into_rgb8();
     let depth_file = frame.depth.as_ref().ok_or_else(|| {
         ImportError::client(
             "file_missing",

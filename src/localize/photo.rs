@@ -81,38 +81,12 @@ pub fn decode(
         Ok(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
         _ => return Err(PhotoError::UnsupportedFormat),
     };
-    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
-    let mut limits = Limits::default();
-    limits.max_alloc = Some(max_pixels.saturating_mul(4).max(64 << 20));
-    reader.limits(limits);
-    let mut decoder = reader
-        .into_decoder()
-        .map_err(|e| PhotoError::Invalid(e.to_string()))?;
-    let (width, height) = decoder.dimensions();
-    if width == 0 || height == 0 {
-        return Err(PhotoError::Invalid("the image has no pixels".into()));
-    }
-    if width as u64 * height as u64 > max_pixels {
-        return Err(PhotoError::TooLarge {
-            width,
-            height,
-            limit: max_pixels,
-        });
-    }
-    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
-    let exif_focal_35mm = decoder
-        .exif_metadata()
-        .ok()
-        .flatten()
-        .and_then(|raw| focal_length_35mm(&raw));
-    let mut image = image::DynamicImage::from_decoder(decoder).map_err(|e| match e {
-        image::ImageError::Limits(_) => PhotoError::TooLarge {
-            width,
-            height,
-            limit: max_pixels,
-        },
-        other => PhotoError::Invalid(other.to_string()),
-    })?;
+    let (mut image, orientation, exif_focal_35mm, (width, height)) =
+        if format == image::ImageFormat::Jpeg {
+            decode_jpeg(bytes, max_pixels)?
+        } else {
+            decode_png(bytes, max_pixels)?
+        };
     image.apply_orientation(orientation);
     let rgb = image.into_rgb8();
     let (upright_w, upright_h) = rgb.dimensions();
@@ -146,6 +120,71 @@ pub fn decode(
         intrinsics,
         intrinsics_source,
     })
+}
+
+/// A decoded image, its EXIF orientation, its EXIF 35 mm focal length and its stored size.
+type Decoded = (image::DynamicImage, Orientation, Option<f64>, (u32, u32));
+
+/// A JPEG, decoded once and strictly ([`crate::jpeg::decode_strict`]: `image` alone would fill
+/// a truncated one with grey).
+fn decode_jpeg(bytes: &[u8], max_pixels: u64) -> Result<Decoded, PhotoError> {
+    let strict = crate::jpeg::decode_strict(bytes, max_pixels).map_err(|e| match e {
+        crate::jpeg::StrictError::TooLarge { width, height } => PhotoError::TooLarge {
+            width,
+            height,
+            limit: max_pixels,
+        },
+        crate::jpeg::StrictError::Invalid(why) => PhotoError::Invalid(why),
+    })?;
+    let exif = strict.exif.as_deref();
+    let orientation = exif
+        .and_then(Orientation::from_exif_chunk)
+        .unwrap_or(Orientation::NoTransforms);
+    let size = (strict.image.width(), strict.image.height());
+    Ok((
+        strict.image,
+        orientation,
+        exif.and_then(focal_length_35mm),
+        size,
+    ))
+}
+
+/// A PNG, through `image` with its allocation limited.
+fn decode_png(bytes: &[u8], max_pixels: u64) -> Result<Decoded, PhotoError> {
+    let mut reader =
+        image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png);
+    let mut limits = Limits::default();
+    limits.max_alloc = Some(max_pixels.saturating_mul(4).max(64 << 20));
+    reader.limits(limits);
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| PhotoError::Invalid(e.to_string()))?;
+    let (width, height) = decoder.dimensions();
+    if width == 0 || height == 0 {
+        return Err(PhotoError::Invalid("the image has no pixels".into()));
+    }
+    if width as u64 * height as u64 > max_pixels {
+        return Err(PhotoError::TooLarge {
+            width,
+            height,
+            limit: max_pixels,
+        });
+    }
+    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    let exif_focal_35mm = decoder
+        .exif_metadata()
+        .ok()
+        .flatten()
+        .and_then(|raw| focal_length_35mm(&raw));
+    let image = image::DynamicImage::from_decoder(decoder).map_err(|e| match e {
+        image::ImageError::Limits(_) => PhotoError::TooLarge {
+            width,
+            height,
+            limit: max_pixels,
+        },
+        other => PhotoError::Invalid(other.to_string()),
+    })?;
+    Ok((image, orientation, exif_focal_35mm, (width, height)))
 }
 
 fn centred(f: f64, width: u32, height: u32) -> Intrinsics {
