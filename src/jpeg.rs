@@ -108,6 +108,39 @@ mod tests {
         bytes
     }
 
+    /// The strict decode gives `image`'s pixels, for colour and grey JPEGs.
+    #[test]
+    fn strict_decoding_gives_the_lenient_decoders_pixels() {
+        let colour = jpeg(97, 61);
+        let strict = decode_strict(&colour, u64::MAX).unwrap().image;
+        assert_eq!(strict, image::load_from_memory(&colour).unwrap());
+        let grey =
+            image::GrayImage::from_fn(64, 48, |x, y| image::Luma([((x * 5 + y * 3) % 256) as u8]));
+        let mut bytes = Vec::new();
+        grey.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        let strict = decode_strict(&bytes, u64::MAX).unwrap().image;
+        assert_eq!(strict, image::load_from_memory(&bytes).unwrap());
+        // A photo of the committed demo (a camera-like JPEG, written by the pipeline).
+        let demo = std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/demo/queries/rgb/q00000_2.jpg"
+        ))
+        .unwrap();
+        let strict = decode_strict(&demo, u64::MAX).unwrap().image;
+        assert_eq!(strict, image::load_from_memory(&demo).unwrap());
+        assert!(matches!(
+            decode_strict(&colour, 97 * 61 - 1),
+            Err(StrictError::TooLarge {
+                width: 97,
+                height: 61
+            })
+        ));
+    }
+
     #[test]
     fn a_complete_jpeg_passes() {
         let bytes = jpeg(320, 240);

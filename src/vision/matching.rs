@@ -110,10 +110,7 @@ impl MatchSet {
                     .iter()
                     .flat_map(|&r| v.row(r).iter().copied())
                     .collect(),
-                codes: rows
-                    .iter()
-                    .flat_map(|&r| v.code_row(r).iter().copied())
-                    .collect(),
+                codes: std::sync::OnceLock::new(),
             }),
         }
     }
@@ -128,11 +125,12 @@ impl MatchSet {
 }
 
 /// RootSIFT vectors, 128 `f32` a row, each of unit Euclidean length, and their codes for the
-/// matching kernel: `round(CODE_SCALE * v)`, at most 127, one byte a value.
+/// matching kernel: `round(CODE_SCALE * v)`, at most 127, one byte a value, made on first use
+/// (guided re-matching compares a few pairs in floats and needs none).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RootSift {
     data: Vec<f32>,
-    codes: Vec<u8>,
+    codes: std::sync::OnceLock<Vec<u8>>,
 }
 
 /// The scale of [`RootSift`]'s codes. Two codes' rows multiply and sum to at most
@@ -161,8 +159,16 @@ impl RootSift {
             let scale = if sum > 0 { 1.0 / sum as f32 } else { 0.0 };
             data.extend(d.iter().map(|&v| (v as f32 * scale).sqrt()));
         }
-        let codes = data.iter().map(|&v| code_of(v)).collect();
-        Self { data, codes }
+        Self {
+            data,
+            codes: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// Every row's codes, back to back.
+    fn codes(&self) -> &[u8] {
+        self.codes
+            .get_or_init(|| self.data.iter().map(|&v| code_of(v)).collect())
     }
 
     pub fn len(&self) -> usize {
@@ -179,7 +185,7 @@ impl RootSift {
 
     /// Row `i`'s codes (see [`CODE_SCALE`]).
     pub fn code_row(&self, i: usize) -> &[u8] {
-        &self.codes[i * SIFT_DIM..(i + 1) * SIFT_DIM]
+        &self.codes()[i * SIFT_DIM..(i + 1) * SIFT_DIM]
     }
 
     /// The exact product of row `q` of `self` with row `t` of `train`.
@@ -447,9 +453,9 @@ fn nearest_root_sift(query: &RootSift, train: &RootSift) -> NearestDots {
     for start in (0..n).step_by(SIFT_BLOCK) {
         let rows = SIFT_BLOCK.min(n - start);
         code_dots(
-            &query.codes[start * SIFT_DIM..(start + rows) * SIFT_DIM],
+            &query.codes()[start * SIFT_DIM..(start + rows) * SIFT_DIM],
             rows,
-            &train.codes,
+            train.codes(),
             m,
             &mut dots,
         );
@@ -735,8 +741,8 @@ mod tests {
         let (n, m) = (query.len(), train.len());
         let mut fast = vec![0i16; n * m];
         let mut plain = vec![0i16; n * m];
-        code_dots(&query.codes, n, &train.codes, m, &mut fast);
-        code_dots_plain(&query.codes, n, &train.codes, m, &mut plain, 0);
+        code_dots(query.codes(), n, train.codes(), m, &mut fast);
+        code_dots_plain(query.codes(), n, train.codes(), m, &mut plain, 0);
         assert_eq!(fast, plain);
         let mut largest = 0;
         for q in 0..n {
