@@ -127,10 +127,17 @@ impl MatchSet {
 /// RootSIFT vectors, 128 `f32` a row, each of unit Euclidean length, and their codes for the
 /// matching kernel: `round(CODE_SCALE * v)`, at most 127, one byte a value, made on first use
 /// (guided re-matching compares a few pairs in floats and needs none).
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct RootSift {
     data: Vec<f32>,
     codes: std::sync::OnceLock<Vec<u8>>,
+}
+
+/// Equal vectors are equal sets, whether or not their codes are made yet.
+impl PartialEq for RootSift {
+    fn eq(&self, other: &Self) -> bool {
+        self.data == other.data
+    }
 }
 
 /// The scale of [`RootSift`]'s codes. Two codes' rows multiply and sum to at most
@@ -852,6 +859,14 @@ mod tests {
             columns_agree as f64 >= 0.98 * train.len() as f64,
             "{columns_agree}"
         );
+    }
+
+    #[test]
+    fn sets_are_equal_whether_or_not_their_codes_are_made() {
+        let a = RootSift::new(&sift_like(12, 5));
+        let b = a.clone();
+        assert_eq!(a.code_row(0).len(), SIFT_DIM);
+        assert_eq!(a, b);
     }
 
     #[test]
