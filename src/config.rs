@@ -243,6 +243,10 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PRIOR_FALLBACK_M", default_value_t = 5.0)]
     pub prior_fallback_m: f64,
 
+    /// ... and the places that search tries, at most (without a prior: --places-tried).
+    #[arg(long, env = "BIMLOC_PRIOR_FALLBACK_PLACES", default_value_t = 1)]
+    pub prior_fallback_places: usize,
+
     /// Shortlist score: this many degrees of viewing-angle difference weigh as much as 1 m.
     #[arg(long, env = "BIMLOC_DEGREES_PER_METRE", default_value_t = 30.0)]
     pub degrees_per_metre: f64,
@@ -445,6 +449,7 @@ impl Default for LocalizeArgs {
             top_k: c.top_k,
             retrieval_k: c.retrieval_k,
             prior_fallback_m: c.prior_fallback_m,
+            prior_fallback_places: c.prior_fallback_places,
             degrees_per_metre: c.degrees_per_metre,
             max_view_angle_deg: c.max_view_angle_deg,
             min_matches: c.min_matches,
@@ -509,6 +514,7 @@ impl LocalizeArgs {
             drop_hidden_inliers: self.drop_hidden_inliers,
             places_stop_inliers: self.places_stop_inliers,
             prior_fallback_m: self.prior_fallback_m.clamp(0.0, 1000.0),
+            prior_fallback_places: self.prior_fallback_places.clamp(1, 20),
             ..LocalizeConfig::default()
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);

@@ -183,6 +183,11 @@ pub struct LocalizeConfig {
     /// earlier fix is near the truth but its nearest keyframes need not be the ones that see
     /// what the photo sees.
     pub prior_fallback_m: f64,
+    /// ... and that search tries this many places at most (without a prior, `places.tried`).
+    /// 1: on the benchmark sets every photo the fallback rescued (Institute RootSIFT
+    /// `q00006_212`, FZK ORB `q00009_4`) refined at its first place, and an ORB photo that does
+    /// not localize cost 185 ms at the median instead of 332 with 3 (docs/benchmarks.md 0m).
+    pub prior_fallback_places: usize,
     /// When a photo whose request asks to keep it qualifies as a keyframe ([`keep`]).
     pub keep: keep::KeepConfig,
 }
@@ -215,6 +220,7 @@ impl Default for LocalizeConfig {
             places_stop_inliers: 60,
             drop_hidden_inliers: true,
             prior_fallback_m: 5.0,
+            prior_fallback_places: 1,
             keep: keep::KeepConfig::default(),
         }
     }
@@ -443,8 +449,17 @@ fn refine_near(
         return (near, None);
     };
     let within = Some((coarse, radius_m));
-    let (anywhere, _, report) =
-        refine_anywhere_features(index, photo, &resampled, features_ms, None, within, config);
+    let mut fallback = *config;
+    fallback.places.tried = config.prior_fallback_places.max(1);
+    let (anywhere, _, report) = refine_anywhere_features(
+        index,
+        photo,
+        &resampled,
+        features_ms,
+        None,
+        within,
+        &fallback,
+    );
     if anywhere.pose.is_some() {
         (anywhere, Some(report))
     } else {
