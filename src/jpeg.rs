@@ -6,11 +6,6 @@ use zune_core::bytestream::ZCursor;
 use zune_core::colorspace::ColorSpace;
 use zune_core::options::DecoderOptions;
 
-/// Whether `bytes` start like a JPEG (SOI marker).
-pub fn is_jpeg(bytes: &[u8]) -> bool {
-    bytes.starts_with(&[0xFF, 0xD8, 0xFF])
-}
-
 /// A JPEG decoded strictly: its pixels and its EXIF block.
 pub struct Strict {
     pub image: image::DynamicImage,
@@ -18,11 +13,13 @@ pub struct Strict {
 }
 
 /// Why [`decode_strict`] refused a JPEG.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum StrictError {
     /// More than the pixel limit (not decoded).
+    #[error("the JPEG is {width}x{height} pixels, more than the limit")]
     TooLarge { width: u32, height: u32 },
     /// Unreadable, truncated or corrupt: why, in words.
+    #[error("{0}")]
     Invalid(String),
 }
 
@@ -78,18 +75,16 @@ pub fn decode_strict(bytes: &[u8], max_pixels: u64) -> Result<Strict, StrictErro
     Ok(Strict { image, exif })
 }
 
-/// [`decode_strict`]'s verdict in words, the pixels dropped (`Ok` for a JPEG over `max_pixels`,
-/// which the caller refuses by its size).
-pub fn check_complete(bytes: &[u8], max_pixels: u64) -> Result<(), String> {
-    match decode_strict(bytes, max_pixels) {
-        Ok(_) | Err(StrictError::TooLarge { .. }) => Ok(()),
-        Err(StrictError::Invalid(why)) => Err(why),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`decode_strict`]'s verdict in words, the pixels dropped.
+    fn check_complete(bytes: &[u8], max_pixels: u64) -> Result<(), String> {
+        decode_strict(bytes, max_pixels)
+            .map(drop)
+            .map_err(|e| e.to_string())
+    }
 
     fn jpeg(width: u32, height: u32) -> Vec<u8> {
         let img = image::RgbImage::from_fn(width, height, |x, y| {
@@ -144,7 +139,6 @@ mod tests {
     #[test]
     fn a_complete_jpeg_passes() {
         let bytes = jpeg(320, 240);
-        assert!(is_jpeg(&bytes));
         check_complete(&bytes, u64::MAX).unwrap();
     }
 

@@ -525,13 +525,9 @@ fn process_frame(
         |e: String| ImportError::client("image_invalid", format!("{}: {e}", rel(&frame.rgb)));
     // A JPEG once and strictly: `image` alone would fill a truncated one with grey.
     let rgb = if image_format == "jpeg" {
-        match crate::jpeg::decode_strict(&image, u64::MAX) {
-            Ok(strict) => strict.image,
-            Err(crate::jpeg::StrictError::Invalid(why)) => return Err(invalid(why)),
-            Err(crate::jpeg::StrictError::TooLarge { width, height }) => {
-                return Err(invalid(format!("{width}x{height} pixels, too many")));
-            }
-        }
+        crate::jpeg::decode_strict(&image, u64::MAX)
+            .map_err(|e| invalid(e.to_string()))?
+            .image
     } else {
         image::load_from_memory(&image).map_err(|e| invalid(e.to_string()))?
     }

@@ -191,7 +191,8 @@ impl RootSift {
     }
 
     /// Row `i`'s codes (see [`CODE_SCALE`]).
-    pub fn code_row(&self, i: usize) -> &[u8] {
+    #[cfg(test)]
+    fn code_row(&self, i: usize) -> &[u8] {
         &self.codes()[i * SIFT_DIM..(i + 1) * SIFT_DIM]
     }
 
@@ -683,6 +684,20 @@ mod tests {
         }
     }
 
+    /// Copies of `descriptors` with every value moved by up to +-`spread` (seeded).
+    fn perturbed(descriptors: &[SiftDescriptor], seed: u64, spread: i32) -> Vec<SiftDescriptor> {
+        let mut rng = crate::synthetic::Rng::new(seed);
+        let width = (2 * spread + 1) as u64;
+        descriptors
+            .iter()
+            .map(|d| {
+                std::array::from_fn(|i| {
+                    (d[i] as i32 + (rng.next_u64() % width) as i32 - spread).clamp(0, 255) as u8
+                })
+            })
+            .collect()
+    }
+
     fn random_sift(seed: u64, n: usize) -> Vec<SiftDescriptor> {
         let mut rng = crate::synthetic::Rng::new(seed);
         (0..n)
@@ -802,15 +817,7 @@ mod tests {
     fn root_sift_kernel_agrees_with_plain_float_matching() {
         let config = MatchConfig::default();
         let train = sift_like(8, 600);
-        let mut rng = crate::synthetic::Rng::new(9);
-        let copies: Vec<SiftDescriptor> = train[..300]
-            .iter()
-            .map(|d| {
-                std::array::from_fn(|i| {
-                    (d[i] as i32 + (rng.next_u64() % 41) as i32 - 20).clamp(0, 255) as u8
-                })
-            })
-            .collect();
+        let copies = perturbed(&train[..300], 9, 20);
         let train = RootSift::new(&train);
         let copies = RootSift::new(&copies);
         let pairs = |m: Vec<Match>| m.iter().map(|m| (m.query, m.train)).collect::<Vec<_>>();
@@ -881,16 +888,8 @@ mod tests {
     #[test]
     fn root_sift_matches_perturbed_copies() {
         let train = random_sift(8, 200);
-        let mut rng = crate::synthetic::Rng::new(9);
         // Copies of train 0..50 with every value moved by up to +-12 grey levels.
-        let query: Vec<SiftDescriptor> = train[..50]
-            .iter()
-            .map(|d| {
-                std::array::from_fn(|i| {
-                    (d[i] as i32 + (rng.next_u64() % 25) as i32 - 12).clamp(0, 255) as u8
-                })
-            })
-            .collect();
+        let query = perturbed(&train[..50], 9, 12);
         let matches = match_sets(
             &MatchSet::new(&Descriptors::Sift(query)),
             &MatchSet::new(&Descriptors::Sift(train)),
