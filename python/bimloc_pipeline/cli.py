@@ -164,6 +164,18 @@ def build_parser() -> argparse.ArgumentParser:
                 "and narrow rooms' loops left out), so that layouts with the same loops are compared "
                 "on the same photos (default 300)",
             )
+            p.add_argument(
+                "--photos",
+                type=Path,
+                help="a query set (manifest.json, poses.csv): measure its photos, one row each, "
+                "instead of drawing photo poses",
+            )
+            p.add_argument(
+                "--keyframes",
+                type=Path,
+                help="with --photos: an existing keyframe set's poses and camera instead of the "
+                "preset's layout",
+            )
         p.add_argument("-v", "--verbose", action="store_true")
     p = sub.add_parser(MESH_STAGE, help="write DIR/mesh.ply (and manifest.mesh) into an existing dataset")
     p.add_argument("model", type=Path, help="the IFC file the dataset was rendered from")
@@ -481,7 +493,25 @@ def main(argv: list[str] | None = None) -> int:
         preset, changed = apply_overrides(get_preset(args.preset), args)
         if args.stage == COVERAGE_STAGE:
             from . import coverage
+            from .dataset import DatasetError
             from .ifcmodel import load_model
+
+            if args.keyframes is not None and args.photos is None:
+                print("error: --keyframes needs --photos", file=sys.stderr)
+                return 2
+            if args.photos is not None:
+                try:
+                    summary = coverage.run_photos(load_model(args.model), preset, args.photos, args.keyframes)
+                except DatasetError as e:
+                    print(f"error: {e}", file=sys.stderr)
+                    return 2
+                print(
+                    json.dumps(
+                        {"preset": preset.name, **({"overrides": changed} if changed else {}), **summary},
+                        indent=1,
+                    )
+                )
+                return 0
 
             # photo poses depend on the keyframe positions of the loops only (not on orientations
             # or the added views), so every layout with the same loops is judged on the same photos

@@ -18,6 +18,11 @@ within 2 m whose optical axis is within 45 deg) is reported beside it.
 The numbers are a property of the layout, not of the renders: a photo that is not covered has
 no keyframe to match however good the features are; a covered one may still fail (texture,
 light, blur), which only rendering and ``bench/accuracy`` tell.
+
+With ``--photos DIR`` (a query set: ``manifest.json`` and ``poses.csv`` of dataset format v1)
+the photos measured are that set's, one row each, against the preset's layout or, with
+``--keyframes DIR``, against an existing keyframe set's poses and camera: whether the photos
+that did not localize had a keyframe like them at all (:func:`run_photos`).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -151,6 +157,56 @@ def summarise(results: Sequence[PhotoCoverage], cfg: CoverageConfig | None = Non
         "best_share_median": round(float(np.median(shares)), 3) if len(shares) else None,
         "criteria": dataclasses.asdict(cfg),
     }
+
+
+def median_distance(points_in_world: np.ndarray, centre: np.ndarray) -> float | None:
+    """Median distance from ``centre`` to the photo's surface points (``None`` when none)."""
+    if len(points_in_world) == 0:
+        return None
+    return float(np.median(np.linalg.norm(points_in_world - centre, axis=1)))
+
+
+def run_photos(model, preset, photos_dir: Path, keyframes_dir: Path | None = None) -> dict:
+    """Coverage of the query set in ``photos_dir`` (its poses and camera), one row per photo, by
+    the keyframes of ``keyframes_dir`` (default: the preset's layout, as ``run`` lays it out)."""
+    from .dataset import read_manifest_camera
+    from .rooms import find_rooms
+    from .viewpoints import ModelClearance, generate, read_poses_csv
+
+    raycaster = model.raycaster()
+    if keyframes_dir is None:
+        rooms = find_rooms(model, preset.rooms).rooms
+        views = generate(rooms, preset.viewpoints, ModelClearance(raycaster, preset.viewpoints))
+        keyframes = [(v.name, v.pose) for v in views]
+        keyframe_intrinsics = preset.camera.intrinsics()
+    else:
+        keyframes = [(r.name, r.pose) for r in read_poses_csv(keyframes_dir / "poses.csv")]
+        keyframe_intrinsics = read_manifest_camera(keyframes_dir)
+    rows = read_poses_csv(photos_dir / "poses.csv")
+    photo_intrinsics = read_manifest_camera(photos_dir)
+    cfg = CoverageConfig()
+    photos = [(r.name, r.extra.get("space", ""), r.pose) for r in rows]
+    results = measure(keyframes, photos, keyframe_intrinsics, photo_intrinsics, raycaster, cfg)
+    summary = summarise(results, cfg)
+    summary["keyframes"] = len(keyframes)
+    summary["per_photo"] = [
+        {
+            "name": r.name,
+            "space": r.space,
+            "best_share": round(r.best_share, 3),
+            "covered": r.best_share >= cfg.min_share,
+            "best_keyframe": r.best_keyframe,
+            "place_2m_45deg": r.place,
+            "median_distance_m": (
+                None
+                if (d := median_distance(photo_points(pose, photo_intrinsics, raycaster, cfg), pose.t))
+                is None
+                else round(d, 2)
+            ),
+        }
+        for r, (_, _, pose) in zip(results, photos, strict=True)
+    ]
+    return summary
 
 
 def run(model, preset, samples: int, photos_preset=None) -> dict:

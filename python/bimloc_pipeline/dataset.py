@@ -321,6 +321,18 @@ def mesh_depth_check(
     return out
 
 
+def read_manifest_camera(dataset_dir: str | Path) -> Intrinsics:
+    """The pinhole camera of a dataset's ``manifest.json``; :class:`DatasetError` if missing."""
+    path = Path(dataset_dir) / "manifest.json"
+    try:
+        cam = json.loads(path.read_text())["camera"]
+        return Intrinsics(
+            int(cam["width"]), int(cam["height"]), *(float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+        )
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise DatasetError([f"{path}: no usable camera ({e})"]) from None
+
+
 def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int = 200) -> ValidationReport:
     """Check a dataset directory; raise :class:`DatasetError` listing every problem."""
     root = Path(dataset_dir)

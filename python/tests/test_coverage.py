@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,3 +92,47 @@ def test_on_fzk_haus_corner_views_and_narrow_inner_loops_add_keyframes_and_never
     assert more["keyframes"] > base["keyframes"]
     assert more["covered"] >= base["covered"] and more["place_2m_45deg"] >= base["place_2m_45deg"]
     assert 0.3 < base["covered"] < 1.0  # a measure that can tell layouts apart
+
+
+def test_a_query_sets_photos_are_measured_one_row_each_against_a_keyframe_set(fzk_model, tmp_path):
+    """``coverage --photos DIR --keyframes DIR``: photos at three of the demo's keyframe poses
+    (the demo's camera) are covered by those keyframes, all of their points, and the one turned
+    round at the same place is not covered by the keyframe it turned away from."""
+    import csv
+    import json
+    import shutil
+
+    from bimloc_pipeline.coverage import run_photos
+    from bimloc_pipeline.presets import get_preset
+    from bimloc_pipeline.viewpoints import read_poses_csv
+
+    demo = Path(__file__).resolve().parents[2] / "demo" / "keyframes"
+    rows = read_poses_csv(demo / "poses.csv")
+    picked = [rows[0], rows[40], rows[200]]
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    shutil.copy(demo / "manifest.json", photos / "manifest.json")
+    turned = picked[0].pose.R @ np.diag([-1.0, 1.0, -1.0])  # yaw 180 deg about the camera's y axis
+    with open(photos / "poses.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "x", "y", "z", "qw", "qx", "qy", "qz", "space"])
+        for name, pose in [(r.name, r.pose) for r in picked] + [
+            ("turned", WorldFromCamera(turned, picked[0].pose.t))
+        ]:
+            w.writerow([name, *pose.t, *pose.quat(), "s"])
+    keyframes = tmp_path / "keyframes"
+    keyframes.mkdir()
+    shutil.copy(demo / "manifest.json", keyframes / "manifest.json")
+    with open(keyframes / "poses.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "x", "y", "z", "qw", "qx", "qy", "qz"])
+        for r in picked:
+            w.writerow([r.name, *r.pose.t, *r.pose.quat()])
+    summary = run_photos(fzk_model, get_preset("demo"), photos, keyframes)
+    assert summary["keyframes"] == 3 and summary["photos"] == 4
+    by_name = {row["name"]: row for row in summary["per_photo"]}
+    for r in picked:
+        assert by_name[r.name]["best_share"] == 1.0 and by_name[r.name]["best_keyframe"] == r.name
+        assert by_name[r.name]["covered"] and by_name[r.name]["median_distance_m"] > 0.3
+    assert not by_name["turned"]["covered"] and by_name["turned"]["best_share"] < 0.5
+    assert json.loads(json.dumps(summary))["per_photo"] == summary["per_photo"]  # plain JSON types
