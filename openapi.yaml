@@ -1188,7 +1188,7 @@ components:
       properties:
         ranked:
           type: array
-          description: Keyframe ids ranked by place recognition, best first (`--places-candidates`, 100 by default, at most).
+          description: Keyframe ids ranked by place recognition, best first (at most `--places-candidates`, 100 by default, or `--places-candidates-share` of the keyframes searched, a tenth by default, if more).
           items: {type: integer, format: int64}
         places:
           type: array

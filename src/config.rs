@@ -285,6 +285,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_PLACES_CANDIDATES", default_value_t = 100)]
     pub places_candidates: usize,
 
+    /// Place recognition: ... and at least this share of the keyframes searched (0: the count
+    /// alone; the vocabulary ranks a photo's place lower in larger sets).
+    #[arg(long, env = "BIMLOC_PLACES_CANDIDATES_SHARE", default_value_t = 0.1)]
+    pub places_candidates_share: f64,
+
     /// Place recognition: of the candidates, only this many (the best by distinct signature
     /// agreements) are re-ranked by matching (0: all).
     #[arg(long, env = "BIMLOC_PLACES_RERANKED", default_value_t = 0)]
@@ -458,6 +463,7 @@ impl Default for LocalizeArgs {
             max_support_shift_sigmas: c.max_support_shift_sigmas,
             drop_hidden_inliers: c.drop_hidden_inliers,
             places_candidates: c.places.candidates,
+            places_candidates_share: c.places.candidates_share,
             places_reranked: c.places.reranked,
             places_rank_features: c.places.rank_features,
             places_verify_samples: c.places.verify_samples,
@@ -518,6 +524,7 @@ impl LocalizeArgs {
             ..LocalizeConfig::default()
         };
         c.places.candidates = self.places_candidates.clamp(1, 500);
+        c.places.candidates_share = self.places_candidates_share.clamp(0.0, 1.0);
         c.places.reranked = self.places_reranked.min(c.places.candidates);
         c.places.tried = self.places_tried.clamp(1, 20);
         c.places.verify_samples = self.places_verify_samples.min(100_000);

@@ -571,7 +571,28 @@ pub fn rank_places(
     photo: &PhotoFeatures,
     config: &LocalizeConfig,
 ) -> Vec<(usize, f32)> {
+    let config = &searching(index, None, config);
     rank_with_candidates(index, photo, None, config).0
+}
+
+/// `config` with as many place candidates as a search among the keyframes of `index` (those
+/// within `within`'s radius of its pose, if some) ranks ([`places::PlacesConfig::candidates_for`]).
+fn searching(
+    index: &ProjectIndex,
+    within: Option<(&WorldFromCamera, f64)>,
+    config: &LocalizeConfig,
+) -> LocalizeConfig {
+    let searched = match within {
+        Some((centre, radius_m)) => index
+            .keyframes
+            .iter()
+            .filter(|kf| kf.world_from_camera.distance_to(centre) <= radius_m)
+            .count(),
+        None => index.keyframes.len(),
+    };
+    let mut config = *config;
+    config.places.candidates = config.places.candidates_for(searched);
+    config
 }
 
 /// The vocabulary's candidates by keyframe position (their matches kept).
@@ -791,6 +812,7 @@ fn refine_anywhere_features(
 ) -> (Refinement, Option<WorldFromCamera>, RetrievalReport) {
     let mut report = RetrievalReport::default();
     let started = Instant::now();
+    let config = &searching(index, within, config);
     let (ranked, shortlisted) = rank_with_candidates(index, resampled, within, config);
     let mut found: Vec<(places::Place, &'static str)> =
         places::group(&index.cells, &ranked, &config.places)
@@ -1006,6 +1028,7 @@ pub fn localize(
     let anywhere = coarse_source != CoarseSource::Prior && has_places && retrieval_k != Some(0);
     if let Some(k) = retrieval_k {
         config.places.candidates = k.max(1);
+        config.places.candidates_share = 0.0;
     }
     // With a prior, place recognition's keyframes only when asked for (`retrieval_k`).
     config.retrieval_k = match coarse_source {

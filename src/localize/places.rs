@@ -17,8 +17,16 @@ use nalgebra::Point3;
 /// How places are formed and tried.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PlacesConfig {
-    /// Keyframes ranked by the vocabulary that are grouped into places.
+    /// Keyframes ranked by the vocabulary that are grouped into places, at least
+    /// ([`Self::candidates_for`]).
     pub candidates: usize,
+    /// ... and at least this share of the keyframes searched (0: `candidates` alone). The
+    /// vocabulary ranks a photo's place lower the more keyframes compete with it, so a fixed
+    /// count finds fewer places in a denser or larger set: without a prior, the Institute at
+    /// 3400 keyframes refined 15 of 20 photos with 100 candidates and 19 with a tenth (340), and
+    /// 15 / 17 of 20 photos it was never tuned on; at 2177 keyframes 18 / 19 and 16 / 16. Sets
+    /// under 1000 keyframes keep 100 (docs/benchmarks.md 0n).
+    pub candidates_share: f64,
     /// Of the candidates, the best by distinct signature agreements
     /// ([`super::vocabulary::InvertedFile::distinct_agreements`]) that are re-ranked by
     /// matching, and grouped (0, the default: every candidate). 50 kept the place recall of
@@ -64,10 +72,20 @@ pub struct PlacesConfig {
 /// Candidates re-ranked at a time when `rerank_stop_inliers` is set.
 pub const RERANK_BATCH: usize = 20;
 
+impl PlacesConfig {
+    /// The candidates a search among `searched` keyframes ranks: `candidates`, or
+    /// `candidates_share` of them if more.
+    pub fn candidates_for(&self, searched: usize) -> usize {
+        let share = (self.candidates_share.max(0.0) * searched as f64).ceil() as usize;
+        self.candidates.max(share)
+    }
+}
+
 impl Default for PlacesConfig {
     fn default() -> Self {
         Self {
             candidates: 100,
+            candidates_share: 0.1,
             reranked: 0,
             rank_features: 500,
             max_members: 6,
@@ -239,6 +257,21 @@ pub fn keep_tried<T>(items: &mut Vec<T>, tried: usize, is_it: impl Fn(&T) -> boo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn candidates_grow_with_the_keyframes_searched_beyond_the_count() {
+        let config = PlacesConfig::default();
+        assert_eq!(config.candidates_for(0), 100);
+        assert_eq!(config.candidates_for(404), 100);
+        assert_eq!(config.candidates_for(1000), 100);
+        assert_eq!(config.candidates_for(1001), 101);
+        assert_eq!(config.candidates_for(2177), 218);
+        let fixed = PlacesConfig {
+            candidates_share: 0.0,
+            ..config
+        };
+        assert_eq!(fixed.candidates_for(2177), 100);
+    }
 
     /// A keyframe seen by the photo: 25 of its 60 matches true (0.5 px noise), the others
     /// pairing the photo's features with points anywhere on the keyframe's walls, as repeated
