@@ -151,9 +151,12 @@ PRESETS: dict[str, Preset] = {
     ),
     "demo": Preset(
         name="demo",
-        description="the Institute building in under 30 min on 2 cores: 320x240 keyframes",
+        description="the Institute building in about 30 min on 2 cores: 320x240 keyframes",
         camera=CameraConfig(320, 240, 60.0),
-        viewpoints=ViewpointConfig(spacing=2.5, orientations=3, yaw_spread_deg=60.0),
+        # 1.5 m, not 2.5: photos of a wall from a metre had no keyframe like them (the
+        # Institute's photos not tuned on: 75 -> 90 % covered, 16 -> 18 of 20 refined with a
+        # prior; docs/benchmarks.md 0n)
+        viewpoints=ViewpointConfig(spacing=1.5, orientations=3, yaw_spread_deg=60.0),
         keyframes=RenderConfig(look="unlit", samples=4, denoise=False, max_bounces=1),
         queries=QueryConfig(count=40, render=RenderConfig(samples=16, denoise=True, max_bounces=4)),
     ),
