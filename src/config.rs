@@ -256,12 +256,6 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_MAX_VIEW_ANGLE_DEG", default_value_t = 100.0)]
     pub max_view_angle_deg: f64,
 
-    /// Shortlist (with a prior, and around the first pose when re-matching): keyframes of which
-    /// a camera at the pose sees less than this share of the 3D points come after those that
-    /// see more (0: by distance and angle alone).
-    #[arg(long, env = "BIMLOC_SHORTLIST_MIN_SEEN", default_value_t = LocalizeConfig::default().shortlist_min_seen)]
-    pub shortlist_min_seen: f64,
-
     /// Fewer pooled correspondences than this: `too_few_matches`.
     #[arg(long, env = "BIMLOC_MIN_MATCHES", default_value_t = 20)]
     pub min_matches: usize,
@@ -463,7 +457,6 @@ impl Default for LocalizeArgs {
             prior_fallback_places: c.prior_fallback_places,
             degrees_per_metre: c.degrees_per_metre,
             max_view_angle_deg: c.max_view_angle_deg,
-            shortlist_min_seen: c.shortlist_min_seen,
             min_matches: c.min_matches,
             max_position_std_m: c.max_position_std_m,
             max_rival_share: c.max_rival_share,
@@ -518,7 +511,6 @@ impl LocalizeArgs {
             vertical_weight: self.vertical_weight.clamp(0.0, 100.0),
             degrees_per_metre: self.degrees_per_metre.max(1e-3),
             max_view_angle_deg: self.max_view_angle_deg.clamp(0.0, 180.0),
-            shortlist_min_seen: self.shortlist_min_seen.clamp(0.0, 1.0),
             min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
             sift_native_first_octave: self.sift_native_first_octave,

@@ -106,15 +106,6 @@ pub struct PhotoFeatures {
 }
 
 impl PhotoFeatures {
-    /// The image its features are in, as the shortlist tests keyframes against it.
-    pub fn view(&self) -> super::shortlist::View<'_> {
-        super::shortlist::View {
-            intrinsics: &self.intrinsics,
-            width: self.width,
-            height: self.height,
-        }
-    }
-
     /// The photo resampled as [`resampled_gray`] says, described with the set's features
     /// (`config.max_features` at most).
     pub fn extract(

@@ -141,10 +141,6 @@ pub struct LocalizeConfig {
     pub vertical_weight: f64,
     /// Keyframes looking more than this away from the coarse pose's direction are skipped, deg.
     pub max_view_angle_deg: f64,
-    /// With a prior, and around the first pose when re-matching: keyframes of which less than
-    /// this share of their 3D points a camera at the pose would see are shortlisted only after
-    /// those that see more ([`shortlist::shortlist_seeing`]; 0 turns it off).
-    pub shortlist_min_seen: f64,
     pub matching: MatchConfig,
     pub pnp: PnpConfig,
     pub guided: GuidedConfig,
@@ -204,7 +200,6 @@ impl Default for LocalizeConfig {
             degrees_per_metre: 30.0,
             vertical_weight: 3.0,
             max_view_angle_deg: 100.0,
-            shortlist_min_seen: 0.0,
             matching: MatchConfig::default(),
             // A photo whose matches hold no pose stops after 1000 samples without a hypothesis
             // of half the inliers needed, instead of drawing all 10000 (docs/benchmarks.md,
@@ -536,13 +531,7 @@ pub fn candidates<'a>(
     let mut candidates = Vec::new();
     correspondences::add_candidates(
         &mut candidates,
-        shortlist::shortlist_seeing(
-            &index.keyframes,
-            coarse,
-            Some(photo.view()),
-            config,
-            config.top_k,
-        ),
+        shortlist(&index.keyframes, coarse, config, config.top_k),
         KeyframeSource::Shortlist,
     );
     if config.retrieval_k > 0 {

@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use super::correspondences::{self, Candidate, Correspondences, KeyframeSource, PhotoFeatures};
 use super::index::ProjectIndex;
-use super::shortlist::shortlist_seeing;
+use super::shortlist::shortlist;
 use super::{InlierMatch, KeyframeMatches, KeyframeUse, LocalizeConfig};
 use crate::geometry::WorldFromCamera;
 use crate::vision::{self, PnpConfig, PnpSolution};
@@ -178,13 +178,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             let mut around = candidates.clone();
             correspondences::add_candidates(
                 &mut around,
-                shortlist_seeing(
-                    &index.keyframes,
-                    &pose,
-                    Some(photo.view()),
-                    config,
-                    config.guided.keyframes,
-                ),
+                shortlist(&index.keyframes, &pose, config, config.guided.keyframes),
                 KeyframeSource::Guided,
             );
             // Coarse to fine: the first pose may be tens of pixels off at the image's edges
