@@ -337,6 +337,11 @@ pub struct LocalizeArgs {
     #[arg(long, env = "BIMLOC_SIFT_NATIVE_FIRST_OCTAVE", default_value_t = true, action = clap::ArgAction::Set)]
     pub sift_native_first_octave: bool,
 
+    /// ... at this many times the keyframes' focal length (1 to 2; 2 is the keyframes' doubled
+    /// first octave pixel for pixel, 1.5 describes 0.56 times the pixels).
+    #[arg(long, env = "BIMLOC_SIFT_NATIVE_SCALE", default_value_t = LocalizeConfig::default().sift_native_scale)]
+    pub sift_native_scale: f64,
+
     /// Features extracted from a photo, at most.
     #[arg(long, env = "BIMLOC_MAX_FEATURES", default_value_t = 2000)]
     pub max_features: usize,
@@ -474,6 +479,7 @@ impl Default for LocalizeArgs {
             vertical_weight: c.vertical_weight,
             resample_photo: c.resample_photo,
             sift_native_first_octave: c.sift_native_first_octave,
+            sift_native_scale: c.sift_native_scale,
             max_features: c.max_features,
             match_ratio: c.matching.ratio,
             pnp_threshold_px: c.pnp.reprojection_threshold_px,
@@ -514,6 +520,7 @@ impl LocalizeArgs {
             min_matches: self.min_matches.max(4),
             resample_photo: self.resample_photo,
             sift_native_first_octave: self.sift_native_first_octave,
+            sift_native_scale: self.sift_native_scale.clamp(1.0, 2.0),
             max_position_std_m: self.max_position_std_m.max(0.0),
             max_rival_share: self.max_rival_share.clamp(0.0, 10.0),
             max_support_shift_sigmas: self.max_support_shift_sigmas.clamp(0.0, 1000.0),

@@ -23,8 +23,9 @@ async fn sift_refined_poses_are_within_5_cm_and_1_degree() {
 }
 
 /// Photos with twice the keyframes' focal length (640x480, fx 520 against 260): a SIFT set
-/// describes them once from their own pixels (`sift_native_first_octave`, the default), and they
-/// refine as well.
+/// describes them once from their own pixels resampled to 1.5 times the keyframes' focal length
+/// (`sift_native_first_octave`, `sift_native_scale`, the defaults), and they refine as well; at
+/// scale 2 from their pixels as they are.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sift_photos_described_from_their_own_pixels_are_within_5_cm_and_1_degree() {
     let (_dir, room, index) = box_room_index(FeatureKind::Sift).await;
@@ -36,6 +37,14 @@ async fn sift_photos_described_from_their_own_pixels_are_within_5_cm_and_1_degre
     };
     assert_eq!(
         localize::native_scale_for(&index, photo_k.fx, &LocalizeConfig::default()),
+        Some(0.75)
+    );
+    let doubled = LocalizeConfig {
+        sift_native_scale: 2.0,
+        ..LocalizeConfig::default()
+    };
+    assert_eq!(
+        localize::native_scale_for(&index, photo_k.fx, &doubled),
         Some(1.0)
     );
     check_refined_poses(&room, &index, FeatureKind::Sift, photo_k, (640, 480), 20).await;

@@ -99,7 +99,7 @@ pub struct PhotoFeatures {
     pub height: u32,
     /// Resampled image pixels per photo pixel.
     pub scale: f64,
-    /// Described from a scale space starting at the image's own pixels, at about twice the
+    /// Described from a scale space starting at the image's own pixels, at 1.5-2 times the
     /// keyframes' focal length ([`native_scale`]): fine enough for guided re-matching, so the
     /// photo is not described again at its own resolution.
     pub native: bool,
@@ -240,8 +240,8 @@ pub const NATIVE_MIN_RATIO: f64 = 1.8;
 
 /// The scale at which [`PhotoFeatures::extract`] describes the photo natively: SIFT sets with
 /// `sift_native_first_octave`, photos with at least [`NATIVE_MIN_RATIO`] times the keyframes'
-/// median focal length; twice that focal length, or the photo's own pixels if within 10 % of
-/// it. `None`: resampled to the keyframes' focal length ([`resample_scale`]).
+/// median focal length; `sift_native_scale` times that focal length, or the photo's own pixels
+/// if within 10 % of it. `None`: resampled to the keyframes' focal length ([`resample_scale`]).
 pub fn native_scale(index: &ProjectIndex, photo: &Photo, config: &LocalizeConfig) -> Option<f64> {
     native_scale_for(index, photo.intrinsics.fx, config)
 }
@@ -263,7 +263,7 @@ pub fn native_scale_for(
     if ratio < NATIVE_MIN_RATIO {
         return None;
     }
-    let scale = (2.0 / ratio).min(1.0);
+    let scale = (config.sift_native_scale.clamp(1.0, 2.0) / ratio).min(1.0);
     Some(if (scale - 1.0).abs() <= 0.1 {
         1.0
     } else {

@@ -148,11 +148,17 @@ pub struct LocalizeConfig {
     /// only partly scale-invariant, and photos come at other resolutions than renders.
     pub resample_photo: bool,
     /// SIFT sets: a photo with at least [`NATIVE_MIN_RATIO`](correspondences::NATIVE_MIN_RATIO) times the keyframes' focal length
-    /// is described once, at twice it (or its own, if less), from a scale space that starts at
-    /// its own pixels ([`vision::extract_sift_native`]), instead of at the keyframes' focal
-    /// length with OpenCV's interpolated doubled first octave and then again at its own
-    /// resolution for guided re-matching.
+    /// is described once, at `sift_native_scale` times it (or its own, if less), from a scale
+    /// space that starts at its own pixels ([`vision::extract_sift_native`]), instead of at the
+    /// keyframes' focal length with OpenCV's interpolated doubled first octave and then again
+    /// at its own resolution for guided re-matching.
     pub sift_native_first_octave: bool,
+    /// ... at this many times the keyframes' focal length. 2 matches the keyframes' doubled
+    /// first octave pixel for pixel; 1.5 describes 0.56 times the pixels: on the Institute's
+    /// photos (640x480 against 320x240 keyframes, prior 0.5 m / 10 deg) the features stage
+    /// 38 -> 24 ms at the median and the request 55 -> 34 ms, the same photos refined on three
+    /// buildings, the refined median 0.6-1.2 cm instead of 0.5-0.8 (docs/benchmarks.md 0o).
+    pub sift_native_scale: f64,
     /// Features extracted from the photo, at most.
     pub max_features: usize,
     /// Fewer pooled correspondences than this: `too_few_matches`.
@@ -211,6 +217,7 @@ impl Default for LocalizeConfig {
             guided: GuidedConfig::default(),
             resample_photo: true,
             sift_native_first_octave: true,
+            sift_native_scale: 1.5,
             max_features: 2000,
             min_matches: 20,
             places: PlacesConfig::default(),
