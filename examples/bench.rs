@@ -1152,8 +1152,9 @@ async fn floor(args: &[String]) -> anyhow::Result<serde_json::Value> {
     })?;
     stages.insert(index.kind().as_str().into(), stats(&times));
     floor_ms += percentile(&mut times.clone(), 0.5);
-    // The photo's description as the service makes it (natively at twice the keyframes'
-    // focal length where the photo has those pixels, else the resampled image's above).
+    // The photo's description as the service makes it (natively at `sift_native_scale` times
+    // the keyframes' focal length where the photo has those pixels, else the resampled image's
+    // above).
     let (times, features) = timed(repeat, || {
         Ok(PhotoFeatures::extract(&index, &photo, &config)?)
     })?;
@@ -1247,8 +1248,9 @@ fn features_digest(f: &vision::Features) -> String {
 }
 
 /// The photo's SIFT description alone, repeated: natively at the photo's own pixels (what the
-/// service does for a photo with twice the keyframes' focal length) and by OpenCV on the photo
-/// halved (what the peer does), with as many features as each keeps. For profiling the stage
+/// service did for a photo with twice the keyframes' focal length before `sift_native_scale`
+/// became 1.5; resample the photo to 0.75 first for today's) and by OpenCV on the photo halved
+/// (what the peer does), with as many features as each keeps. For profiling the stage
 /// (`perf record ... bench features PHOTO`) without an import in the samples.
 fn features(args: &[String]) -> anyhow::Result<serde_json::Value> {
     let started_on = machine();

@@ -2,8 +2,9 @@
 //!
 //! - [`PhotoFeatures::extract`]: the photo in grey, resampled to the keyframes' focal length,
 //!   described with the set's feature kind and settings, once per request (a SIFT set's photo
-//!   with about twice their focal length or more: at twice it, from its own pixels,
-//!   [`native_scale`]; then it is not described again for guided re-matching).
+//!   with about twice their focal length or more: at `sift_native_scale` times it, 1.5 by
+//!   default, from its own pixels, [`native_scale`]; then it is not described again for guided
+//!   re-matching).
 //! - [`match_keyframes`]: descriptor matching (ratio test, mutual check) against each candidate
 //!   keyframe in parallel; the matches of all candidates are pooled. A photo's view usually
 //!   overlaps several keyframes partly; pooling gives more inliers and a wider spread over the
