@@ -159,6 +159,13 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             return result;
         }
     };
+    tracing::debug!(
+        inliers = solution.inliers.len(),
+        correspondences = first.len(),
+        widened,
+        position = ?solution.camera_from_world.inverse().position().coords.as_slice(),
+        "first pose"
+    );
     let (mut correspondences, mut candidates) = (first, candidates);
     // The photo features of the correspondences once a guided round was kept (else the first
     // ones, of `photo`).
@@ -200,6 +207,15 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             };
             let previous = solution.camera_from_world.inverse();
             let moved = next.camera_from_world.inverse();
+            tracing::debug!(
+                round,
+                radius,
+                correspondences = found.len(),
+                inliers = next.inliers.len(),
+                moved_m = moved.distance_to(&previous),
+                moved_deg = moved.angle_to_deg(&previous),
+                "guided round"
+            );
             let settled =
                 moved.distance_to(&previous) < 1e-3 && moved.angle_to_deg(&previous) < 0.01;
             // Once a pose came from the final radius, keep a re-matched one only when it is
