@@ -264,7 +264,7 @@ pub fn native_scale_for(
     if ratio < NATIVE_MIN_RATIO {
         return None;
     }
-    let scale = (config.sift_native_scale.clamp(1.0, 2.0) / ratio).min(1.0);
+    let scale = (config.sift_native_scale / ratio).min(1.0);
     Some(if (scale - 1.0).abs() <= 0.1 {
         1.0
     } else {

@@ -156,8 +156,9 @@ pub struct LocalizeConfig {
     /// ... at this many times the keyframes' focal length. 2 matches the keyframes' doubled
     /// first octave pixel for pixel; 1.5 describes 0.56 times the pixels: on the Institute's
     /// photos (640x480 against 320x240 keyframes, prior 0.5 m / 10 deg) the features stage
-    /// 38 -> 24 ms at the median and the request 55 -> 34 ms, the same photos refined on three
-    /// buildings, the refined median 0.6-1.2 cm instead of 0.5-0.8 (docs/benchmarks.md 0o).
+    /// 38 -> 24 ms at the median and the request 55 -> 34 ms; as many photos refined on the
+    /// Institute's two query sets and the Duplex's, the refined median 0.6-1.2 cm instead of
+    /// 0.5-0.8 (docs/benchmarks.md 0o). 1 to 2 (clamped where the flag is read).
     pub sift_native_scale: f64,
     /// Features extracted from the photo, at most.
     pub max_features: usize,

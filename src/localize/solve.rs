@@ -207,17 +207,18 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
             };
             let previous = solution.camera_from_world.inverse();
             let moved = next.camera_from_world.inverse();
+            let (moved_m, moved_deg) =
+                (moved.distance_to(&previous), moved.angle_to_deg(&previous));
             tracing::debug!(
                 round,
                 radius,
                 correspondences = found.len(),
                 inliers = next.inliers.len(),
-                moved_m = moved.distance_to(&previous),
-                moved_deg = moved.angle_to_deg(&previous),
+                moved_m,
+                moved_deg,
                 "guided round"
             );
-            let settled =
-                moved.distance_to(&previous) < 1e-3 && moved.angle_to_deg(&previous) < 0.01;
+            let settled = moved_m < 1e-3 && moved_deg < 0.01;
             // Once a pose came from the final radius, keep a re-matched one only when it is
             // supported by more inliers. While the radius shrinks the counts are not comparable
             // (a wider radius admits more matches), so each round's pose is taken.

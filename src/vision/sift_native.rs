@@ -9,8 +9,8 @@
 //! for the cost of one pass at the keyframes' resolution instead of two (the resampled photo,
 //! then the photo again at its own resolution for guided re-matching). The service describes
 //! photos at 1.5 times the keyframes' focal length by default (`sift_native_scale`): a third
-//! of an octave coarser than that, at 0.56 times the pixels, for the same refined photos on
-//! three buildings (docs/benchmarks.md 0o).
+//! of an octave coarser than that, at 0.56 times the pixels, for as many refined photos on the
+//! Institute and the Duplex (docs/benchmarks.md 0o).
 //!
 //! Detection follows OpenCV's SIFT step for step (Lowe 2004, and OpenCV's `sift.simd.hpp` for
 //! the constants and conventions, so that keypoints and the stored keyframes' ones mean the same
