@@ -10,6 +10,7 @@
 //! cargo run --release --example bench -- floor KEYFRAMES_DIR QUERIES_DIR [--query 0] [--model demo/model.onnx] [--repeat 50] [--out FILE]
 //! cargo run --release --example bench -- floor --synthetic [--frames 60] [--model demo/model.onnx] [--repeat 50] [--out FILE]
 //! cargo run --release --example bench -- places KEYFRAMES_DIR QUERIES_DIR
+//! cargo run --release --example bench -- probe KEYFRAMES_DIR QUERIES_DIR ACCURACY.json [--only NAME] [--inliers]
 //! ```
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
@@ -420,6 +421,147 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
         );
     }
     Ok(json!({"benchmark": "diagnose", "queries": rows}))
+}
+
+/// Support of poses by guided re-matching: for each photo of an accuracy report
+/// (`bench/accuracy` JSON: `queries_detail` with `pose`), the guided matches at the final
+/// radius, those within the PnP threshold, and the inliers and pose of one PnP on them, at the
+/// true pose and at the answered one; and what the solve stage answers when its first
+/// correspondences are the guided ones at the truth (4x the radius). A wrong answer that the
+/// truth out-supports is a convergence problem; one supported as well as the truth is not
+/// determined by these matches, and only a check can refuse it. `--inliers` adds each PnP's
+/// inliers (pixel, point, depth, where the truth projects the point, keyframe) for offline
+/// checks (`bench/probe/stability.py`). It uses the photo's features as they are matched
+/// first (the resampled photo): what an ORB set's guided rounds use, not a SIFT set's
+/// full-resolution ones.
+async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
+    let usage = "probe KEYFRAMES QUERIES ANSWERS.json [--only NAME] [--inliers]";
+    let (keyframes, query_dir) = dataset_pair(args, usage)?;
+    let answers: serde_json::Value = serde_json::from_slice(&std::fs::read(
+        args.get(3)
+            .ok_or_else(|| anyhow::anyhow!("usage: {usage}"))?,
+    )?)?;
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
+    let with_inliers = args.iter().any(|a| a == "--inliers");
+    let work = tempfile::tempdir()?;
+    let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
+    let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    let config = localize_config();
+    let threshold_px = config.pnp.reprojection_threshold_px as f64;
+    let mut rows = Vec::new();
+    for q in answers["queries_detail"].as_array().into_iter().flatten() {
+        let name = q["name"].as_str().unwrap_or_default();
+        if only.as_deref().is_some_and(|o| o != name) {
+            continue;
+        }
+        let Some(frame) = set.frames.iter().find(|f| f.name == name) else {
+            continue;
+        };
+        let bytes = std::fs::read(&frame.rgb)?;
+        let photo = localize::photo::decode(&bytes, Some(frame.intrinsics), 80_000_000)?;
+        let features = PhotoFeatures::extract(&index, &photo, &config)?;
+        let truth = frame.world_from_camera;
+        let k = &features.intrinsics;
+        let support = |pose: &WorldFromCamera| {
+            let camera_from_world = pose.inverse();
+            let mut around = localize::candidates(&index, &features, pose, &config);
+            correspondences::add_candidates(
+                &mut around,
+                localize::shortlist(&index.keyframes, pose, &config, config.guided.keyframes),
+                KeyframeSource::Guided,
+            );
+            let found = correspondences::guided(
+                &features,
+                &around,
+                &camera_from_world,
+                config.guided.radius_px,
+                &config,
+            );
+            let within = |c: &bimloc::geometry::CameraFromWorld, i: usize| {
+                k.project(&c.point_in_camera(&found.points_in_world[i]))
+                    .is_some_and(|uv| (uv - found.uv_in_image[i]).norm() < threshold_px)
+            };
+            let consistent = (0..found.len())
+                .filter(|&i| within(&camera_from_world, i))
+                .count();
+            let solved = vision::solve_pnp_ranked(
+                &found.points_in_world,
+                &found.uv_in_image,
+                Some(&found.quality),
+                k,
+                &config.pnp,
+            )
+            .ok()
+            .flatten();
+            let mut out = json!({"guided": found.len(), "consistent": consistent,
+                "pnp_inliers": solved.as_ref().map(|s| s.inliers.len()),
+                "pnp_error_m": solved.as_ref().map(|s| s.camera_from_world.inverse().distance_to(&truth)),
+                "pnp_error_deg": solved.as_ref().map(|s| s.camera_from_world.inverse().angle_to_deg(&truth))});
+            if let Some(s) = solved.as_ref().filter(|_| with_inliers) {
+                let truth_from = truth.inverse();
+                out["inliers"] = s
+                    .inliers
+                    .iter()
+                    .map(|&i| {
+                        let p = found.points_in_world[i];
+                        let uv = found.uv_in_image[i];
+                        json!({"uv": [uv.x, uv.y], "point_in_world": [p.x, p.y, p.z],
+                            "depth_m": s.camera_from_world.point_in_camera(&p).z,
+                            "uv_at_truth": k.project(&truth_from.point_in_camera(&p)).map(|t| [t.x, t.y]),
+                            "keyframe": around[found.origin[i].candidate].keyframe.name})
+                    })
+                    .collect();
+            }
+            out
+        };
+        let mut row = json!({"query": name, "refined": q["refined"], "error_m": q["error_m"],
+            "error_deg": q["error_deg"], "intrinsics": [k.fx, k.fy, k.cx, k.cy],
+            "world_from_camera_truth": matrix4(&truth), "at_truth": support(&truth)});
+        if let Some(answer) = answered_pose(&q["pose"]) {
+            row["at_answer"] = support(&answer);
+        }
+        let around = localize::candidates(&index, &features, &truth, &config);
+        let first = correspondences::guided(
+            &features,
+            &around,
+            &truth.inverse(),
+            4.0 * config.guided.radius_px,
+            &config,
+        );
+        let r = localize::solve::solve(
+            &index,
+            &features,
+            || None::<PhotoFeatures>,
+            around,
+            first,
+            &config,
+        );
+        row["from_truth"] = json!({"refined": r.pose.is_some(), "reason": r.reason, "inliers": r.inliers,
+            "error_m": r.solved.map(|p| p.distance_to(&truth)),
+            "error_deg": r.solved.map(|p| p.angle_to_deg(&truth))});
+        rows.push(row);
+    }
+    Ok(json!({"benchmark": "probe", "queries": rows}))
+}
+
+/// A pose as the service's JSON writes it (`position` x, y, z; `orientation` qw, qx, qy, qz).
+fn answered_pose(v: &serde_json::Value) -> Option<WorldFromCamera> {
+    let (p, o) = (&v["position"], &v["orientation"]);
+    let f = |x: &serde_json::Value| x.as_f64();
+    Some(WorldFromCamera::new(
+        Point3::new(f(&p["x"])?, f(&p["y"])?, f(&p["z"])?),
+        bimloc::geometry::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f(&o["qw"])?,
+            f(&o["qx"])?,
+            f(&o["qy"])?,
+            f(&o["qz"])?,
+        )),
+    ))
 }
 
 /// Place recall: per query photo, whether a keyframe within 2 m and 45 deg of the truth is among
@@ -1297,6 +1439,7 @@ async fn main() -> anyhow::Result<()> {
         Some("synthetic") => synthetic(&args).await?,
         Some("queries") => queries(&args).await?,
         Some("diagnose") => diagnose(&args).await?,
+        Some("probe") => probe(&args).await?,
         Some("correspondences") => correspondences(&args).await?,
         Some("floor") => floor(&args).await?,
         Some("places") => places(&args).await?,

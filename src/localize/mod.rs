@@ -720,6 +720,16 @@ fn rank_with_candidates<'a>(
             break;
         }
     }
+    tracing::debug!(
+        candidates = shortlisted.len(),
+        reranked = ranked.len(),
+        best = ranked.iter().map(|r| r.1).fold(0.0, f32::max),
+        best_per_batch = ?ranked
+            .chunks(batch)
+            .map(|c| c.iter().map(|r| r.1).fold(0.0, f32::max))
+            .collect::<Vec<_>>(),
+        "places re-ranked"
+    );
     ranked.sort_by(|a, b| {
         b.1.total_cmp(&a.1)
             .then(b.2.total_cmp(&a.2))
