@@ -163,6 +163,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         inliers = solution.inliers.len(),
         correspondences = first.len(),
         widened,
+        position_std_m = ?position_std(&solution, photo, &first),
         position = ?solution.camera_from_world.inverse().position().coords.as_slice(),
         "first pose"
     );
@@ -285,22 +286,7 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
         return result;
     }
     // How well the inliers determine the position (see `vision::centre_covariance`).
-    let r = solution
-        .camera_from_world
-        .0
-        .rotation
-        .to_rotation_matrix()
-        .into_inner();
-    let t = solution.camera_from_world.0.translation.vector;
-    let position_std_m = vision::centre_covariance(
-        &r,
-        &t,
-        &current.intrinsics,
-        &correspondences.points_in_world,
-        &correspondences.uv_in_image,
-        &solution.inliers,
-    )
-    .map(|c| c.symmetric_eigenvalues().max().max(0.0).sqrt());
+    let position_std_m = position_std(&solution, current, &correspondences);
     result.position_std_m = position_std_m;
     if position_std_m.is_none_or(|s| s > config.max_position_std_m) {
         result.reason = Some("ill_conditioned");
@@ -390,6 +376,31 @@ pub fn solve<'a, F: Borrow<PhotoFeatures>>(
     result.reprojection_error_px = Some(solution.median_reprojection_error_px / current.scale);
     result.pose = Some(solution.camera_from_world.inverse());
     result
+}
+
+/// The camera centre's standard deviation along its least determined direction, metres, of
+/// `solution` fitted to `correspondences` of `photo` (see `vision::centre_covariance`).
+fn position_std(
+    solution: &PnpSolution,
+    photo: &PhotoFeatures,
+    correspondences: &Correspondences,
+) -> Option<f64> {
+    let r = solution
+        .camera_from_world
+        .0
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    let t = solution.camera_from_world.0.translation.vector;
+    vision::centre_covariance(
+        &r,
+        &t,
+        &photo.intrinsics,
+        &correspondences.points_in_world,
+        &correspondences.uv_in_image,
+        &solution.inliers,
+    )
+    .map(|c| c.symmetric_eigenvalues().max().max(0.0).sqrt())
 }
 
 /// A keyframe that gave fewer than this share of a pose's inliers is a minority of its support
