@@ -482,12 +482,11 @@ async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
                 config.guided.radius_px,
                 &config,
             );
-            let within = |c: &bimloc::geometry::CameraFromWorld, i: usize| {
-                k.project(&c.point_in_camera(&found.points_in_world[i]))
-                    .is_some_and(|uv| (uv - found.uv_in_image[i]).norm() < threshold_px)
-            };
             let consistent = (0..found.len())
-                .filter(|&i| within(&camera_from_world, i))
+                .filter(|&i| {
+                    k.project(&camera_from_world.point_in_camera(&found.points_in_world[i]))
+                        .is_some_and(|uv| (uv - found.uv_in_image[i]).norm() < threshold_px)
+                })
                 .count();
             let solved = vision::solve_pnp_ranked(
                 &found.points_in_world,
