@@ -11,6 +11,7 @@
 //! cargo run --release --example bench -- floor --synthetic [--frames 60] [--model demo/model.onnx] [--repeat 50] [--out FILE]
 //! cargo run --release --example bench -- places KEYFRAMES_DIR QUERIES_DIR
 //! cargo run --release --example bench -- probe KEYFRAMES_DIR QUERIES_DIR ACCURACY.json [--only NAME] [--inliers]
+//! cargo run --release --example bench -- probe --synthetic [--queries 4] [--inliers]
 //! ```
 //! `queries` imports a keyframe set, then localizes every photo of a query set (role `queries`,
 //! ground-truth poses) with a prior that is the truth moved by up to `--prior-m` metres and
@@ -435,12 +436,7 @@ async fn diagnose(args: &[String]) -> anyhow::Result<serde_json::Value> {
 /// first (the resampled photo): what an ORB set's guided rounds use, not a SIFT set's
 /// full-resolution ones.
 async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
-    let usage = "probe KEYFRAMES QUERIES ANSWERS.json [--only NAME] [--inliers]";
-    let (keyframes, query_dir) = dataset_pair(args, usage)?;
-    let answers: serde_json::Value = serde_json::from_slice(&std::fs::read(
-        args.get(3)
-            .ok_or_else(|| anyhow::anyhow!("usage: {usage}"))?,
-    )?)?;
+    let usage = "probe KEYFRAMES QUERIES ANSWERS.json [--only NAME] [--inliers] | probe --synthetic [--queries 4] [--inliers]";
     let only = args
         .iter()
         .position(|a| a == "--only")
@@ -448,10 +444,20 @@ async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
         .cloned();
     let with_inliers = args.iter().any(|a| a == "--inliers");
     let work = tempfile::tempdir()?;
-    let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
-    let index = IndexCache::default().get(&pool, "q").await?.expect("index");
-    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
     let config = localize_config();
+    let (index, query_dir, answers) = if args.iter().any(|a| a == "--synthetic") {
+        synthetic_probe_inputs(work.path(), arg(args, "--queries", 4), &config).await?
+    } else {
+        let (keyframes, query_dir) = dataset_pair(args, usage)?;
+        let answers: serde_json::Value = serde_json::from_slice(&std::fs::read(
+            args.get(3)
+                .ok_or_else(|| anyhow::anyhow!("usage: {usage}"))?,
+        )?)?;
+        let (pool, _) = imported(work.path(), "q", &keyframes, 2).await?;
+        let index = IndexCache::default().get(&pool, "q").await?.expect("index");
+        (index, query_dir, answers)
+    };
+    let set = bimloc::keyframes::open(&query_dir).map_err(|e| anyhow::anyhow!(e.to_string()))?;
     let threshold_px = config.pnp.reprojection_threshold_px as f64;
     let mut rows = Vec::new();
     for q in answers["queries_detail"].as_array().into_iter().flatten() {
@@ -546,6 +552,54 @@ async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
         rows.push(row);
     }
     Ok(json!({"benchmark": "probe", "queries": rows}))
+}
+
+/// For `probe --synthetic`: the seeded box room's 60 keyframes imported, `n` of its photos
+/// written as a query set (their true poses), and an accuracy report of them localized with
+/// priors 0.5 m / 10 deg off, as `bench/accuracy` writes its `queries_detail`.
+async fn synthetic_probe_inputs(
+    work: &Path,
+    n: usize,
+    config: &LocalizeConfig,
+) -> anyhow::Result<(std::sync::Arc<ProjectIndex>, PathBuf, serde_json::Value)> {
+    let room = BoxRoom::standard(5);
+    let keyframes = work.join("set");
+    synthetic_keyframes(&room, &keyframes, 60)?;
+    let (pool, _) = imported(work, "box", &keyframes, 2).await?;
+    let index = IndexCache::default()
+        .get(&pool, "box")
+        .await?
+        .expect("index");
+    let photos = synthetic_queries(&room, n)?;
+    let frames: Vec<_> = photos
+        .iter()
+        .enumerate()
+        .map(|(i, p)| bimloc::synthetic::SyntheticFrame {
+            name: format!("q_{i:03}"),
+            world_from_camera: p.truth,
+            intrinsics: PHOTO_K,
+        })
+        .collect();
+    let query_dir = work.join("queries");
+    let (w, h) = SYNTHETIC_SIZE;
+    write_dataset(&query_dir, &room, &frames, w, h, "queries")?;
+    let mut detail = Vec::new();
+    for (frame, photo) in frames.iter().zip(&photos) {
+        let request = Request {
+            image: &photo.jpeg,
+            intrinsics: Some(PHOTO_K),
+            prior: Some(photo.prior),
+            options: Options::default(),
+            max_pixels: 80_000_000,
+            model_sha256: None,
+        };
+        let (answer, _) = localize::localize(Some(&index), &request, None, config)?;
+        let pose = answer.pose.to_pose();
+        detail.push(json!({"name": frame.name, "refined": answer.refined,
+            "error_m": pose.distance_to(&photo.truth), "error_deg": pose.angle_to_deg(&photo.truth),
+            "pose": answer.pose}));
+    }
+    Ok((index, query_dir, json!({"queries_detail": detail})))
 }
 
 /// A pose as the service's JSON writes it (`position` x, y, z; `orientation` qw, qx, qy, qz).
