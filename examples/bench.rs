@@ -23,6 +23,8 @@
 //! other PnP solvers on. `--synthetic` does the same on the seeded box room, and adds variants
 //! of each synthetic photo with known outlier fractions. `floor` times each stage alone on one
 //! photo: PoseNet (with `--model`; ORT_DYLIB_PATH), ORB, matching against the shortlist, PnP.
+//! `probe` asks what the keyframes support at each photo's true pose and at its answer in a
+//! `bench/accuracy` report (or, with `--synthetic`, of the box room's photos localized here).
 //! Prints one JSON object; medians over repeats (the machines are noisy). `BENCH_FEATURES=orb`
 //! or `sift` chooses the keyframe set's feature kind (default: the service's default);
 //! the `BIMLOC_*` variables of `serve`'s localize flags apply (`BIMLOC_PNP_SPRT=false`, ...);
