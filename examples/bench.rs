@@ -529,8 +529,10 @@ async fn probe(args: &[String]) -> anyhow::Result<serde_json::Value> {
         let mut row = json!({"query": name, "refined": q["refined"], "error_m": q["error_m"],
             "error_deg": q["error_deg"], "intrinsics": [k.fx, k.fy, k.cx, k.cy],
             "world_from_camera_truth": matrix4(&truth), "at_truth": support(&truth)});
-        if let Some(answer) = answered_pose(&q["pose"]) {
-            row["at_answer"] = support(&answer);
+        if let Ok(answer) =
+            serde_json::from_value::<bimloc::store::keyframes::PoseJson>(q["pose"].clone())
+        {
+            row["at_answer"] = support(&answer.to_pose());
         }
         let around = localize::candidates(&index, &features, &truth, &config);
         let first = correspondences::guided(
@@ -602,21 +604,6 @@ async fn synthetic_probe_inputs(
             "pose": answer.pose}));
     }
     Ok((index, query_dir, json!({"queries_detail": detail})))
-}
-
-/// A pose as the service's JSON writes it (`position` x, y, z; `orientation` qw, qx, qy, qz).
-fn answered_pose(v: &serde_json::Value) -> Option<WorldFromCamera> {
-    let (p, o) = (&v["position"], &v["orientation"]);
-    let f = |x: &serde_json::Value| x.as_f64();
-    Some(WorldFromCamera::new(
-        Point3::new(f(&p["x"])?, f(&p["y"])?, f(&p["z"])?),
-        bimloc::geometry::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            f(&o["qw"])?,
-            f(&o["qx"])?,
-            f(&o["qy"])?,
-            f(&o["qz"])?,
-        )),
-    ))
 }
 
 /// Place recall: per query photo, whether a keyframe within 2 m and 45 deg of the truth is among
