@@ -300,3 +300,92 @@ async fn a_capture_appended_to_the_renders_keeps_both() {
         .await;
     assert_eq!(listed["keyframes"].as_array().unwrap().len(), 96);
 }
+
+/// Posed photos without depth (a phone's AR session registered to the BIM, no depth sensor)
+/// over HTTP: refused as a set of their own (422 `depth_missing`) and appended to a set without a
+/// mesh (409 `no_mesh`); appended to a set with its mesh, each takes its depth from the mesh at its
+/// pose, and photos of the building that the renders cannot localize refine through them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn posed_photos_without_depth_take_it_from_the_mesh() {
+    let server = TestServer::start().await;
+    server.create_project("box").await;
+    let rendered = BoxRoom::standard(31);
+    let real = rendered.with_faces_of(&BoxRoom::standard(977), &[0, 1, 2, 3, 4, 5]);
+    let work = tempfile::tempdir().unwrap();
+    let photos = work.path().join("photos");
+    support::write_posed_photos(&photos, &real);
+    let append = [("mode", "append")];
+
+    let body = expect_error(
+        support::post_dataset(&server, "box", &photos, &[]).await,
+        422,
+        "depth_missing",
+    )
+    .await;
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("mesh"),
+        "{body}"
+    );
+    let plain = work.path().join("plain");
+    support::write_box_renders(&plain, &rendered);
+    let job = support::import_dir(&server, "box", &plain, None).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    expect_error(
+        support::post_dataset(&server, "box", &photos, &append).await,
+        409,
+        "no_mesh",
+    )
+    .await;
+
+    let renders = work.path().join("renders");
+    support::write_box_renders(&renders, &rendered);
+    rendered.write_mesh(&renders).unwrap();
+    let job = support::import_dir(&server, "box", &renders, None).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let in_the_building = [
+        BoxRoom::look(Point3::new(3.2, 2.4, 1.5), -0.1, -0.05, 0.0),
+        BoxRoom::look(Point3::new(2.5, 1.8, 1.4), 2.0, 0.05, 0.0),
+        BoxRoom::look(Point3::new(3.6, 2.2, 1.7), 3.6, -0.1, 0.0),
+    ];
+    let answer = localize(&server, &real, &in_the_building[0]).await;
+    assert_eq!(answer["refined"], false, "{answer}");
+
+    let job = expect_json(
+        support::post_dataset(&server, "box", &photos, &append).await,
+        202,
+    )
+    .await;
+    let job = support::finished_job(
+        &server,
+        job["id"].as_str().unwrap(),
+        std::time::Duration::from_secs(120),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let result = &job["result"];
+    assert_eq!(result["mode"], "append", "{job}");
+    assert_eq!(result["depth_from_mesh"], 48, "{job}");
+    assert_eq!(
+        (
+            result["keyframes"].as_u64(),
+            result["set_keyframes"].as_u64()
+        ),
+        (Some(48), Some(96)),
+        "{job}"
+    );
+    for truth in &in_the_building {
+        let answer = localize(&server, &real, truth).await;
+        assert_eq!(answer["refined"], true, "{answer}");
+        let (dp, dr) = errors(&answer, truth);
+        assert!(dp < 0.05 && dr < 1.0, "{dp} m, {dr} deg: {answer}");
+        assert!(
+            answer["keyframes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|k| k["name"].as_str().unwrap().starts_with("photo_")
+                    && k["inliers"].as_u64().unwrap_or(0) > 0),
+            "the posed photos gave the inliers: {answer}"
+        );
+    }
+}

@@ -97,6 +97,80 @@ fn nudged(pose: &WorldFromCamera) -> WorldFromCamera {
     )
 }
 
+/// Posed photos without depth (a phone's AR session registered to the BIM, no depth sensor),
+/// appended to a set with a mesh: each frame's depth is ray-cast at its pose, so every lifted
+/// point lies on the room's surface and reprojects within 1 px at the frame's pose.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn posed_photos_appended_without_depth_lift_their_points_onto_the_mesh() {
+    let room = BoxRoom::standard(21);
+    let real = room.with_faces_of(&BoxRoom::standard(977), &[0, 1, 2, 3, 4, 5]);
+    let dir = tempfile::tempdir().unwrap();
+    keyframe_set(&dir.path().join("set"), &room, true);
+    let pool = support::database_with_project(dir.path(), "box").await;
+    let set = import::import_path(
+        &pool,
+        "box",
+        &dir.path().join("set"),
+        dir.path(),
+        &ImportOptions::default(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(set.depth_from_mesh, None, "the renders bring their depth");
+    let photos = dir.path().join("photos");
+    support::write_posed_photos(&photos, &real);
+    let appended = import::import_path(
+        &pool,
+        "box",
+        &photos,
+        dir.path(),
+        &ImportOptions {
+            append: true,
+            ..ImportOptions::default()
+        },
+    )
+    .await
+    .unwrap();
+    assert_eq!(appended.depth_from_mesh, Some(48));
+    assert_eq!((appended.keyframes, appended.set_keyframes), (48, 96));
+    let keyframes =
+        bimloc::store::keyframes::load_features(&pool, &set.keyframe_set, set.feature_kind)
+            .await
+            .unwrap();
+    let photos: Vec<_> = keyframes
+        .iter()
+        .filter(|k| k.name.starts_with("photo_"))
+        .collect();
+    assert_eq!(photos.len(), 48);
+    let (mut worst_px, mut worst_m, mut points) = (0.0f64, 0.0f64, 0usize);
+    for kf in &photos {
+        let camera_from_world = kf.world_from_camera.inverse();
+        for (k, p) in kf
+            .features
+            .keypoints
+            .iter()
+            .zip(&kf.features.points_in_world)
+        {
+            let uv = kf
+                .intrinsics
+                .project(&camera_from_world.point_in_camera(p))
+                .unwrap();
+            let e = ((uv.x - k.uv_in_image[0] as f64).powi(2)
+                + (uv.y - k.uv_in_image[1] as f64).powi(2))
+            .sqrt();
+            worst_px = worst_px.max(e);
+            worst_m = worst_m.max(off_surface(&room, p));
+            points += 1;
+        }
+    }
+    assert!(points >= 48 * 100, "{points} points lifted from 48 photos");
+    assert!(worst_px < 1.0, "a point reprojects {worst_px:.2} px off");
+    assert!(
+        worst_m < 0.01,
+        "a point lies {worst_m:.4} m off the surface"
+    );
+}
+
 /// A photo kept as a keyframe: every lifted point lies on the room's surface and reprojects
 /// within 1 px at the photo's true pose.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

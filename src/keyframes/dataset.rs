@@ -140,6 +140,8 @@ pub struct Manifest {
     pub role: Role,
     pub units: String,
     pub camera: CameraSpec,
+    /// How `depth/` is encoded. Absent: the frames have no depth (queries, or posed photos that
+    /// an import appends to a set with a mesh).
     #[serde(default)]
     pub depth: Option<DepthSpec>,
     #[serde(default)]
@@ -561,9 +563,8 @@ fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
                 ));
             }
         }
-        None if manifest.role == Role::Keyframes => {
-            return bad("keyframes need depth: the manifest has no \"depth\" section".into());
-        }
+        // Keyframes without depth (posed photos) are read; an import takes them only when it
+        // appends them to a set with a mesh, which gives each its depth (`import::check`).
         None => {}
     }
     Ok(manifest)

@@ -198,6 +198,30 @@ pub fn write_npy_f32(
     std::fs::write(path, out)
 }
 
+/// Depth as a 16-bit PNG of millimetres (0: none; beyond 65.535 m: none).
+pub fn png16_millimetres(depth: &DepthMap) -> Vec<u8> {
+    let values: Vec<u16> = depth
+        .metres
+        .iter()
+        .map(|&m| {
+            let mm = (m as f64 * 1000.0).round();
+            if m > 0.0 && mm <= u16::MAX as f64 {
+                mm as u16
+            } else {
+                0
+            }
+        })
+        .collect();
+    let image =
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(depth.width, depth.height, values)
+            .expect("width x height values");
+    let mut out = std::io::Cursor::new(Vec::new());
+    image
+        .write_to(&mut out, image::ImageFormat::Png)
+        .expect("PNG encoding into memory");
+    out.into_inner()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

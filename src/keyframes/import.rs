@@ -45,12 +45,13 @@ impl ImportError {
     }
 
     /// The codes of [`Self::conflict`]: the project's state, not the input, is in the way.
-    pub const CONFLICTS: [&'static str; 5] = [
+    pub const CONFLICTS: [&'static str; 6] = [
         "bim_mismatch",
         "no_keyframe_set",
         "keyframe_set_unreadable",
         "set_replaced",
         "keyframe_name_taken",
+        "no_mesh",
     ];
 
     pub(crate) fn server(message: impl std::fmt::Display) -> Self {
@@ -247,6 +248,10 @@ pub struct ImportSummary {
     /// The mesh's triangles, when the dataset has `mesh.ply`, and the share of the sampled depth
     /// pixels it agrees with.
     pub mesh: Option<MeshSummary>,
+    /// Frames whose depth was ray-cast from the set's mesh at their pose (posed photos without
+    /// depth, appended): absent when every frame brought its own.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub depth_from_mesh: Option<u64>,
 }
 
 /// The imported mesh, in the import's result.
@@ -349,6 +354,12 @@ async fn import(
     if let Some(target) = &target {
         options.features = target.features;
     }
+    // Frames without depth (posed photos) take it from the set's mesh at their pose; `check`
+    // made sure that they are appended to a set that has one.
+    let raycaster = match (&target, &dataset.manifest.depth) {
+        (Some(target), None) => Some(set_raycaster(pool, &target.set_id).await?),
+        _ => None,
+    };
     let manifest_json = serde_json::to_value(&dataset.manifest).map_err(ImportError::server)?;
     let set_id = store::keyframes::create_staging(
         pool,
@@ -366,7 +377,10 @@ async fn import(
         {
             store::keyframes::put_mesh(pool, &set_id, mesh).await?;
         }
-        let summary = fill(pool, lease, &set_id, &dataset, &options, &progress, started).await?;
+        let summary = fill(
+            pool, lease, &set_id, &dataset, &options, raycaster, &progress, started,
+        )
+        .await?;
         match &target {
             None => activate(pool, job_id, project_id, &set_id, &dataset, summary).await,
             Some(target) => {
@@ -399,6 +413,7 @@ async fn fill(
     set_id: &str,
     dataset: &Arc<Dataset>,
     options: &ImportOptions,
+    raycaster: Option<Arc<crate::geometry::RayCaster>>,
     progress: &ProgressFn,
     started: std::time::Instant,
 ) -> Result<ImportSummary, ImportError> {
@@ -419,11 +434,14 @@ async fn fill(
         }
         let end = (start + chunk).min(dataset.frames.len());
         let (dataset_c, threads_c, features) = (dataset.clone(), threads.clone(), options.features);
+        let raycaster_c = raycaster.clone();
         let keyframes = tokio::task::spawn_blocking(move || {
             threads_c.install(|| {
                 dataset_c.frames[start..end]
                     .par_iter()
-                    .map(|frame| process_frame(&dataset_c.root, frame, &features))
+                    .map(|frame| {
+                        process_frame(&dataset_c.root, frame, &features, raycaster_c.as_deref())
+                    })
                     .collect::<Result<Vec<_>, _>>()
             })
         })
@@ -452,7 +470,39 @@ async fn fill(
             depth_agreement: m.agreement,
             pixels_compared: m.compared,
         }),
+        depth_from_mesh: raycaster
+            .is_some()
+            .then(|| dataset.frames.iter().filter(|f| f.depth.is_none()).count() as u64),
     })
+}
+
+/// The ray caster over the stored mesh of the set `set_id` (built off the async threads).
+async fn set_raycaster(
+    pool: &Pool,
+    set_id: &str,
+) -> Result<Arc<crate::geometry::RayCaster>, ImportError> {
+    let Some(bytes) = store::keyframes::mesh(pool, set_id).await? else {
+        return Err(no_mesh());
+    };
+    tokio::task::spawn_blocking(move || {
+        crate::geometry::Mesh::from_ply(&bytes)
+            .map(|mesh| Arc::new(crate::geometry::RayCaster::new(&mesh)))
+            .map_err(|e| {
+                ImportError::server(format!(
+                    "the keyframe set's stored mesh does not parse: {e}"
+                ))
+            })
+    })
+    .await
+    .map_err(|e| ImportError::server(format!("building the ray caster panicked: {e}")))?
+}
+
+fn no_mesh() -> ImportError {
+    ImportError::conflict(
+        "no_mesh",
+        "the frames have no depth, and the project's keyframe set has no mesh to ray-cast it \
+         from: give the frames depth, or import the set again with its mesh.ply",
+    )
 }
 
 /// Makes the filled staging set the project's active set (with the dataset's spaces) and ends
@@ -508,6 +558,7 @@ fn process_frame(
     root: &Path,
     frame: &dataset::Frame,
     features: &FeatureConfig,
+    raycaster: Option<&crate::geometry::RayCaster>,
 ) -> Result<NewKeyframe, ImportError> {
     let rel = |p: &PathBuf| p.strip_prefix(root).unwrap_or(p).display().to_string();
     let image = std::fs::read(&frame.rgb).map_err(ImportError::server)?;
@@ -532,6 +583,13 @@ fn process_frame(
         image::load_from_memory(&image).map_err(|e| invalid(e.to_string()))?
     }
     .into_rgb8();
+    if frame.depth.is_none()
+        && let Some(raycaster) = raycaster
+    {
+        return posed_photo(frame, image_format, image, &rgb, features, raycaster).map_err(|e| {
+            ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb)))
+        });
+    }
     let depth_file = frame.depth.as_ref().ok_or_else(|| {
         ImportError::client(
             "file_missing",
@@ -582,6 +640,52 @@ fn process_frame(
     })
 }
 
+/// A posed photo as a keyframe: its depth ray-cast from the set's mesh at its pose, then lifted as
+/// a rendered keyframe's is (exact depth), as the map that learns keeps a photo
+/// (`localize::keep`).
+fn posed_photo(
+    frame: &dataset::Frame,
+    image_format: &'static str,
+    image: Vec<u8>,
+    rgb: &image::RgbImage,
+    features: &FeatureConfig,
+    raycaster: &crate::geometry::RayCaster,
+) -> Result<NewKeyframe, String> {
+    let depth_map = depth::DepthMap {
+        width: frame.width,
+        height: frame.height,
+        metres: raycaster.depth_image(
+            &frame.world_from_camera,
+            &frame.intrinsics,
+            frame.width,
+            frame.height,
+            features.lift.max_depth_m,
+        ),
+    };
+    let extracted = extract_keyframe_features(
+        rgb,
+        &KeyframeDepth::exact(&depth_map),
+        &frame.intrinsics,
+        &frame.world_from_camera,
+        features,
+    )?;
+    Ok(NewKeyframe {
+        name: frame.name.clone(),
+        world_from_camera: frame.world_from_camera,
+        intrinsics: frame.intrinsics,
+        width: frame.width,
+        height: frame.height,
+        space: frame.space.clone(),
+        storey: frame.storey.clone(),
+        path: frame.path.clone(),
+        path_index: frame.index,
+        image_format,
+        image,
+        depth: Some(("png16", 0.001, depth::png16_millimetres(&depth_map))),
+        features: extracted,
+    })
+}
+
 /// Checks that the prepared dataset may be imported into `project_id`: it is a keyframe set, it
 /// was rendered from the project's BIM model (unless `force`), and, appended to the set
 /// `append_to` ([`append_target`]), none of its names is taken there. Cheap; [`run`] repeats it.
@@ -611,6 +715,19 @@ pub async fn check(
                  the keyframes were rendered from another file (use force to import anyway)"
             ),
         ));
+    }
+    if dataset.manifest.depth.is_none() {
+        let Some(target) = append_to else {
+            return Err(ImportError::client(
+                "depth_missing",
+                "manifest.json has no \"depth\" section: keyframes need depth, unless they are \
+                 posed photos appended (mode append) to a set with a mesh, which gives each its \
+                 depth at its pose",
+            ));
+        };
+        if !store::keyframes::has_mesh(pool, &target.set_id).await? {
+            return Err(no_mesh());
+        }
     }
     if let Some(target) = append_to {
         let names: Vec<&str> = dataset.frames.iter().map(|f| f.name.as_str()).collect();

@@ -225,7 +225,7 @@ pub fn photo_keyframe(
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut image, 92)
         .encode_image(&rgb)
         .expect("JPEG encoding of an RGB image into memory");
-    let depth_png = png16_millimetres(&depth);
+    let depth_png = crate::keyframes::depth::png16_millimetres(&depth);
     let name = format!("photo-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
     Ok(PhotoKeyframe {
         set_id: index.set_id.clone(),
@@ -246,28 +246,4 @@ pub fn photo_keyframe(
         },
         visible_share: share,
     })
-}
-
-/// Depth as a 16-bit PNG of millimetres (0: none; beyond 65.535 m: none).
-fn png16_millimetres(depth: &DepthMap) -> Vec<u8> {
-    let values: Vec<u16> = depth
-        .metres
-        .iter()
-        .map(|&m| {
-            let mm = (m as f64 * 1000.0).round();
-            if m > 0.0 && mm <= u16::MAX as f64 {
-                mm as u16
-            } else {
-                0
-            }
-        })
-        .collect();
-    let image =
-        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(depth.width, depth.height, values)
-            .expect("width x height values");
-    let mut out = std::io::Cursor::new(Vec::new());
-    image
-        .write_to(&mut out, image::ImageFormat::Png)
-        .expect("PNG encoding into memory");
-    out.into_inner()
 }

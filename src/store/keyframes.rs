@@ -169,6 +169,15 @@ pub async fn put_mesh(
     .map(|_| ())
 }
 
+/// Does the set `set_id` have a mesh?
+pub async fn has_mesh(pool: &Pool, set_id: &str) -> Result<bool, sqlx::Error> {
+    let count: i64 = sqlx::query_scalar("select count(*) from keyframe_set_mesh where set_id = $1")
+        .bind(set_id)
+        .fetch_one(pool)
+        .await?;
+    Ok(count > 0)
+}
+
 /// A set's mesh file (PLY bytes), if it has one.
 pub async fn mesh(pool: &Pool, set_id: &str) -> Result<Option<Vec<u8>>, sqlx::Error> {
     sqlx::query_scalar("select content from keyframe_set_mesh where set_id = $1")

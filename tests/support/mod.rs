@@ -475,6 +475,29 @@ pub fn write_box_renders(dir: &Path, room: &bimloc::synthetic::BoxRoom) {
     bimloc::synthetic::write_dataset(dir, room, &frames, 320, 240, "keyframes").expect("dataset");
 }
 
+/// Posed photos of `room` without depth, written to `dir` as a keyframes dataset with no
+/// `depth` section: 6 positions x 8 directions (the capture tests' ring), 320x240, named
+/// `photo_*` (the renders' are `kf_*`).
+pub fn write_posed_photos(dir: &Path, room: &bimloc::synthetic::BoxRoom) {
+    let frames = bimloc::synthetic::ring_keyframes(room, 6, 8, BOX_KEYFRAME_K);
+    bimloc::synthetic::write_dataset(dir, room, &frames, 320, 240, "keyframes").expect("dataset");
+    std::fs::remove_dir_all(dir.join("depth")).expect("depth/");
+    let path = dir.join("manifest.json");
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).expect("manifest")).expect("JSON");
+    manifest.as_object_mut().expect("object").remove("depth");
+    manifest["source"] = serde_json::json!({"capture": "synthetic posed photos, no depth"});
+    std::fs::write(&path, serde_json::to_vec_pretty(&manifest).expect("JSON")).expect("write");
+    let poses = std::fs::read_to_string(dir.join("poses.csv")).expect("poses.csv");
+    std::fs::write(dir.join("poses.csv"), poses.replace("kf_", "photo_")).expect("write");
+    for entry in std::fs::read_dir(dir.join("rgb")).expect("rgb/") {
+        let path = entry.expect("entry").path();
+        let name = path.file_name().expect("name").to_str().expect("UTF-8");
+        let renamed = dir.join("rgb").join(name.replace("kf_", "photo_"));
+        std::fs::rename(&path, renamed).expect("rename");
+    }
+}
+
 /// Imports the dataset at `dir` into the existing project `project` over HTTP (a .tar.gz, the
 /// `features` field when given) and waits for its job to end; the ended job's JSON.
 pub async fn import_dir(
