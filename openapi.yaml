@@ -285,7 +285,11 @@ paths:
         set's stored feature config does not parse, and the job fails `set_replaced` when the
         set was replaced while the frames were described. Sensor depth (a phone's, a scanner's)
         may be smaller than the image with its aspect ratio, and declares its noise as the
-        manifest's `depth.sigma_m`. The archive is unpacked and validated
+        manifest's `depth.sigma_m`. Posed photos without depth (a manifest with no `depth`
+        section: a capture without a depth sensor) are taken only with `mode` `append` into a
+        set that has a mesh: each frame's depth is ray-cast from the mesh at its pose, and the
+        job's result counts them as `depth_from_mesh`; otherwise 422 `depth_missing`, or 409
+        `no_mesh` when the set has no mesh. The archive is unpacked and validated
         before the job starts, so bad input answers at once: 415 `archive_format_unknown`; 422
         `archive_unsafe_path` (zip-slip, links), `archive_path_conflict` (a file and a directory
         of the same name), `archive_name_too_long` (a name over 255 bytes, a path over 1024),
@@ -294,6 +298,7 @@ paths:
         `unsupported_version`, `poses_missing`, `csv_invalid`, `pose_invalid` (NaN, non-unit
         quaternion), `duplicate_name`, `file_missing`, `image_size_mismatch`,
         `depth_encoding_mismatch`, `intrinsics_invalid`, `spaces_invalid`, `wrong_role`,
+        `depth_missing` (keyframes without depth, not appended),
         `mesh_invalid` (an optional `mesh.ply` that is not a binary little-endian PLY of
         triangles, or whose SHA-256 is not the manifest's), `mesh_mismatch` (under 80 % of the
         keyframe depth pixels sampled agree with the mesh's depth within 2 cm or 1 %: another
@@ -347,7 +352,7 @@ paths:
         '403': {$ref: '#/components/responses/Forbidden'}
         '404': {$ref: '#/components/responses/ProjectNotFound'}
         '409':
-          description: '`bim_mismatch`: the dataset was rendered from another BIM file than the project''s (see `force`). With `mode` `append`: `no_keyframe_set`, `keyframe_name_taken`, `feature_kind_mismatch`, `keyframe_set_unreadable`. Imports queue one after the other; a second one waits as a `queued` job.'
+          description: '`bim_mismatch`: the dataset was rendered from another BIM file than the project''s (see `force`). With `mode` `append`: `no_keyframe_set`, `keyframe_name_taken`, `feature_kind_mismatch`, `keyframe_set_unreadable`, `no_mesh` (frames without depth, a set without a mesh). Imports queue one after the other; a second one waits as a `queued` job.'
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Error'}

@@ -43,12 +43,17 @@ The map that learns (``--halves``): the queries are split into two halves taken 
 sends the first half with ``options.keep`` (each photo kept as a keyframe when its pose qualifies;
 the keyframes need a ``mesh.ply``), then measures the second half; ``--halves measure`` measures
 the same second half without teaching, the baseline. The result counts the kept photos and those
-kept more than 25 cm or 5 deg off (a poisoned map).
+kept more than 25 cm or 5 deg off (a poisoned map). ``--halves teach-posed`` gives the first half
+to the map with the poses it was taken at instead (posed photos without depth, appended with
+``mode=append``: the service ray-casts their depth from the set's mesh), as a user who registered
+those photos once would; it measures what the map learns from them, not what localizing them
+would have found.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import platform
@@ -154,6 +159,35 @@ def split_halves(queries: list[dict]) -> tuple[list[dict], list[dict]]:
     return first, second
 
 
+def write_posed_photos(photos: list[dict], queries: Path, out: Path) -> Path:
+    """The photos ``photos`` of the query set ``queries`` as a keyframes dataset without depth
+    (``photo_`` + name, the rows of their poses.csv, their images as they are) at ``out``."""
+    manifest = json.loads((queries / "manifest.json").read_text())
+    names = {q["name"] for q in photos}
+    (out / "rgb").mkdir(parents=True)
+    with open(queries / "poses.csv", newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        rows = [r for r in reader if r["name"] in names]
+        fields = reader.fieldnames
+    with open(out / "poses.csv", "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({**r, "name": "photo_" + r["name"]})
+    for q in photos:
+        shutil.copy(q["image"], out / "rgb" / ("photo_" + q["name"] + q["image"].suffix))
+    posed = {
+        "format": manifest["format"],
+        "version": manifest["version"],
+        "role": "keyframes",
+        "units": manifest.get("units", "m"),
+        "camera": manifest["camera"],
+        "source": {"capture": f"posed photos of {queries} at their true poses, no depth"},
+    }
+    (out / "manifest.json").write_text(json.dumps(posed, indent=1))
+    return out
+
+
 def localize_one(client, project: str, q: dict, prior: dict | None, options: dict):
     mime = "image/png" if q["image"].suffix == ".png" else "image/jpeg"
     data = {"intrinsics": json.dumps(q["intrinsics"]), "options": json.dumps(options)}
@@ -184,7 +218,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.halves != "off":
         first, second = split_halves(queries)
         queries = second
-        teach = first if args.halves == "teach" else []
+        teach = first if args.halves in ("teach", "teach-posed") else []
     controls = read_controls(args.keyframes, args.controls)
     kf_cam = json.loads((args.keyframes / "manifest.json").read_text())["camera"]
     cam = manifest["camera"]
@@ -198,9 +232,14 @@ def run(args: argparse.Namespace) -> dict:
         imported, model = set_up_rust(service, args.keyframes, args.model, work, project, args.features)
         # Captures of the real building added to the set (`mode=append`), before any photo.
         appended = [append_keyframes(service, project, d, work) for d in args.append]
+        # The first half given to the map at its true poses, depth from the set's mesh.
+        posed = None
+        if args.halves == "teach-posed":
+            photos = write_posed_photos(teach, args.queries, work / "posed")
+            posed = append_keyframes(service, project, photos, work)
         # The first half kept as keyframes (`options.keep`), before the measured photos.
         taught = []
-        for q in teach:
+        for q in teach if args.halves == "teach" else []:
             answer, _, _ = localize_one(client, project, q, prior, {"store": False, "keep": True})
             error = pose_error(answer, q["truth"])
             kept = answer.get("kept") or {}
@@ -308,6 +347,11 @@ def run(args: argparse.Namespace) -> dict:
         "model": {"file": str(args.model), "sha256": model.get("sha256")} if args.model else None,
         "halves": args.halves,
         "taught": taught if args.halves == "teach" else None,
+        "taught_posed": (
+            {"count": len(teach), "names": [q["name"] for q in teach], "import": posed["job_result"]}
+            if posed
+            else None
+        ),
         "kept": sum(1 for t in taught if t["kept_keyframe"] is not None),
         "kept_wrong": sum(
             1 for t in taught if t["kept_keyframe"] is not None and (t["error_m"] > 0.25 or t["error_deg"] > 5.0)
@@ -406,11 +450,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--halves",
-        choices=("off", "measure", "teach"),
+        choices=("off", "measure", "teach", "teach-posed"),
         default="off",
         help="split the queries into two halves taken in the same rooms (per room, alternately); "
         "measure: only the second half; teach: localize the first half with options.keep first "
-        "(the map learns), then measure the second (the keyframes need a mesh.ply)",
+        "(the map learns), then measure the second (the keyframes need a mesh.ply); teach-posed: "
+        "append the first half at its true poses without depth (registered photos), then measure",
     )
     p.add_argument("--smoke", action="store_true", help="the committed demo, seconds; writes only --out")
     p.add_argument("-v", "--verbose", action="store_true")

@@ -359,8 +359,7 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
     if not (intr.fx > 0 and intr.fy > 0 and 0 <= intr.cx < intr.width and 0 <= intr.cy < intr.height):
         problems.append("camera intrinsics out of range")
     depth_info = manifest.get("depth")
-    if role == "keyframes" and not depth_info:
-        problems.append("keyframes need manifest.depth")
+    posed_photos = role == "keyframes" and not depth_info
     if depth_info and (depth_info.get("encoding") != "png16" or depth_info.get("kind") != "z"):
         problems.append("this writer only produces depth png16, kind z")
     scale = float(depth_info.get("scale", 0.001)) if depth_info else 0.001
@@ -414,6 +413,13 @@ def validate(dataset_dir: str | Path, check_depth: bool = True, max_pairs: int =
         problems.append("poses.csv has no frames")
     report = ValidationReport(role=str(role), frames=len(rows), width=intr.width, height=intr.height)
     report.depth_sigma_m = sigma_m
+    if posed_photos:
+        # A capture without a depth sensor: the service takes such frames only appended to a set
+        # with a mesh, and ray-casts their depth from it at each pose.
+        report.warnings.append(
+            "keyframes without depth (posed photos): import them only with mode=append into a set "
+            "that has a mesh, which gives each frame its depth"
+        )
     smaller = sorted(s for s in depth_sizes if s != (intr.width, intr.height))
     if smaller:
         report.depth_size = smaller[0]

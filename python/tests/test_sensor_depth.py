@@ -115,3 +115,21 @@ def test_the_mesh_check_reads_smaller_noisy_depth(tmp_path):
     mesh = validate(tmp_path).mesh
     assert mesh["missed"] == 0 and mesh["agreement"] > 0.95
     assert 0.004 < mesh["median_error_m"] < 0.01  # 0.67 sigma
+
+
+def test_keyframes_without_depth_validate_as_posed_photos(tmp_path):
+    """A capture without a depth sensor (posed photos): valid, with a warning that only an append
+    into a set with a mesh takes it; frames with depth missing in a set that declares depth are
+    still refused."""
+    write_box_set(tmp_path, box_poses(), 64, 48)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    (tmp_path / "manifest.json").write_text(json.dumps({k: v for k, v in manifest.items() if k != "depth"}))
+    for f in (tmp_path / "depth").iterdir():
+        f.unlink()
+    report = validate(tmp_path)
+    assert report.frames == len(box_poses())
+    assert report.pairs_checked == 0
+    assert any("posed photos" in w and "mode=append" in w for w in report.warnings), report.warnings
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="depth missing"):
+        validate(tmp_path)

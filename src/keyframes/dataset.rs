@@ -545,27 +545,24 @@ fn read_manifest(root: &Path) -> Result<Manifest, DatasetError> {
             format!("camera: {e}"),
         ));
     }
-    match &manifest.depth {
-        Some(depth) => {
-            if depth.kind != "z" {
-                return bad(format!(
-                    "depth kind {:?} is not supported, only \"z\" (planar depth)",
-                    depth.kind
-                ));
-            }
-            if !(depth.scale.is_finite() && depth.scale > 0.0) {
-                return bad(format!("depth scale {} must be positive", depth.scale));
-            }
-            if !(depth.sigma_m.is_finite() && (0.0..=MAX_DEPTH_SIGMA_M).contains(&depth.sigma_m)) {
-                return bad(format!(
-                    "depth sigma_m {} must be between 0 and {MAX_DEPTH_SIGMA_M} (metres)",
-                    depth.sigma_m
-                ));
-            }
+    // Keyframes without depth (posed photos) are read; an import takes them only when it
+    // appends them to a set with a mesh, which gives each its depth (`import::check`).
+    if let Some(depth) = &manifest.depth {
+        if depth.kind != "z" {
+            return bad(format!(
+                "depth kind {:?} is not supported, only \"z\" (planar depth)",
+                depth.kind
+            ));
         }
-        // Keyframes without depth (posed photos) are read; an import takes them only when it
-        // appends them to a set with a mesh, which gives each its depth (`import::check`).
-        None => {}
+        if !(depth.scale.is_finite() && depth.scale > 0.0) {
+            return bad(format!("depth scale {} must be positive", depth.scale));
+        }
+        if !(depth.sigma_m.is_finite() && (0.0..=MAX_DEPTH_SIGMA_M).contains(&depth.sigma_m)) {
+            return bad(format!(
+                "depth sigma_m {} must be between 0 and {MAX_DEPTH_SIGMA_M} (metres)",
+                depth.sigma_m
+            ));
+        }
     }
     Ok(manifest)
 }

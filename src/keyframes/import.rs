@@ -377,10 +377,11 @@ async fn import(
         {
             store::keyframes::put_mesh(pool, &set_id, mesh).await?;
         }
-        let summary = fill(
-            pool, lease, &set_id, &dataset, &options, raycaster, &progress, started,
-        )
-        .await?;
+        let source = Source {
+            dataset: &dataset,
+            raycaster,
+        };
+        let summary = fill(pool, lease, &set_id, source, &options, &progress, started).await?;
         match &target {
             None => activate(pool, job_id, project_id, &set_id, &dataset, summary).await,
             Some(target) => {
@@ -411,12 +412,12 @@ async fn fill(
     pool: &Pool,
     lease: &store::jobs::Lease,
     set_id: &str,
-    dataset: &Arc<Dataset>,
+    source: Source<'_>,
     options: &ImportOptions,
-    raycaster: Option<Arc<crate::geometry::RayCaster>>,
     progress: &ProgressFn,
     started: std::time::Instant,
 ) -> Result<ImportSummary, ImportError> {
+    let Source { dataset, raycaster } = source;
     let total = dataset.frames.len() as u64;
     progress("extracting_features", 0, total);
     let threads = Arc::new(
@@ -503,6 +504,13 @@ fn no_mesh() -> ImportError {
         "the frames have no depth, and the project's keyframe set has no mesh to ray-cast it \
          from: give the frames depth, or import the set again with its mesh.ply",
     )
+}
+
+/// The frames an import describes, and where the depth of those without it comes from.
+struct Source<'a> {
+    dataset: &'a Arc<Dataset>,
+    /// The set's mesh, for frames without depth (posed photos appended to the set).
+    raycaster: Option<Arc<crate::geometry::RayCaster>>,
 }
 
 /// Makes the filled staging set the project's active set (with the dataset's spaces) and ends
