@@ -151,6 +151,13 @@ async fn a_capture_of_the_building_localizes_photos_that_its_renders_cannot() {
     }
 }
 
+/// Did a keyframe whose name starts with `prefix` give inliers to `answer`?
+fn gave_inliers(answer: &Value, prefix: &str) -> bool {
+    answer["keyframes"].as_array().unwrap().iter().any(|k| {
+        k["name"].as_str().unwrap().starts_with(prefix) && k["inliers"].as_u64().unwrap_or(0) > 0
+    })
+}
+
 async fn localize(server: &TestServer, room: &BoxRoom, truth: &WorldFromCamera) -> Value {
     expect_json(
         support::localize_photo(
@@ -243,14 +250,7 @@ async fn a_capture_appended_to_the_renders_keeps_both() {
     )
     .await;
 
-    let res = support::post_dataset(&server, "box", &captured, &append).await;
-    let job = expect_json(res, 202).await;
-    let job = support::finished_job(
-        &server,
-        job["id"].as_str().unwrap(),
-        std::time::Duration::from_secs(120),
-    )
-    .await;
+    let job = support::import_dir_with(&server, "box", &captured, &append).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     let result = &job["result"];
     assert_eq!(result["mode"], "append", "{job}");
@@ -275,12 +275,7 @@ async fn a_capture_appended_to_the_renders_keeps_both() {
     let (dp, dr) = errors(&answer, &in_the_building);
     assert!(dp < 0.05 && dr < 1.0, "{dp} m, {dr} deg: {answer}");
     assert!(
-        answer["keyframes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|k| k["name"].as_str().unwrap().starts_with("cap_")
-                && k["inliers"].as_u64().unwrap_or(0) > 0),
+        gave_inliers(&answer, "cap_"),
         "the capture gave the inliers: {answer}"
     );
     // The renders are still there for what looks like them.
@@ -350,17 +345,7 @@ async fn posed_photos_without_depth_take_it_from_the_mesh() {
     let answer = localize(&server, &real, &in_the_building[0]).await;
     assert_eq!(answer["refined"], false, "{answer}");
 
-    let job = expect_json(
-        support::post_dataset(&server, "box", &photos, &append).await,
-        202,
-    )
-    .await;
-    let job = support::finished_job(
-        &server,
-        job["id"].as_str().unwrap(),
-        std::time::Duration::from_secs(120),
-    )
-    .await;
+    let job = support::import_dir_with(&server, "box", &photos, &append).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     let result = &job["result"];
     assert_eq!(result["mode"], "append", "{job}");
@@ -379,12 +364,7 @@ async fn posed_photos_without_depth_take_it_from_the_mesh() {
         let (dp, dr) = errors(&answer, truth);
         assert!(dp < 0.05 && dr < 1.0, "{dp} m, {dr} deg: {answer}");
         assert!(
-            answer["keyframes"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .any(|k| k["name"].as_str().unwrap().starts_with("photo_")
-                    && k["inliers"].as_u64().unwrap_or(0) > 0),
+            gave_inliers(&answer, "photo_"),
             "the posed photos gave the inliers: {answer}"
         );
     }

@@ -35,6 +35,29 @@ fn off_surface(room: &BoxRoom, p: &Point3<f64>) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// The largest reprojection error (pixels, at `world_from_camera`) and distance from the room's
+/// faces (metres) of a keyframe's lifted points.
+fn worst_lift_errors(
+    room: &BoxRoom,
+    world_from_camera: &WorldFromCamera,
+    intrinsics: &bimloc::geometry::Intrinsics,
+    features: &bimloc::keyframes::KeyframeFeatures,
+) -> (f64, f64) {
+    let camera_from_world = world_from_camera.inverse();
+    let (mut worst_px, mut worst_m) = (0.0f64, 0.0f64);
+    for (k, p) in features.keypoints.iter().zip(&features.points_in_world) {
+        let uv = intrinsics
+            .project(&camera_from_world.point_in_camera(p))
+            .unwrap();
+        let e = ((uv.x - k.uv_in_image[0] as f64).powi(2)
+            + (uv.y - k.uv_in_image[1] as f64).powi(2))
+        .sqrt();
+        worst_px = worst_px.max(e);
+        worst_m = worst_m.max(off_surface(room, p));
+    }
+    (worst_px, worst_m)
+}
+
 /// The keyframe set of `room` (48 keyframes, 320x240) with its mesh, written to `dir`.
 fn keyframe_set(dir: &std::path::Path, room: &BoxRoom, with_mesh: bool) {
     support::write_box_renders(dir, room);
@@ -144,24 +167,9 @@ async fn posed_photos_appended_without_depth_lift_their_points_onto_the_mesh() {
     assert_eq!(photos.len(), 48);
     let (mut worst_px, mut worst_m, mut points) = (0.0f64, 0.0f64, 0usize);
     for kf in &photos {
-        let camera_from_world = kf.world_from_camera.inverse();
-        for (k, p) in kf
-            .features
-            .keypoints
-            .iter()
-            .zip(&kf.features.points_in_world)
-        {
-            let uv = kf
-                .intrinsics
-                .project(&camera_from_world.point_in_camera(p))
-                .unwrap();
-            let e = ((uv.x - k.uv_in_image[0] as f64).powi(2)
-                + (uv.y - k.uv_in_image[1] as f64).powi(2))
-            .sqrt();
-            worst_px = worst_px.max(e);
-            worst_m = worst_m.max(off_surface(&room, p));
-            points += 1;
-        }
+        let (px, m) = worst_lift_errors(&room, &kf.world_from_camera, &kf.intrinsics, &kf.features);
+        (worst_px, worst_m) = (worst_px.max(px), worst_m.max(m));
+        points += kf.features.len();
     }
     assert!(points >= 48 * 100, "{points} points lifted from 48 photos");
     assert!(worst_px < 1.0, "a point reprojects {worst_px:.2} px off");
@@ -192,24 +200,7 @@ async fn a_kept_photo_keyframe_has_points_that_reproject_within_1_px() {
     assert!(kept.visible_share > 0.95, "{}", kept.visible_share);
     assert!(kf.features.len() >= 200, "{} features", kf.features.len());
     assert_eq!((kf.width, kf.height), (320, 240), "at the keyframes' scale");
-    let camera_from_world = truth.inverse();
-    let (mut worst_px, mut worst_m) = (0.0f64, 0.0f64);
-    for (k, p) in kf
-        .features
-        .keypoints
-        .iter()
-        .zip(&kf.features.points_in_world)
-    {
-        let uv = kf
-            .intrinsics
-            .project(&camera_from_world.point_in_camera(p))
-            .unwrap();
-        let e = ((uv.x - k.uv_in_image[0] as f64).powi(2)
-            + (uv.y - k.uv_in_image[1] as f64).powi(2))
-        .sqrt();
-        worst_px = worst_px.max(e);
-        worst_m = worst_m.max(off_surface(&room, p));
-    }
+    let (worst_px, worst_m) = worst_lift_errors(&room, &truth, &kf.intrinsics, &kf.features);
     assert!(
         worst_px < 1.0,
         "a kept point reprojects {worst_px:.2} px off at the true pose"

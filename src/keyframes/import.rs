@@ -591,27 +591,44 @@ fn process_frame(
         image::load_from_memory(&image).map_err(|e| invalid(e.to_string()))?
     }
     .into_rgb8();
-    if frame.depth.is_none()
-        && let Some(raycaster) = raycaster
-    {
-        return posed_photo(frame, image_format, image, &rgb, features, raycaster).map_err(|e| {
-            ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb)))
-        });
-    }
-    let depth_file = frame.depth.as_ref().ok_or_else(|| {
-        ImportError::client(
-            "file_missing",
-            format!("keyframe {} has no depth", frame.name),
-        )
-    })?;
-    let depth_bytes = std::fs::read(&depth_file.path).map_err(ImportError::server)?;
-    let depth_map =
-        depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale).map_err(|e| {
-            ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path)))
-        })?;
-    let quantum_m = match depth_file.encoding {
-        DepthEncoding::Png16 => depth_file.scale,
-        DepthEncoding::Npy => 0.0,
+    // The frame's own depth; or, for a posed photo appended to a set with a mesh, depth ray-cast
+    // from the mesh at its pose and lifted as rendered depth, as the map that learns keeps a
+    // photo (`localize::keep`).
+    let (depth_map, sigma_m, quantum_m, stored_depth) = match (&frame.depth, raycaster) {
+        (Some(depth_file), _) => {
+            let depth_bytes = std::fs::read(&depth_file.path).map_err(ImportError::server)?;
+            let depth_map = depth::decode(&depth_bytes, depth_file.encoding, depth_file.scale)
+                .map_err(|e| {
+                    ImportError::client("depth_invalid", format!("{}: {e}", rel(&depth_file.path)))
+                })?;
+            let (format, quantum_m) = match depth_file.encoding {
+                DepthEncoding::Png16 => ("png16", depth_file.scale),
+                DepthEncoding::Npy => ("npy", 0.0),
+            };
+            let stored = (format, depth_file.scale, depth_bytes);
+            (depth_map, depth_file.sigma_m, quantum_m, stored)
+        }
+        (None, Some(raycaster)) => {
+            let depth_map = depth::DepthMap {
+                width: frame.width,
+                height: frame.height,
+                metres: raycaster.depth_image(
+                    &frame.world_from_camera,
+                    &frame.intrinsics,
+                    frame.width,
+                    frame.height,
+                    features.lift.max_depth_m,
+                ),
+            };
+            let stored = ("png16", 0.001, depth::png16_millimetres(&depth_map));
+            (depth_map, 0.0, 0.0, stored)
+        }
+        (None, None) => {
+            return Err(ImportError::client(
+                "file_missing",
+                format!("keyframe {} has no depth", frame.name),
+            ));
+        }
     };
     let extracted = extract_keyframe_features(
         &rgb,
@@ -619,7 +636,7 @@ fn process_frame(
             map: &depth_map,
             image_width: rgb.width(),
             image_height: rgb.height(),
-            sigma_m: depth_file.sigma_m,
+            sigma_m,
             quantum_m,
         },
         &frame.intrinsics,
@@ -627,10 +644,6 @@ fn process_frame(
         features,
     )
     .map_err(|e| ImportError::client("features_failed", format!("{}: {e}", rel(&frame.rgb))))?;
-    let depth_format = match depth_file.encoding {
-        DepthEncoding::Png16 => "png16",
-        DepthEncoding::Npy => "npy",
-    };
     Ok(NewKeyframe {
         name: frame.name.clone(),
         world_from_camera: frame.world_from_camera,
@@ -643,53 +656,7 @@ fn process_frame(
         path_index: frame.index,
         image_format,
         image,
-        depth: Some((depth_format, depth_file.scale, depth_bytes)),
-        features: extracted,
-    })
-}
-
-/// A posed photo as a keyframe: its depth ray-cast from the set's mesh at its pose, then lifted as
-/// a rendered keyframe's is (exact depth), as the map that learns keeps a photo
-/// (`localize::keep`).
-fn posed_photo(
-    frame: &dataset::Frame,
-    image_format: &'static str,
-    image: Vec<u8>,
-    rgb: &image::RgbImage,
-    features: &FeatureConfig,
-    raycaster: &crate::geometry::RayCaster,
-) -> Result<NewKeyframe, String> {
-    let depth_map = depth::DepthMap {
-        width: frame.width,
-        height: frame.height,
-        metres: raycaster.depth_image(
-            &frame.world_from_camera,
-            &frame.intrinsics,
-            frame.width,
-            frame.height,
-            features.lift.max_depth_m,
-        ),
-    };
-    let extracted = extract_keyframe_features(
-        rgb,
-        &KeyframeDepth::exact(&depth_map),
-        &frame.intrinsics,
-        &frame.world_from_camera,
-        features,
-    )?;
-    Ok(NewKeyframe {
-        name: frame.name.clone(),
-        world_from_camera: frame.world_from_camera,
-        intrinsics: frame.intrinsics,
-        width: frame.width,
-        height: frame.height,
-        space: frame.space.clone(),
-        storey: frame.storey.clone(),
-        path: frame.path.clone(),
-        path_index: frame.index,
-        image_format,
-        image,
-        depth: Some(("png16", 0.001, depth::png16_millimetres(&depth_map))),
+        depth: Some(stored_depth),
         features: extracted,
     })
 }

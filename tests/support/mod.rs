@@ -507,7 +507,17 @@ pub async fn import_dir(
     features: Option<&str>,
 ) -> serde_json::Value {
     let fields: Vec<(&str, &str)> = features.map(|k| ("features", k)).into_iter().collect();
-    let res = post_dataset(server, project, dir, &fields).await;
+    import_dir_with(server, project, dir, &fields).await
+}
+
+/// [`import_dir`] with the form fields `fields` (`mode`, `features`, ...).
+pub async fn import_dir_with(
+    server: &TestServer,
+    project: &str,
+    dir: &Path,
+    fields: &[(&str, &str)],
+) -> serde_json::Value {
+    let res = post_dataset(server, project, dir, fields).await;
     let job = expect_json(res, 202).await;
     finished_job(
         server,
